@@ -1,0 +1,139 @@
+"""`csmc`: run scenarios, compute metrics of trajectory files, list built-in scenarios."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from csmc.controllers import CONTROLLERS
+from csmc.robot import UnknownBackendError, available_backends
+
+DEFAULT_BACKEND = "kinematic"
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return v
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="csmc", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run a scenario and write trajectory.csv and metrics.json")
+    r.add_argument("scenario", help="a built-in scenario name (see `csmc scenarios`) or a YAML file")
+    r.add_argument("--controller", choices=sorted(CONTROLLERS), help="overrides the scenario's controller")
+    r.add_argument("--backend", default=DEFAULT_BACKEND, help=f"backend name (default {DEFAULT_BACKEND})")
+    r.add_argument("--seed", type=_seed, help="overrides the scenario's seed")
+    r.add_argument("--duration", type=_positive, help="overrides the scenario's duration (s)")
+    r.add_argument(
+        "--out",
+        type=Path,
+        help="run directory (default runs/<scenario>-<controller>-<backend>-s<seed>)",
+    )
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    m = sub.add_parser("metrics", help="print the metrics of a trajectory.csv as JSON")
+    m.add_argument("trajectory", type=Path)
+    m.add_argument(
+        "--robot-radius",
+        type=_positive,
+        default=0.15,
+        help="footprint radius for collision counting (m)",
+    )
+    sub.add_parser("scenarios", help="list the built-in scenarios")
+    sub.add_parser("backends", help="list the installed backends")
+    return p
+
+
+def _summary(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    m = result.metrics
+    table = Table(title=f"{result.scenario.name}: {result.controller} on {result.backend}, seed {result.seed}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in m.to_dict().items():
+        table.add_row(
+            key,
+            "-" if value is None else (f"{value:.4f}" if isinstance(value, float) else str(value)),
+        )
+    console = Console()
+    console.print(table)
+    if result.out_dir is not None:
+        console.print(f"run files: {result.out_dir}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from csmc.runner import run
+    from csmc.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, controller=args.controller, seed=args.seed, duration=args.duration)
+    out = args.out or Path("runs") / f"{scenario.name}-{scenario.controller}-{args.backend}-s{scenario.seed}"
+    if args.quiet:
+        result = run(scenario, args.backend, out)
+    else:
+        with Progress(transient=True) as progress:
+            task = progress.add_task(
+                f"{scenario.name} ({scenario.controller}, {args.backend})", total=scenario.duration
+            )
+            result = run(scenario, args.backend, out, on_tick=lambda t, _: progress.update(task, completed=t))
+    _summary(result)
+    return 0
+
+
+def _metrics(args: argparse.Namespace) -> int:
+    from csmc.metrics import compute
+    from csmc.runner import read_trajectory
+
+    data = read_trajectory(args.trajectory)
+    m = compute(data["poses"], data["targets"], data.get("commands"), args.robot_radius)
+    print(json.dumps({k: v for k, v in m.to_dict().items() if k != "success"}, indent=2))
+    return 0
+
+
+def _scenarios(_: argparse.Namespace) -> int:
+    from csmc.scenario import builtin_scenarios, load_scenario
+
+    for name in sorted(builtin_scenarios()):
+        print(f"{name:16s} {' '.join(load_scenario(name).description.split())}")
+    return 0
+
+
+def _backends(_: argparse.Namespace) -> int:
+    print("\n".join(available_backends()))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from csmc.scenario import ScenarioError
+
+    args = _parser().parse_args(argv)
+    handler = {"run": _run, "metrics": _metrics, "scenarios": _scenarios, "backends": _backends}[args.cmd]
+    try:
+        return handler(args)
+    except (ScenarioError, UnknownBackendError, ValueError, FileNotFoundError) as exc:
+        print(f"csmc {args.cmd}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

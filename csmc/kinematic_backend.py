@@ -1,0 +1,99 @@
+"""The `kinematic` backend: holonomic planar robots with a first-order velocity lag and seeded noise."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from csmc.kinematics import MecanumGeometry, integrate_twist
+from csmc.scenario import Scenario
+from csmc.types import Pose2D, RobotState, Twist2D, wrap_angle
+
+
+class KinematicRobot:
+    """One robot of the kinematic world; the backend integrates it."""
+
+    def __init__(self, name: str, pose: Pose2D) -> None:
+        self.name = name
+        self.pose = pose.as_tuple()
+        self.odom = pose.as_tuple()
+        self.twist = (0.0, 0.0, 0.0)
+        self.cmd = Twist2D()
+        self.stamp = 0.0
+
+    def read(self) -> RobotState:
+        x, y, th = self.pose
+        ox, oy, oth = self.odom
+        return RobotState(
+            self.name,
+            self.stamp,
+            Pose2D(x, y, wrap_angle(th)),
+            Twist2D(*self.twist),
+            odometry=Pose2D(ox, oy, wrap_angle(oth)),
+        )
+
+    def command(self, twist: Twist2D) -> None:
+        if not twist.is_finite():
+            raise ValueError(f"{self.name}: expected a finite twist, got {twist}")
+        self.cmd = twist
+
+    def stop(self) -> None:
+        self.cmd = Twist2D()
+
+
+class KinematicBackend:
+    """Commands pass IK with the wheel-speed limit, seeded wheel noise, FK, then a lag of time constant tau.
+
+    The lag is integrated exactly over each step; the pose moves by the SE(2) exponential of
+    the step's mean twist. Odometry integrates the achieved twist plus seeded noise. Same seed,
+    same trajectory.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int = 0,
+        starts: Sequence[Pose2D] | None = None,
+        geometry: MecanumGeometry | None = None,
+    ) -> None:
+        spec = scenario.robot
+        self.geometry = geometry or MecanumGeometry()
+        self.tau = spec.velocity_lag
+        self.max_wheel_speed = spec.max_wheel_speed
+        self.actuator_noise = spec.actuator_noise
+        self.odometry_noise = spec.odometry_noise
+        starts = list(starts) if starts is not None else scenario.follower_starts()
+        self.robots = [KinematicRobot(f"follower{i}", p) for i, p in enumerate(starts)]
+        self._rng = np.random.default_rng([seed, 2])
+        self._t = 0.0
+
+    def now(self) -> float:
+        return self._t
+
+    def step(self, dt: float) -> None:
+        lag = math.exp(-dt / self.tau) if self.tau > 0 else 0.0
+        mean = self.tau / dt * (1.0 - lag) if self.tau > 0 else 0.0
+        n = len(self.robots)
+        wheel_noise = self._rng.normal(0.0, self.actuator_noise, (n, 4)) if self.actuator_noise else None
+        odo_noise = self._rng.normal(0.0, self.odometry_noise, (n, 3)) if self.odometry_noise else None
+        geom = self.geometry
+        for i, r in enumerate(self.robots):
+            _, wheels = geom.limit(r.cmd, self.max_wheel_speed)
+            if wheel_noise is not None:
+                wheels = tuple(w + e for w, e in zip(wheels, wheel_noise[i].tolist(), strict=True))
+            tgt = geom.forward(wheels).as_tuple()
+            v0 = r.twist
+            avg = tuple(t + (v - t) * mean for v, t in zip(v0, tgt, strict=True))
+            r.twist = tuple(t + (v - t) * lag for v, t in zip(v0, tgt, strict=True))
+            r.pose = integrate_twist(*r.pose, *avg, dt)
+            if odo_noise is not None:
+                avg = tuple(a + e for a, e in zip(avg, odo_noise[i].tolist(), strict=True))
+            r.odom = integrate_twist(*r.odom, *avg, dt)
+            r.stamp = self._t + dt
+        self._t += dt
+
+    def close(self) -> None:
+        for r in self.robots:
+            r.stop()

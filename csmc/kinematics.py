@@ -1,0 +1,73 @@
+"""Mecanum inverse/forward kinematics, as in ROS 2 mecanum_drive_controller (k = lx + ly)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from csmc.types import Twist2D
+
+WHEELS = ("fl", "fr", "rl", "rr")
+
+
+@dataclass(frozen=True, slots=True)
+class MecanumGeometry:
+    """Wheel radius r, half wheelbase lx and half track ly (m); wheel order FL, FR, RL, RR."""
+
+    wheel_radius: float = 0.04
+    lx: float = 0.1
+    ly: float = 0.1
+
+    def __post_init__(self) -> None:
+        for key in ("wheel_radius", "lx", "ly"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"MecanumGeometry.{key}: expected a positive length in m, got {v!r}")
+
+    @property
+    def k(self) -> float:
+        return self.lx + self.ly
+
+    def inverse(self, twist: Twist2D) -> tuple[float, float, float, float]:
+        """Body twist -> wheel angular velocities (rad/s), FL, FR, RL, RR."""
+        r, k = self.wheel_radius, self.k
+        vx, vy, w = twist.vx, twist.vy, twist.omega
+        return (
+            (vx - vy - k * w) / r,
+            (vx + vy + k * w) / r,
+            (vx + vy - k * w) / r,
+            (vx - vy + k * w) / r,
+        )
+
+    def forward(self, wheels: tuple[float, float, float, float]) -> Twist2D:
+        """Wheel angular velocities -> body twist (least-squares inverse of `inverse`)."""
+        fl, fr, rl, rr = wheels
+        q = self.wheel_radius / 4.0
+        return Twist2D(
+            q * (fl + fr + rl + rr),
+            q * (-fl + fr + rl - rr),
+            q * (-fl + fr - rl + rr) / self.k,
+        )
+
+    def limit(self, twist: Twist2D, max_wheel_speed: float) -> tuple[Twist2D, tuple[float, float, float, float]]:
+        """Scale all four wheels together so none exceeds the limit; the direction is kept."""
+        wheels = self.inverse(twist)
+        peak = max(abs(w) for w in wheels)
+        if peak <= max_wheel_speed:
+            return twist, wheels
+        f = max_wheel_speed / peak
+        return Twist2D(twist.vx * f, twist.vy * f, twist.omega * f), tuple(w * f for w in wheels)
+
+
+def integrate_twist(
+    x: float, y: float, theta: float, vx: float, vy: float, omega: float, dt: float
+) -> tuple[float, float, float]:
+    """Exact SE(2) motion under a constant body twist for dt (the exponential map)."""
+    dth = omega * dt
+    if abs(dth) < 1e-9:
+        bx, by = vx * dt, vy * dt
+    else:
+        s, c1 = math.sin(dth), 1.0 - math.cos(dth)
+        bx, by = (vx * s - vy * c1) / omega, (vx * c1 + vy * s) / omega
+    c, s = math.cos(theta), math.sin(theta)
+    return x + c * bx - s * by, y + s * bx + c * by, theta + dth

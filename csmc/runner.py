@@ -1,0 +1,246 @@
+"""The control loop of DESIGN.md over any Backend, and the run files it writes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csmc import metrics as metrics_mod
+from csmc.comm import Comm
+from csmc.controllers import CommandLimits, make_controllers
+from csmc.kinematics import MecanumGeometry
+from csmc.leader import PathLeader
+from csmc.robot import Backend, create_backend
+from csmc.scenario import Scenario
+from csmc.types import RobotState
+from csmc.worldmap import WorldMap
+
+COLUMNS = (
+    "t", "robot", "x", "y", "theta", "x_d", "y_d", "theta_d", "scale",
+    "vx_cmd", "vy_cmd", "omega_cmd", "vx", "vy", "omega", "fault",
+)  # fmt: skip
+
+
+@dataclass
+class RunLog:
+    """Arrays of a run, one row per control tick: poses and targets (T, N, 3), commands, twists."""
+
+    t: list[float] = field(default_factory=list)
+    poses: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    targets: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    scale: list[float] = field(default_factory=list)
+    commands: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    twists: list[list[tuple[float, float, float]]] = field(default_factory=list)
+    faults: list[list[int]] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            k: np.asarray(getattr(self, k), dtype=float)
+            for k in ("t", "poses", "targets", "scale", "commands", "twists", "faults")
+        }
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    controller: str
+    backend: str
+    seed: int
+    metrics: metrics_mod.Metrics
+    log: RunLog
+    out_dir: Path | None
+    faults: int
+
+
+def _controller_pose(state: RobotState, source: str) -> RobotState:
+    if source == "odometry" and state.odometry is not None:
+        return RobotState(state.name, state.stamp, state.odometry, state.twist, state.scan, None, state.fault)
+    return state
+
+
+def run(
+    scenario: Scenario,
+    backend: str | Backend = "kinematic",
+    out_dir: str | Path | None = None,
+    on_tick: Callable[[float, float], None] | None = None,
+    backend_options: dict[str, Any] | None = None,
+) -> RunResult:
+    """Run one scenario to its goal or its duration; write the run files when out_dir is given."""
+    seed = scenario.seed
+    formation = scenario.build_formation()
+    topology = scenario.build_topology(formation.n)
+    dt = 1.0 / scenario.rates.control
+    world = (
+        backend
+        if not isinstance(backend, str)
+        else create_backend(backend, scenario, seed=seed, **(backend_options or {}))
+    )
+    backend_name = backend if isinstance(backend, str) else type(backend).__name__
+    spec = scenario.robot
+    limits = CommandLimits(
+        spec.max_speed,
+        spec.max_omega,
+        spec.max_wheel_speed,
+        getattr(world, "geometry", MecanumGeometry()),
+    )
+    gains = dict(scenario.gains.get(scenario.controller, {}))
+    if "c" in gains:
+        gains["c"] = tuple(gains["c"])
+    controllers = make_controllers(scenario.controller, topology, limits, dt, gains)
+    comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
+    ls = scenario.leader
+    leader = PathLeader(
+        scenario.leader_path(),
+        scenario.leader_start,
+        ls.max_speed,
+        math.radians(ls.max_turn_rate_deg),
+        ls.lookahead,
+        ls.goal_tolerance,
+    )
+    robots = list(world.robots)
+    if len(robots) != formation.n:
+        raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
+    log = RunLog()
+    ticks = int(math.ceil(scenario.duration * scenario.rates.control - 1e-9))
+    success = False
+    try:
+        for k in range(ticks):
+            t = k * dt
+            states = [r.read() for r in robots]
+            lead = leader.state(t)
+            desired = formation.desired(lead, t)
+            msgs = [
+                c.observe(_controller_pose(s, scenario.state_source), lead, d)
+                for c, s, d in zip(controllers, states, desired, strict=True)
+            ]
+            inboxes = comm.exchange(msgs)
+            cmds = [c.command(inboxes[i]) for i, c in enumerate(controllers)]
+            for r, u in zip(robots, cmds, strict=True):
+                r.command(u)
+            log.t.append(t)
+            log.poses.append([s.pose.as_tuple() for s in states])
+            log.targets.append([q.as_tuple() for q, _ in desired])
+            log.scale.append(lead.scale)
+            log.commands.append([u.as_tuple() for u in cmds])
+            log.twists.append([s.twist.as_tuple() for s in states])
+            log.faults.append([int(c.fault is not None) for c in controllers])
+            if on_tick is not None:
+                on_tick(t, scenario.duration)
+            if leader.reached and _settled(states, desired, ls.goal_tolerance * 2):
+                success = True
+                break
+            leader.advance(dt)
+            world.step(dt)
+    finally:
+        for r in robots:
+            r.stop()
+        world.close()
+    result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
+    faults = sum(c.fault_count for c in controllers)
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        write_run(out, scenario, log, result_metrics, backend_name, faults)
+    return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults)
+
+
+def _settled(states: list[RobotState], desired: list, tolerance: float) -> bool:
+    return all(
+        math.hypot(s.pose.x - q.x, s.pose.y - q.y) <= tolerance for s, (q, _) in zip(states, desired, strict=True)
+    )
+
+
+def _metrics(scenario: Scenario, log: RunLog, success: bool, collisions: int | None) -> metrics_mod.Metrics:
+    a = log.arrays()
+    world = WorldMap(scenario.map)
+    clearance = None if world.empty else world.distance(a["poses"][..., :2]) - scenario.robot.footprint_radius
+    m = metrics_mod.compute(
+        a["poses"],
+        a["targets"],
+        a["commands"],
+        scenario.robot.footprint_radius,
+        clearance,
+        collisions,
+    )
+    return metrics_mod.Metrics(**{**m.to_dict(), "success": success})
+
+
+def write_run(out: Path, scenario: Scenario, log: RunLog, m: metrics_mod.Metrics, backend: str, faults: int) -> None:
+    """trajectory.csv (one row per robot per tick) and metrics.json, as DESIGN.md specifies."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "trajectory.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(COLUMNS)
+        for k, t in enumerate(log.t):
+            for i, (pose, tgt, u, v, flt) in enumerate(
+                zip(
+                    log.poses[k],
+                    log.targets[k],
+                    log.commands[k],
+                    log.twists[k],
+                    log.faults[k],
+                    strict=True,
+                )
+            ):
+                w.writerow([f"{t:.6f}", i, *(f"{x:.6f}" for x in (*pose, *tgt, log.scale[k], *u, *v)), flt])
+    info = {
+        **m.to_dict(),
+        "scenario": scenario.name,
+        "controller": scenario.controller,
+        "backend": backend,
+        "seed": scenario.seed,
+        "duration": log.t[-1] if log.t else 0.0,
+        "controller_faults": faults,
+    }
+    (out / "metrics.json").write_text(json.dumps(info, indent=2) + "\n")
+    (out / "scenario.json").write_text(scenario.model_dump_json(indent=2, by_alias=True) + "\n")
+
+
+def read_trajectory(path: str | Path) -> dict[str, np.ndarray]:
+    """Load a trajectory.csv back into (T, N, 3) poses, targets and commands."""
+    path = Path(path)
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in COLUMNS[:9] if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(
+                f"{path}: expected trajectory columns {', '.join(COLUMNS[:9])}; missing {', '.join(missing)}"
+            )
+        rows = list(reader)
+    if not rows:
+        raise ValueError(f"{path}: expected at least one data row")
+    try:
+        robots = sorted({int(r["robot"]) for r in rows})
+        times = sorted({float(r["t"]) for r in rows})
+    except ValueError as exc:
+        raise ValueError(f"{path}: expected numeric t and robot columns ({exc})") from None
+    ti = {t: k for k, t in enumerate(times)}
+    ri = {r: k for k, r in enumerate(robots)}
+    shape = (len(times), len(robots), 3)
+    out = {"poses": np.full(shape, np.nan), "targets": np.full(shape, np.nan)}
+    has_cmd = all(c in rows[0] for c in ("vx_cmd", "vy_cmd", "omega_cmd"))
+    if has_cmd:
+        out["commands"] = np.full(shape, np.nan)
+    for line, r in enumerate(rows, start=2):
+        k, i = ti[float(r["t"])], ri[int(r["robot"])]
+        try:
+            out["poses"][k, i] = (float(r["x"]), float(r["y"]), float(r["theta"]))
+            out["targets"][k, i] = (float(r["x_d"]), float(r["y_d"]), float(r["theta_d"]))
+            if has_cmd:
+                out["commands"][k, i] = (
+                    float(r["vx_cmd"]),
+                    float(r["vy_cmd"]),
+                    float(r["omega_cmd"]),
+                )
+        except ValueError as exc:
+            raise ValueError(f"{path}:{line}: expected numbers in the pose columns ({exc})") from None
+    if np.isnan(out["poses"]).any():
+        raise ValueError(f"{path}: expected one row per robot per tick; some (t, robot) rows are missing")
+    out["t"] = np.asarray(times)
+    return out

@@ -1,0 +1,298 @@
+"""The YAML scenario schema of DESIGN.md, its loader, and errors that name file, key and expectation."""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from csmc.formation import SHAPES, Formation, FormationError, make_shape
+from csmc.graph import Topology, TopologyError, build_topology
+from csmc.types import Pose2D
+
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Point = tuple[Finite, Finite]
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be run; the message names the file, the key and what was expected."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class Rates(_Strict):
+    """Loop rates in Hz: physics, control and LiDAR."""
+
+    physics: Positive = 240.0
+    control: Positive = 50.0
+    lidar: Positive = 10.0
+
+    @model_validator(mode="after")
+    def _order(self) -> Rates:
+        if self.control > self.physics:
+            raise ValueError(f"expected control ({self.control} Hz) <= physics ({self.physics} Hz)")
+        return self
+
+
+class Wall(_Strict):
+    start: Point = Field(alias="from")
+    to: Point
+    thickness: Positive = 0.1
+
+
+class Box(_Strict):
+    center: Point
+    size: tuple[Positive, Positive]
+    yaw: Finite = 0.0  # degrees
+
+
+class Cylinder(_Strict):
+    center: Point
+    radius: Positive
+
+
+class MapSpec(_Strict):
+    bounds: tuple[Point, Point]
+    walls: list[Wall] = []
+    boxes: list[Box] = []
+    cylinders: list[Cylinder] = []
+
+    @field_validator("bounds")
+    @classmethod
+    def _box(cls, b: tuple[Point, Point]) -> tuple[Point, Point]:
+        (x0, y0), (x1, y1) = b
+        if not (x1 > x0 and y1 > y0):
+            raise ValueError(f"expected [[x_min, y_min], [x_max, y_max]] with max > min, got {b}")
+        return b
+
+
+class Slot(_Strict):
+    radius: NonNegative
+    angle_deg: Finite
+
+
+class ShapeSpec(_Strict):
+    shape: str = "triangle"
+    radius: Positive = 0.6
+    count: Annotated[int, Field(ge=1)] = 3
+    followers: list[Slot] | None = None
+
+    @field_validator("shape")
+    @classmethod
+    def _known(cls, s: str) -> str:
+        if s not in SHAPES:
+            raise ValueError(f"expected one of {', '.join(SHAPES)}, got {s!r}")
+        return s
+
+    def build(self):
+        slots = [(f.radius, math.radians(f.angle_deg)) for f in self.followers or ()]
+        n = len(slots) if slots else self.count
+        return make_shape(self.shape, n, self.radius, slots)
+
+
+class SwitchSpec(_Strict):
+    to: ShapeSpec
+    at: NonNegative
+    duration: NonNegative = 2.0
+
+
+class FormationSpec(ShapeSpec):
+    switch: SwitchSpec | None = None
+
+
+class TopologySpec(_Strict):
+    adjacency: list[list[NonNegative]] | Literal["complete", "ring", "chain", "star"]
+    leader: list[NonNegative] | NonNegative = 1.0
+
+
+class LeaderSpec(_Strict):
+    start: tuple[Finite, Finite, Finite] = (0.0, 0.0, 0.0)  # x, y (m), yaw (degrees)
+    goal: Point | None = None
+    waypoints: list[Point] | None = None
+    max_speed: Positive = 0.3
+    max_turn_rate_deg: Positive = 45.0
+    lookahead: Positive = 0.4
+    goal_tolerance: Positive = 0.1
+
+    @model_validator(mode="after")
+    def _path(self) -> LeaderSpec:
+        if self.goal is None and not self.waypoints:
+            raise ValueError("expected leader.goal or leader.waypoints")
+        return self
+
+
+class ScalingSpec(_Strict):
+    s_min: Positive = 0.6
+    s_max: Positive = 1.0
+    d_safety: NonNegative = 0.25
+
+    @model_validator(mode="after")
+    def _range(self) -> ScalingSpec:
+        if self.s_min > self.s_max:
+            raise ValueError(f"expected s_min <= s_max, got {self.s_min} > {self.s_max}")
+        return self
+
+
+class CommSpec(_Strict):
+    delay_ticks: Annotated[int, Field(ge=0)] | list[list[Annotated[int, Field(ge=0)]]] = 0
+    drop_prob: Annotated[float, Field(ge=0, le=1)] | list[list[Annotated[float, Field(ge=0, le=1)]]] = 0.0
+
+
+class RobotSpec(_Strict):
+    """Limits and the kinematic model's actuator: speeds in m/s and rad/s, noise as std devs."""
+
+    max_speed: Positive = 0.6
+    max_omega: Positive = 2.0
+    max_wheel_speed: Positive = 20.0
+    footprint_radius: Positive = 0.15
+    velocity_lag: NonNegative = 0.1
+    actuator_noise: NonNegative = 0.0
+    odometry_noise: NonNegative = 0.0
+
+
+class StartSpec(_Strict):
+    """Followers start at their slots, perturbed by seeded Gaussian noise of these std devs."""
+
+    position_noise: NonNegative = 0.0
+    heading_noise_deg: NonNegative = 0.0
+
+
+class Scenario(_Strict):
+    name: str
+    description: str = ""
+    duration: Positive = 60.0
+    rates: Rates = Rates()
+    map: MapSpec | None = None
+    formation: FormationSpec = FormationSpec()
+    topology: Literal["complete", "ring", "chain", "star"] | list[list[NonNegative]] | TopologySpec = "complete"
+    controller: Literal["csmc", "smc", "flocking"] = "csmc"
+    gains: dict[Literal["csmc", "smc", "flocking"], dict[str, Any]] = {}
+    leader: LeaderSpec
+    scaling: ScalingSpec = ScalingSpec()
+    comm: CommSpec = CommSpec()
+    robot: RobotSpec = RobotSpec()
+    start: StartSpec = StartSpec()
+    state_source: Literal["truth", "odometry"] = "truth"
+    seed: Annotated[int, Field(ge=0)] = 0
+
+    @model_validator(mode="after")
+    def _geometry(self) -> Scenario:
+        try:
+            formation = self.build_formation()
+            self.build_topology(formation.n)
+        except (FormationError, TopologyError) as exc:
+            raise ValueError(str(exc)) from None
+        if self.map is not None:
+            (x0, y0), (x1, y1) = self.map.bounds
+            pts = [
+                self.leader.start[:2],
+                *(self.leader.waypoints or []),
+                *([self.leader.goal] if self.leader.goal else []),
+            ]
+            for p in pts:
+                if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
+                    raise ValueError(f"leader path point {list(p)} lies outside map.bounds {self.map.bounds}")
+        return self
+
+    def build_formation(self) -> Formation:
+        f = self.formation
+        if f.switch is None:
+            return Formation(f.build())
+        return Formation(f.build(), f.switch.to.build(), f.switch.at, f.switch.duration)
+
+    def build_topology(self, n: int | None = None) -> Topology:
+        n = self.build_formation().n if n is None else n
+        t = self.topology
+        if isinstance(t, TopologySpec):
+            return build_topology(t.adjacency, n, t.leader)
+        return build_topology(t, n)
+
+    @property
+    def leader_start(self) -> Pose2D:
+        x, y, yaw = self.leader.start
+        return Pose2D(x, y, math.radians(yaw))
+
+    def leader_path(self) -> list[tuple[float, float]]:
+        """The leader's polyline: the start, then the waypoints or, without them, the goal."""
+        start = (self.leader.start[0], self.leader.start[1])
+        rest = list(self.leader.waypoints) if self.leader.waypoints else [self.leader.goal]
+        return [start, *[tuple(p) for p in rest]]
+
+    def follower_starts(self) -> list[Pose2D]:
+        """Start poses: each follower's slot around the leader's start, seeded perturbation added."""
+        from csmc.types import LeaderState, Twist2D
+
+        leader = LeaderState(0.0, self.leader_start, Twist2D())
+        slots = [q for q, _ in self.build_formation().desired(leader, 0.0)]
+        rng = np.random.default_rng([self.seed, 1])
+        dp = rng.normal(0.0, 1.0, (len(slots), 3)) * (
+            self.start.position_noise,
+            self.start.position_noise,
+            math.radians(self.start.heading_noise_deg),
+        )
+        return [Pose2D(q.x + d[0], q.y + d[1], q.theta + d[2]) for q, d in zip(slots, dp, strict=True)]
+
+
+BUILTIN = resources.files("csmc") / "scenarios"
+
+
+def builtin_scenarios() -> dict[str, Path]:
+    """Built-in scenario names and their files."""
+    return {p.name.removesuffix(".yaml"): Path(str(p)) for p in BUILTIN.iterdir() if p.name.endswith(".yaml")}
+
+
+def _format(source: str, exc: ValidationError) -> str:
+    lines = [f"{source}: {exc.error_count()} problem(s) in the scenario:"]
+    for err in exc.errors():
+        loc = ".".join(
+            str(p)
+            for p in err["loc"]
+            if not str(p).startswith(
+                ("function-", "literal[", "list[", "tuple[", "str", "float", "int", "TopologySpec")
+            )
+        )
+        got = err.get("input")
+        got = "" if isinstance(got, dict) else f" (got {got!r})"
+        lines.append(f"  {loc or '(top level)'}: {err['msg']}{got}")
+    return "\n".join(lines)
+
+
+def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
+    """Validate a scenario mapping; ScenarioError names the source, each key and what was expected."""
+    if not isinstance(data, dict):
+        raise ScenarioError(
+            f"{source}: expected a mapping of scenario keys at the top level, got {type(data).__name__}"
+        )
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format(source, exc)) from None
+
+
+def load_scenario(name_or_path: str | Path, **overrides: Any) -> Scenario:
+    """Load a built-in scenario by name or a YAML file by path; overrides replace top-level keys."""
+    path = Path(name_or_path)
+    builtins = builtin_scenarios()
+    if not path.is_file():
+        if str(name_or_path) not in builtins:
+            raise ScenarioError(
+                f"{name_or_path}: no such file and no built-in scenario of that name; "
+                f"expected a path to a YAML file or one of: {', '.join(sorted(builtins))}"
+            )
+        path = builtins[str(name_or_path)]
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"{path}: not valid YAML: {exc}") from None
+    if isinstance(data, dict):
+        data = {**data, **{k: v for k, v in overrides.items() if v is not None}}
+    return parse_scenario(data, str(path))

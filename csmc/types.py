@@ -1,0 +1,87 @@
+"""Value types every module exchanges: poses, twists, scans, robot and leader states (REP-103)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle to (-pi, pi], the convention of DESIGN.md."""
+    w = math.remainder(a, math.tau)
+    return math.pi if w == -math.pi else w
+
+
+@dataclass(frozen=True, slots=True)
+class Pose2D:
+    """World-frame pose (x, y, theta) in m and rad."""
+
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.theta)
+
+
+@dataclass(frozen=True, slots=True)
+class Twist2D:
+    """Body-frame twist (vx, vy, omega) in m/s and rad/s."""
+
+    vx: float = 0.0
+    vy: float = 0.0
+    omega: float = 0.0
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (self.vx, self.vy, self.omega)
+
+    def is_finite(self) -> bool:
+        return math.isfinite(self.vx) and math.isfinite(self.vy) and math.isfinite(self.omega)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LaserScan:
+    """A planar scan as in sensor_msgs/LaserScan; REP-117: +inf is no return, NaN is invalid."""
+
+    stamp: float
+    frame: str
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    ranges: np.ndarray = field(repr=False)
+
+    @property
+    def angles(self) -> np.ndarray:
+        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
+
+
+@dataclass(frozen=True, slots=True)
+class RobotState:
+    """What Robot.read() returns: ground truth or the robot's own estimate, and its sensors.
+
+    `pose` is the best pose the backend has (ground truth in simulation, the fused odometry
+    estimate on hardware); `odometry` is the wheel-odometry estimate where the backend keeps one
+    apart from `pose`. `fault` names a latched fault or a stale link, None when healthy.
+    """
+
+    name: str
+    stamp: float
+    pose: Pose2D
+    twist: Twist2D
+    scan: LaserScan | None = None
+    odometry: Pose2D | None = None
+    fault: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderState:
+    """The virtual leader's broadcast: pose, body-frame velocity v_l (Eq. 2-4), scale s and s_dot."""
+
+    stamp: float
+    pose: Pose2D
+    velocity: Twist2D
+    scale: float = 1.0
+    scale_rate: float = 0.0

@@ -1,0 +1,1 @@
+"""STM32 wheel protocol over CAN and UART, emulator, flashing, and the bridge backend."""

@@ -1,0 +1,1 @@
+"""PyBullet backend: URDF Mecanum robots, ray-batch LiDAR, scenario worlds."""
