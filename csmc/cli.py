@@ -47,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         help="run directory (default runs/<scenario>-<controller>-<backend>-s<seed>)",
     )
+    r.add_argument("--robots", type=Path, help="robots file for hardware backends (name, transport, node, start)")
+    r.add_argument("--gui", action="store_true", help="open the simulator's window (backends that have one)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     m = sub.add_parser("metrics", help="print the metrics of a trajectory.csv as JSON")
     m.add_argument("trajectory", type=Path)
