@@ -110,7 +110,7 @@ class Formation:
         if self.target is None or t <= self.switch_at:
             return p0, np.zeros_like(p0)
         p1 = self.target.offsets
-        if self.switch_duration == 0.0:
+        if t >= self.switch_at + self.switch_duration:
             return p1, np.zeros_like(p1)
         b, db = _smoothstep((t - self.switch_at) / self.switch_duration)
         return p0 + b * (p1 - p0), (db / self.switch_duration) * (p1 - p0)

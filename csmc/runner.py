@@ -14,7 +14,7 @@ import numpy as np
 
 from csmc import metrics as metrics_mod
 from csmc.comm import Comm
-from csmc.controllers import CommandLimits, make_controllers
+from csmc.controllers import CommandLimits, FollowerController, make_controllers
 from csmc.kinematics import MecanumGeometry
 from csmc.leader import PathLeader
 from csmc.robot import Backend, create_backend
@@ -57,6 +57,7 @@ class RunResult:
     log: RunLog
     out_dir: Path | None
     faults: int
+    controllers: list[FollowerController]
 
 
 def _controller_pose(state: RobotState, source: str) -> RobotState:
@@ -147,7 +148,7 @@ def run(
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         write_run(out, scenario, log, result_metrics, backend_name, faults)
-    return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults)
+    return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
 
 
 def _settled(states: list[RobotState], desired: list, tolerance: float) -> bool:

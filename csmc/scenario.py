@@ -188,9 +188,12 @@ class Scenario(_Strict):
     def _geometry(self) -> Scenario:
         try:
             formation = self.build_formation()
+        except FormationError as exc:
+            raise ValueError(f"formation: {exc}") from None
+        try:
             self.build_topology(formation.n)
-        except (FormationError, TopologyError) as exc:
-            raise ValueError(str(exc)) from None
+        except TopologyError as exc:
+            raise ValueError(f"topology: {exc}") from None
         if self.map is not None:
             (x0, y0), (x1, y1) = self.map.bounds
             pts = [
@@ -200,7 +203,7 @@ class Scenario(_Strict):
             ]
             for p in pts:
                 if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
-                    raise ValueError(f"leader path point {list(p)} lies outside map.bounds {self.map.bounds}")
+                    raise ValueError(f"leader: path point {list(p)} lies outside map.bounds {self.map.bounds}")
         return self
 
     def build_formation(self) -> Formation:
@@ -251,18 +254,18 @@ def builtin_scenarios() -> dict[str, Path]:
 
 
 def _format(source: str, exc: ValidationError) -> str:
-    lines = [f"{source}: {exc.error_count()} problem(s) in the scenario:"]
+    """One line per key: union alternatives merged, pydantic's type tags dropped from the path."""
+    by_key: dict[str, list[str]] = {}
     for err in exc.errors():
-        loc = ".".join(
-            str(p)
-            for p in err["loc"]
-            if not str(p).startswith(
-                ("function-", "literal[", "list[", "tuple[", "str", "float", "int", "TopologySpec")
-            )
-        )
+        loc = ".".join(str(p) for p in err["loc"] if isinstance(p, int) or (p.isidentifier() and not p[0].isupper()))
+        msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
-        got = "" if isinstance(got, dict) else f" (got {got!r})"
-        lines.append(f"  {loc or '(top level)'}: {err['msg']}{got}")
+        if not isinstance(got, dict | list) and repr(got) not in msg:
+            msg += f" (got {got!r})"
+        by_key.setdefault(loc, []).append(msg)
+    lines = [f"{source}: {len(by_key)} problem(s) in the scenario:"]
+    for loc, msgs in by_key.items():
+        lines.append(f"  {loc + ': ' if loc else ''}{'; or '.join(dict.fromkeys(msgs))}")
     return "\n".join(lines)
 
 

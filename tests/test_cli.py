@@ -1,0 +1,92 @@
+"""The `csmc` command: run files as DESIGN.md specifies, metrics of a trajectory, scenarios, bad input."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from csmc.cli import main
+
+REQUIRED_METRICS = {
+    "rmse_dist", "rmse_rad", "rmse_sigma_scale", "rmse_sigma_circ", "j_track", "j_cons", "j_overall",
+    "collisions", "min_clearance", "min_robot_distance", "success",
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert (
+        main(
+            [
+                "run",
+                "open-field",
+                "--backend",
+                "kinematic",
+                "--duration",
+                "8",
+                "--seed",
+                "3",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+def test_run_writes_trajectory_and_metrics(run_dir):
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert REQUIRED_METRICS <= set(m) and m["seed"] == 3 and m["controller"] == "csmc"
+    with (run_dir / "trajectory.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[:9] == ["t", "robot", "x", "y", "theta", "x_d", "y_d", "theta_d", "scale"]
+    assert {r["robot"] for r in rows} == {"0", "1", "2"}
+    assert len(rows) == 3 * 400  # 8 s at 50 Hz, one row per robot per tick
+
+
+def test_metrics_command_reproduces_the_run_metrics(run_dir, capsys):
+    assert main(["metrics", str(run_dir / "trajectory.csv")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    ran = json.loads((run_dir / "metrics.json").read_text())
+    for key in ("rmse_dist", "rmse_sigma_scale", "j_overall", "min_robot_distance", "chattering"):
+        assert got[key] == pytest.approx(ran[key], rel=1e-4, abs=1e-6), key
+
+
+def test_scenarios_lists_builtins(capsys):
+    assert main(["scenarios"]) == 0
+    assert "open-field" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("argv", "expect"),
+    [
+        (["run", "open-field", "--seed", "-2"], "expected a whole number >= 0"),
+        (["run", "open-field", "--duration", "abc"], "expected a positive number"),
+        (["run", "open-field", "--controller", "pid"], "invalid choice: 'pid'"),
+    ],
+)
+def test_bad_arguments_are_named(argv, expect, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2 and expect in capsys.readouterr().err
+
+
+def test_bad_scenario_and_backend_exit_2(tmp_path, capsys):
+    assert main(["run", "nowhere.yaml"]) == 2
+    assert "no such file and no built-in scenario" in capsys.readouterr().err
+    assert main(["run", "open-field", "--backend", "warp", "--duration", "1", "--out", str(tmp_path)]) == 2
+    assert "unknown backend 'warp'" in capsys.readouterr().err
+    bad = tmp_path / "t.csv"
+    bad.write_text("t,robot,x\n0,0,1\n")
+    assert main(["metrics", str(bad)]) == 2
+    assert "missing y" in capsys.readouterr().err
+
+
+def test_console_script_is_installed():
+    out = subprocess.run([sys.executable, "-m", "csmc.cli", "scenarios"], capture_output=True, text=True, check=True)
+    assert "open-field" in out.stdout

@@ -1,0 +1,60 @@
+"""The comm layer: delay in control ticks, drops, holding the last message, seeding."""
+
+import pytest
+
+from csmc.comm import Comm
+from csmc.controllers.base import NeighbourMessage
+from csmc.graph import build_topology
+from csmc.types import Pose2D
+
+Z = (0.0, 0.0, 0.0)
+
+
+def _msgs(tick, n=3):
+    return [NeighbourMessage(i, float(tick), Pose2D(), (0.0, 0.0), (0.0, 0.0), Z, 0.0, Z, Z) for i in range(n)]
+
+
+def test_no_delay_delivers_this_tick_to_neighbours_only():
+    comm = Comm(build_topology("chain", 3))
+    inbox = comm.exchange(_msgs(0))
+    assert set(inbox[0]) == {1} and set(inbox[1]) == {0, 2} and inbox[1][2].stamp == 0.0
+
+
+def test_delay_in_ticks():
+    comm = Comm(build_topology("complete", 3), delay_ticks=2)
+    stamps = []
+    for k in range(5):
+        stamps.append(comm.exchange(_msgs(k))[0].get(1))
+    assert stamps[0] is None and stamps[1] is None
+    assert [m.stamp for m in stamps[2:]] == [0.0, 1.0, 2.0]
+
+
+def test_per_link_delay_and_full_drop():
+    delay = [[0, 1, 0], [0, 0, 0], [0, 0, 0]]
+    drop = [[0, 0, 1], [0, 0, 0], [0, 0, 0]]
+    comm = Comm(build_topology("complete", 3), delay_ticks=delay, drop_prob=drop)
+    comm.exchange(_msgs(0))
+    inbox = comm.exchange(_msgs(1))
+    assert inbox[0][1].stamp == 0.0 and 2 not in inbox[0] and inbox[1][2].stamp == 1.0
+
+
+def test_drops_hold_the_last_message_and_are_seeded():
+    def run(seed):
+        comm = Comm(build_topology("complete", 3), drop_prob=0.5, seed=seed)
+        return [comm.exchange(_msgs(k))[0].get(1) for k in range(400)], comm
+
+    seen, comm = run(3)
+    assert 0.4 < comm.dropped / comm.sent < 0.6
+    stamps = [m.stamp for m in seen if m is not None]
+    assert stamps == sorted(stamps) and len(set(stamps)) < len(stamps)  # held messages repeat
+    assert [m and m.stamp for m in run(3)[0]] == [m and m.stamp for m in seen]
+    assert [m and m.stamp for m in run(4)[0]] != [m and m.stamp for m in seen]
+
+
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [({"delay_ticks": -1}, "delay_ticks"), ({"delay_ticks": 0.5}, "whole"), ({"drop_prob": 1.5}, "drop_prob")],
+)
+def test_bad_comm_parameters(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        Comm(build_topology("complete", 3), **kw)

@@ -1,0 +1,217 @@
+"""CSMC, SMC and flocking: Eq. 9 and Eq. 10 checked independently, invariances, safety, closed loop."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from csmc.comm import Comm
+from csmc.controllers import CONTROLLERS, CommandLimits, make_controllers
+from csmc.formation import Formation, make_shape
+from csmc.graph import build_topology
+from csmc.runner import run
+from csmc.types import LeaderState, Pose2D, RobotState, Twist2D
+from tests.conftest import make_scenario
+
+DT = 0.02
+LIMITS = CommandLimits()
+small = st.floats(-1, 1, allow_nan=False)
+
+
+def _tick(controllers, topo, states, leader, formation, t=0.0):
+    desired = formation.desired(leader, t)
+    msgs = [c.observe(s, leader, d) for c, s, d in zip(controllers, states, desired, strict=True)]
+    inbox = Comm(topo).exchange(msgs)
+    return [c.command(inbox[i]) for i, c in enumerate(controllers)], msgs
+
+
+def _state(i, x, y, th, vx=0.0, vy=0.0, w=0.0):
+    return RobotState(f"r{i}", 0.0, Pose2D(x, y, th), Twist2D(vx, vy, w))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(small, min_size=12, max_size=12))
+def test_eq9_matches_numerical_derivative_of_eq7(p):
+    """Leader and follower move with constant body twists; d/dt of e_f (Eq. 7) equals Eq. 9."""
+    lvx, lvy, lw, fvx, fvy, fw, fx, fy, fth, lth, s0, ds = p
+    formation = Formation(make_shape("triangle", 3, 0.6))
+    topo = build_topology("complete", 3)
+    ctrl = make_controllers("csmc", topo, LIMITS, DT)[0]
+
+    def pose_at(t, x0, y0, th0, vx, vy, w):
+        from csmc.kinematics import integrate_twist
+
+        return Pose2D(*integrate_twist(x0, y0, th0, vx, vy, w, t))
+
+    def e_f_at(t):
+        lead = LeaderState(t, pose_at(t, 0.0, 0.0, lth, lvx, lvy, lw), Twist2D(lvx, lvy, lw), 1 + 0.2 * s0 + ds * t, ds)
+        f = pose_at(t, fx, fy, fth, fvx, fvy, fw)
+        msg = ctrl.observe(RobotState("f", t, f, Twist2D(fvx, fvy, fw)), lead, formation.desired(lead, t)[0])
+        return np.array(msg.e_f), msg
+
+    t, h = 0.5, 1e-6
+    e, msg = e_f_at(t)
+    numeric = (e_f_at(t + h)[0] - e_f_at(t - h)[0]) / (2 * h)
+    if abs(e[2]) > math.pi - 1e-3:
+        return  # the wrapped heading error jumps at +-pi
+    ex, ey, _ = msg.e_f
+    model = np.array([fw * ey, -fw * ex, 0.0]) + np.array(msg.v_d_prime) - np.array([fvx, fvy, fw])
+    np.testing.assert_allclose(numeric, model, atol=1e-5)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(["complete", "ring", "chain", "star"]), st.integers(2, 6), st.data())
+def test_consensus_error_zero_iff_tracking_errors_zero(name, n, data):
+    topo = build_topology(name, n)
+    formation = Formation(make_shape("polygon", n, 0.7))
+    leader = LeaderState(0.0, Pose2D(1.0, -2.0, 0.3), Twist2D(0.2, 0.0, 0.1))
+    desired = formation.desired(leader, 0.0)
+    exact = [_state(i, q.x, q.y, q.theta) for i, (q, _) in enumerate(desired)]
+    ctrls = make_controllers("csmc", topo, LIMITS, DT)
+    _tick(ctrls, topo, exact, leader, formation)
+    assert all(c.e_c == (0.0, 0.0, 0.0) for c in ctrls)
+    k = data.draw(st.integers(0, n - 1))
+    moved = list(exact)
+    moved[k] = _state(k, exact[k].pose.x + 0.05, exact[k].pose.y, exact[k].pose.theta)
+    ctrls = make_controllers("csmc", topo, LIMITS, DT)
+    _tick(ctrls, topo, moved, leader, formation)
+    e_f = np.zeros((n, 3))
+    c, s = math.cos(moved[k].pose.theta), math.sin(moved[k].pose.theta)
+    e_f[k] = [-0.05 * c, 0.05 * s, 0.0]  # Q(theta_f) (-0.05, 0, 0)
+    expected = np.kron(topo.l_ff, np.eye(3)) @ e_f.ravel()  # Eq. 10 computed with the Kronecker product
+    np.testing.assert_allclose(np.ravel([c.e_c for c in ctrls]), expected, atol=1e-12)
+
+
+def _world(seed, n=3):
+    rng = np.random.default_rng(seed)
+    leader = LeaderState(
+        0.0, Pose2D(*rng.uniform(-2, 2, 2), rng.uniform(-3, 3)), Twist2D(*rng.uniform(-0.3, 0.3, 3)), 0.9, 0.05
+    )
+    formation = Formation(make_shape("polygon", n, 0.6))
+    states = [
+        _state(i, q.x + dx, q.y + dy, q.theta + dth, *rng.uniform(-0.2, 0.2, 3))
+        for i, ((q, _), (dx, dy, dth)) in enumerate(
+            zip(formation.desired(leader, 0.0), rng.uniform(-0.3, 0.3, (n, 3)), strict=True)
+        )
+    ]
+    return leader, formation, states
+
+
+def _transform(pose, a, tx, ty):
+    c, s = math.cos(a), math.sin(a)
+    return Pose2D(c * pose.x - s * pose.y + tx, s * pose.x + c * pose.y + ty, pose.theta + a)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(sorted(CONTROLLERS)), st.integers(0, 10_000), st.floats(-math.pi, math.pi), small, small)
+def test_world_rotation_and_translation_leave_body_commands_unchanged(name, seed, a, tx, ty):
+    topo = build_topology("complete", 3)
+    leader, formation, states = _world(seed)
+    ref = []
+    moved = []
+    for world_leader, world_states in (
+        (leader, states),
+        (
+            LeaderState(0.0, _transform(leader.pose, a, tx, ty), leader.velocity, leader.scale, leader.scale_rate),
+            [RobotState(s.name, 0.0, _transform(s.pose, a, tx, ty), s.twist) for s in states],
+        ),
+    ):
+        ctrls = make_controllers(name, topo, LIMITS, DT)
+        out = []
+        for k in range(3):  # several ticks, so neighbours' last commands and integrals matter
+            cmds, _ = _tick(ctrls, topo, world_states, world_leader, formation, k * DT)
+            out.append([u.as_tuple() for u in cmds])
+        (ref if not ref else moved).append(out)
+    np.testing.assert_allclose(ref[0], moved[0], atol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.sampled_from(sorted(CONTROLLERS)), st.integers(0, 10_000), st.permutations(range(4)))
+def test_permuting_robot_indices_permutes_commands(name, seed, perm):
+    rng = np.random.default_rng(seed)
+    n = 4
+    adjacency = (rng.random((n, n)) < 0.5).astype(float)
+    np.fill_diagonal(adjacency, 0)
+    leader, formation, states = _world(seed, n)
+    topo = build_topology(adjacency, n)
+    shape = formation.shape
+    perm = list(perm)
+    p_topo = build_topology(adjacency[np.ix_(perm, perm)], n)
+    p_formation = Formation(type(shape)(shape.radius[perm], shape.angle[perm]))
+    p_states = [states[j] for j in perm]
+    base = make_controllers(name, topo, LIMITS, DT)
+    permuted = make_controllers(name, p_topo, LIMITS, DT)
+    for k in range(3):
+        cmds, _ = _tick(base, topo, states, leader, formation, k * DT)
+        p_cmds, _ = _tick(permuted, p_topo, p_states, leader, p_formation, k * DT)
+        np.testing.assert_allclose([cmds[j].as_tuple() for j in perm], [u.as_tuple() for u in p_cmds], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_bad_input_gives_zero_twist_and_a_fault(name, bad):
+    topo = build_topology("complete", 3)
+    leader, formation, states = _world(1)
+    states[1] = _state(1, bad, 0.0, 0.0)
+    ctrls = make_controllers(name, topo, LIMITS, DT)
+    cmds, msgs = _tick(ctrls, topo, states, leader, formation)
+    assert cmds[1] == Twist2D() and ctrls[1].fault is not None and ctrls[1].fault_count == 1
+    assert not msgs[1].valid
+    assert all(u.is_finite() for u in cmds)
+    cmds, _ = _tick(ctrls, topo, _world(1)[2], leader, formation)
+    assert ctrls[1].fault is None and cmds[1] != Twist2D()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(sorted(CONTROLLERS)), st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=9, max_size=9))
+def test_commands_are_always_finite_and_within_limits(name, p):
+    topo = build_topology("complete", 3)
+    leader = LeaderState(0.0, Pose2D(), Twist2D(0.3, 0, 0.2))
+    formation = Formation(make_shape("triangle"))
+    states = [_state(i, p[3 * i], p[3 * i + 1], p[3 * i + 2]) for i in range(3)]
+    ctrls = make_controllers(name, topo, LIMITS, DT)
+    for _ in range(3):
+        cmds, _ = _tick(ctrls, topo, states, leader, formation)
+        for u in cmds:
+            assert u.is_finite()
+            assert math.hypot(u.vx, u.vy) <= LIMITS.max_speed + 1e-9 and abs(u.omega) <= LIMITS.max_omega + 1e-9
+            assert max(map(abs, LIMITS.geometry.inverse(u))) <= LIMITS.max_wheel_speed + 1e-9
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_closed_loop_converges_from_a_perturbed_start(name):
+    scenario = make_scenario(controller=name, duration=25)
+    result = run(scenario, "kinematic")
+    e_d = np.linalg.norm(
+        np.diff(result.log.arrays()["poses"][..., :2] - result.log.arrays()["targets"][..., :2], axis=0), axis=-1
+    )
+    err = np.linalg.norm(result.log.arrays()["poses"][..., :2] - result.log.arrays()["targets"][..., :2], axis=-1)
+    assert err[0].mean() > 0.08  # it did start perturbed
+    assert err[-50:].max() < 0.03, f"{name} did not converge: final errors {err[-1]}"
+    assert np.isfinite(e_d).all() and result.faults == 0
+
+
+def test_csmc_integral_stays_within_its_bound():
+    scenario = make_scenario(
+        controller="csmc", duration=15, gains={"csmc": {"i_max": 0.02}}, start={"position_noise": 0.4}
+    )
+    seen = []
+    from csmc.controllers.csmc import CSMC
+
+    original = CSMC._control
+
+    def spy(self, own, peers):
+        u = original(self, own, peers)
+        seen.append(list(self.integral))
+        return u
+
+    CSMC._control = spy
+    try:
+        run(scenario, "kinematic")
+    finally:
+        CSMC._control = original
+    seen = np.abs(np.array(seen))
+    assert seen.max() <= 0.02 + 1e-15
+    assert seen.max() == pytest.approx(0.02)  # the bound was reached, so the clamp was exercised

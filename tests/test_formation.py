@@ -1,0 +1,94 @@
+"""Formation shapes and Eq. 2-4 with scale, checked against numerical differentiation of Eq. 2."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.formation import Formation, FormationError, make_shape
+from csmc.types import LeaderState, Pose2D, Twist2D
+
+finite = st.floats(-3, 3, allow_nan=False)
+
+
+def _leader_at(t, x0, y0, th0, vx, vy, w, s0, ds):
+    """A leader moving with constant body twist, its scale changing linearly: exact pose at t."""
+    if abs(w) < 1e-12:
+        c, s = math.cos(th0), math.sin(th0)
+        x, y = x0 + (c * vx - s * vy) * t, y0 + (s * vx + c * vy) * t
+    else:
+        th = th0 + w * t
+        x = x0 + (vx * (math.sin(th) - math.sin(th0)) + vy * (math.cos(th) - math.cos(th0))) / w
+        y = y0 + (-vx * (math.cos(th) - math.cos(th0)) + vy * (math.sin(th) - math.sin(th0))) / w
+    return LeaderState(t, Pose2D(x, y, th0 + w * t), Twist2D(vx, vy, w), s0 + ds * t, ds)
+
+
+@settings(max_examples=60, deadline=None)
+@given(finite, finite, finite, finite, finite, finite, st.floats(0.5, 1.5), st.floats(-0.3, 0.3))
+def test_eq3_eq4_match_numerical_derivative_of_eq2(x0, y0, th0, vx, vy, w, s0, ds):
+    formation = Formation(make_shape("v", 5, 0.8))
+    t, h = 0.7, 1e-6
+    now = formation.desired(_leader_at(t, x0, y0, th0, vx, vy, w, s0, ds), t)
+    ahead = formation.desired(_leader_at(t + h, x0, y0, th0, vx, vy, w, s0, ds), t + h)
+    behind = formation.desired(_leader_at(t - h, x0, y0, th0, vx, vy, w, s0, ds), t - h)
+    th_l = th0 + w * t
+    for (q, v_d), (qa, _), (qb, _) in zip(now, ahead, behind, strict=True):
+        qdot = np.array([qa.x - qb.x, qa.y - qb.y, qa.theta - qb.theta]) / (2 * h)
+        c, s = math.cos(th_l), math.sin(th_l)
+        expected = np.array([c * qdot[0] + s * qdot[1], -s * qdot[0] + c * qdot[1], qdot[2]])  # Eq. 4
+        np.testing.assert_allclose(v_d.as_tuple(), expected, atol=1e-5)
+        assert q.theta == pytest.approx(th_l)
+
+
+def test_eq2_is_the_paper_formula():
+    shape = make_shape("custom", followers=[(0.6, math.radians(150)), (0.6, math.radians(-150)), (0.3, 0.0)])
+    leader = LeaderState(0.0, Pose2D(1.0, 2.0, 0.4), Twist2D(0.2, 0.05, 0.3), 0.8, 0.0)
+    for (r, phi), (q, v) in zip(
+        zip(shape.radius, shape.angle, strict=True), Formation(shape).desired(leader, 0.0), strict=True
+    ):
+        assert q.x == pytest.approx(1.0 + 0.8 * r * math.cos(0.4 + phi))
+        assert q.y == pytest.approx(2.0 + 0.8 * r * math.sin(0.4 + phi))
+        assert v.vx == pytest.approx(0.2 - 0.8 * r * 0.3 * math.sin(phi))  # Eq. 4 with s r
+        assert v.vy == pytest.approx(0.05 + 0.8 * r * 0.3 * math.cos(phi))
+        assert v.omega == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize(("name", "n"), [("triangle", 3), ("line", 4), ("column", 5), ("v", 5), ("polygon", 7)])
+def test_shapes_have_nominal_radius_and_distinct_slots(name, n):
+    shape = make_shape(name, n, 0.6)
+    assert shape.n == n
+    assert shape.nominal_radius == pytest.approx(0.6)
+    off = shape.offsets
+    d = np.linalg.norm(off[:, None] - off[None], axis=-1)
+    assert d[np.triu_indices(n, 1)].min() > 0.1
+
+
+def test_line_is_abreast_and_column_is_in_file():
+    assert np.allclose(make_shape("line", 3, 0.6).offsets[:, 0], 0.0)
+    assert np.allclose(make_shape("column", 3, 0.6).offsets[:, 1], 0.0)
+    assert np.all(make_shape("v", 4, 0.6).offsets[:, 0] < 0)  # a V trails the leader
+
+
+def test_switch_is_smooth_and_reaches_target():
+    a, b = make_shape("triangle", 3, 0.6), make_shape("line", 3, 0.6)
+    f = Formation(a, b, switch_at=1.0, switch_duration=2.0)
+    np.testing.assert_allclose(f.offsets(0.5)[0], a.offsets)
+    np.testing.assert_allclose(f.offsets(3.5)[0], b.offsets)
+    assert np.allclose(f.offsets(1.0)[1], 0) and np.allclose(f.offsets(3.0)[1], 0)
+    h = 1e-6
+    for t in (1.3, 2.0, 2.9):
+        numeric = (f.offsets(t + h)[0] - f.offsets(t - h)[0]) / (2 * h)
+        np.testing.assert_allclose(f.offsets(t)[1], numeric, atol=1e-6)
+
+
+def test_bad_shapes():
+    with pytest.raises(FormationError, match="triangle formation: expected 3"):
+        make_shape("triangle", 4)
+    with pytest.raises(FormationError, match="unknown formation shape 'hexagon'"):
+        make_shape("hexagon", 3)
+    with pytest.raises(FormationError, match="positive"):
+        make_shape("line", 3, -1.0)
+    with pytest.raises(FormationError, match="expected 3 followers in the target"):
+        Formation(make_shape("triangle"), make_shape("line", 4))

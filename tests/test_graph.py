@@ -1,0 +1,63 @@
+"""Topology: Eq. 1 and Eq. 29, named graphs, and Assumption 1 (spanning tree at the leader)."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from csmc.graph import TOPOLOGIES, TopologyError, build_topology
+
+
+def test_eq29_complete_graph_three_followers():
+    topo = build_topology("complete", 3)
+    expected = np.array([[0, 0, 0, 0], [-1, 3, -1, -1], [-1, -1, 3, -1], [-1, -1, -1, 3]], dtype=float)
+    np.testing.assert_array_equal(topo.l_bar, expected)
+    np.testing.assert_array_equal(topo.in_degree, [3, 3, 3])
+    assert topo.neighbours(1) == [0, 2]
+
+
+def test_named_topologies_neighbours():
+    assert build_topology("ring", 5).neighbours(0) == [1, 4]
+    chain = build_topology("chain", 4)
+    assert chain.neighbours(0) == [1] and chain.neighbours(2) == [1, 3]
+    star = build_topology("star", 4)
+    assert star.neighbours(0) == [1, 2, 3] and star.neighbours(3) == [0]
+    np.testing.assert_array_equal(star.in_degree, [4, 2, 2, 2])
+
+
+@given(st.sampled_from(TOPOLOGIES), st.integers(2, 12))
+def test_l_ff_nonsingular_with_positive_real_eigenvalues(name, n):
+    topo = build_topology(name, n)
+    eig = np.linalg.eigvals(topo.l_ff)
+    assert np.all(eig.real > 1e-9)
+    np.testing.assert_allclose(topo.l_bar.sum(axis=1), 0.0, atol=1e-12)  # rows of a Laplacian sum to 0
+
+
+def test_no_spanning_tree_is_refused():
+    adjacency = [[0, 0, 0], [1, 0, 0], [0, 0, 0]]  # follower 2 hears nobody
+    with pytest.raises(TopologyError, match=r"spanning tree.*followers \[2\]"):
+        build_topology(adjacency, 3, leader_links=[1, 0, 0])
+
+
+def test_spanning_tree_through_neighbours_is_accepted():
+    adjacency = [[0, 0, 0], [1, 0, 0], [0, 1, 0]]  # leader -> 0 -> 1 -> 2
+    topo = build_topology(adjacency, 3, leader_links=[1, 0, 0])
+    np.testing.assert_array_equal(topo.in_degree, [1, 1, 1])
+
+
+@pytest.mark.parametrize(
+    ("adjacency", "message"),
+    [
+        ([[0, 1], [1, 0], [0, 0]], "3 x 3|2 x 2"),
+        ([[1, 0], [0, 0]], "zero diagonal"),
+        ([[0, -1], [1, 0]], "non-negative"),
+    ],
+)
+def test_malformed_adjacency(adjacency, message):
+    with pytest.raises(TopologyError, match=message):
+        build_topology(adjacency, 2)
+
+
+def test_unknown_name():
+    with pytest.raises(TopologyError, match="expected one of complete, ring, chain, star"):
+        build_topology("mesh", 3)

@@ -1,0 +1,63 @@
+"""The kinematic backend: lag, wheel limits, odometry, seeded determinism, and the registry."""
+
+import math
+
+import numpy as np
+import pytest
+
+from csmc.robot import Backend, Robot, UnknownBackendError, available_backends, create_backend
+from csmc.types import Twist2D
+from tests.conftest import make_scenario
+
+
+def test_registered_through_entry_points_and_protocols():
+    assert "kinematic" in available_backends()
+    backend = create_backend("kinematic", make_scenario(), seed=0)
+    assert isinstance(backend, Backend) and all(isinstance(r, Robot) for r in backend.robots)
+    with pytest.raises(UnknownBackendError, match="expected one of .*kinematic"):
+        create_backend("warp-drive", make_scenario(), seed=0)
+
+
+def test_first_order_lag_time_constant():
+    scenario = make_scenario(robot={"velocity_lag": 0.1}, start={})
+    b = create_backend("kinematic", scenario, seed=0)
+    b.robots[0].command(Twist2D(0.2, 0.0, 0.0))
+    for _ in range(5):
+        b.step(0.02)
+    assert b.robots[0].read().twist.vx == pytest.approx(0.2 * (1 - math.exp(-1)), rel=1e-9)
+    assert b.now() == pytest.approx(0.1)
+
+
+def test_wheel_speed_limit_keeps_direction():
+    scenario = make_scenario(robot={"velocity_lag": 0.0, "max_wheel_speed": 10.0}, start={})
+    b = create_backend("kinematic", scenario, seed=0)
+    b.robots[0].command(Twist2D(1.0, 1.0, 0.0))  # needs 50 rad/s on FR and RL
+    b.step(0.02)
+    tw = b.robots[0].read().twist
+    assert tw.vx == pytest.approx(0.2) and tw.vy == pytest.approx(0.2)
+
+
+def _trajectory(seed, **robot):
+    scenario = make_scenario(robot={"actuator_noise": 0.5, "odometry_noise": 0.02, **robot})
+    b = create_backend("kinematic", scenario, seed=seed)
+    out = []
+    for k in range(100):
+        for r in b.robots:
+            r.command(Twist2D(0.2, 0.1 * math.sin(k / 10), 0.3))
+        b.step(0.02)
+        out.append([(s.pose.as_tuple(), s.odometry.as_tuple()) for s in (r.read() for r in b.robots)])
+    return np.array(out)
+
+
+def test_deterministic_for_a_seed_and_noisy_odometry():
+    a, b, c = _trajectory(5), _trajectory(5), _trajectory(6)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    drift = np.abs(a[-1, :, 0] - a[-1, :, 1]).max()
+    assert 0 < drift < 0.5
+
+
+def test_non_finite_command_is_refused():
+    b = create_backend("kinematic", make_scenario(), seed=0)
+    with pytest.raises(ValueError, match="finite twist"):
+        b.robots[0].command(Twist2D(math.nan, 0, 0))

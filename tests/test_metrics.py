@@ -1,0 +1,106 @@
+"""Eq. 30-36 on analytic trajectories, computed independently of csmc.metrics."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from csmc.metrics import collision_events, compute, series
+
+T = 50
+TRI = np.array([[0.6, 0.0], [-0.3, 0.5196152422706632], [-0.3, -0.5196152422706632]])
+
+
+def _targets():
+    t = np.linspace(0, 5, T)[:, None, None]
+    xy = TRI[None] + np.concatenate((0.2 * t, 0.1 * t), axis=-1)
+    theta = np.full((T, 3, 1), 0.25)
+    return np.concatenate((xy, theta), axis=-1)
+
+
+def test_perfect_tracking_gives_zeros():
+    tg = _targets()
+    m = compute(tg, tg)
+    for key in ("rmse_dist", "rmse_rad", "rmse_sigma_scale", "rmse_sigma_circ", "j_track", "j_cons", "j_overall"):
+        assert getattr(m, key) == pytest.approx(0.0, abs=1e-7), key
+
+
+def test_uniformly_too_large_formation():
+    tg = _targets()
+    centre = tg[:, :, :2].mean(axis=1, keepdims=True)
+    poses = tg.copy()
+    poses[..., :2] = centre + 1.1 * (tg[..., :2] - centre)
+    m = compute(poses, tg)
+    assert m.rmse_sigma_scale == pytest.approx(0.0, abs=1e-12)
+    assert m.rmse_dist == pytest.approx(0.06)  # each robot is 0.1 * 0.6 m off its slot
+    assert m.j_track == pytest.approx(0.8 * 0.06)
+
+
+def test_single_known_offset_by_hand():
+    tg = _targets()
+    poses = tg.copy()
+    poses[:, 0, 0] += 0.1  # robot 0 is 0.1 m ahead in x
+    poses[:, 2, 2] += 0.3  # robot 2 is turned by 0.3 rad
+    m = compute(poses, tg)
+    t01 = math.hypot(0.9, 0.5196152422706632)
+    d01 = math.hypot(1.0, 0.5196152422706632)
+    ratios = [d01 / t01, d01 / t01, 1.0]
+    mean = sum(ratios) / 3
+    sig_scale = math.sqrt(sum((r - mean) ** 2 for r in ratios) / 3)
+    r_len = abs((2 + complex(math.cos(0.3), math.sin(0.3))) / 3)
+    sig_circ = math.sqrt(-2 * math.log(r_len))
+    assert m.rmse_dist == pytest.approx(0.1 / 3)
+    assert m.rmse_rad == pytest.approx(0.3 / 3)
+    assert m.rmse_sigma_scale == pytest.approx(sig_scale)
+    assert m.rmse_sigma_circ == pytest.approx(sig_circ)
+    j_track = 0.8 * 0.1 / 3 + 0.2 * 0.1
+    j_cons = 0.8 * sig_scale + 0.2 * sig_circ
+    assert m.j_overall == pytest.approx(0.7 * j_cons + 0.3 * j_track)
+
+
+def test_rmse_over_samples_of_a_time_varying_error():
+    tg = _targets()
+    poses = tg.copy()
+    err = np.linspace(0, 0.2, T)
+    poses[:, :, 1] += err[:, None]
+    m = compute(poses, tg)
+    assert m.rmse_dist == pytest.approx(math.sqrt(np.mean(err**2)))
+
+
+@given(st.floats(-math.pi, math.pi), st.floats(-math.pi, math.pi))
+def test_heading_error_wraps(a, b):
+    tg = _targets()[:2]
+    poses = tg.copy()
+    tg[..., 2], poses[..., 2] = a, b
+    e = abs(math.remainder(a - b, 2 * math.pi))
+    assert series(poses, tg).mae_rad[0] == pytest.approx(e, abs=1e-9)
+
+
+def test_safety_figures():
+    tg = _targets()
+    poses = tg.copy()
+    poses[10:20, 1, :2] = poses[10:20, 0, :2] + [0.2, 0.0]  # robots 0 and 1 overlap for 10 ticks
+    cmds = np.zeros((T, 3, 3))
+    cmds[1::2, 0, 0] = 0.1  # robot 0 chatters by 0.1 every tick
+    m = compute(poses, tg, cmds, robot_radius=0.15)
+    assert m.collisions == 1
+    assert m.min_robot_distance == pytest.approx(0.2)
+    assert m.chattering == pytest.approx(0.1 / 3)
+    assert m.control_effort == pytest.approx(0.01 * (T // 2) / T / 3)
+    clearance = np.ones((T, 3))
+    clearance[5:7, 2] = -0.01
+    clearance[30, 2] = -0.02
+    m = compute(poses, tg, cmds, clearance=clearance)
+    assert m.collisions == 3 and m.min_clearance == pytest.approx(-0.02)
+
+
+def test_collision_events_counts_onsets():
+    assert collision_events(np.array([0, 1, 1, 0, 1, 0], bool)) == 2
+    assert collision_events(np.array([1, 1, 0], bool)) == 1
+
+
+def test_shape_mismatch_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"\(T, N, 3\)"):
+        compute(np.zeros((3, 2, 3)), np.zeros((3, 3, 3)))

@@ -1,0 +1,98 @@
+"""Scenario files: the schema of DESIGN.md, and errors that name the file, the key and the expectation."""
+
+import pytest
+import yaml
+
+from csmc.scenario import ScenarioError, builtin_scenarios, load_scenario, parse_scenario
+
+BASE = {"name": "t", "leader": {"start": [0, 0, 0], "goal": [5, 0]}}
+
+
+def _write(tmp_path, data):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_builtins_load():
+    names = builtin_scenarios()
+    assert "open-field" in names
+    for name in names:
+        assert load_scenario(name).name == name
+
+
+def test_design_md_example_parses():
+    text = """
+name: corridor
+description: narrow corridor, formation must shrink
+duration: 60
+rates: {physics: 240, control: 50, lidar: 10}
+map:
+  bounds: [[-2, -4], [22, 4]]
+  walls: [{from: [0, 0.8], to: [20, 0.8], thickness: 0.1}]
+  boxes: [{center: [6, -1.5], size: [0.5, 0.5], yaw: 0.0}]
+  cylinders: [{center: [9, 1.2], radius: 0.2}]
+formation: {shape: triangle, radius: 0.6}
+topology: complete
+controller: csmc
+leader: {start: [0, 0, 0], goal: [19, 0], max_speed: 0.3}
+scaling: {s_min: 0.6, s_max: 1.0, d_safety: 0.25}
+seed: 0
+"""
+    s = parse_scenario(yaml.safe_load(text), "corridor.yaml")
+    assert s.map.walls[0].start == (0, 0.8) and s.build_topology().n == 3
+
+
+@pytest.mark.parametrize(
+    ("patch", "expect"),
+    [
+        ({"durationn": 5}, r"durationn: Extra inputs are not permitted"),
+        ({"duration": "long"}, r"duration: Input should be a valid number.*'long'"),
+        ({"duration": -1}, r"duration: Input should be greater than 0"),
+        ({"formation": {"shape": "hexagon"}}, r"formation.shape: .*expected one of triangle"),
+        ({"scaling": {"s_min": 0.9, "s_max": 0.5}}, r"scaling: .*expected s_min <= s_max"),
+        ({"topology": "mesh"}, r"topology"),
+        ({"topology": [[0, 1], [1, 0]]}, r"expected a 3 x 3 matrix"),
+        ({"map": {"bounds": [[0, 0], [-1, 5]]}}, r"map.bounds: .*max > min"),
+        ({"map": {"bounds": [[-1, -1], [3, 3]]}}, r"leader: path point \[5.*outside map.bounds"),
+        ({"leader": {"start": [0, 0, 0]}}, r"leader: .*expected leader.goal or leader.waypoints"),
+        ({"rates": {"control": 500}}, r"rates: .*control"),
+        ({"topology": {"adjacency": [[0, 0, 0], [0, 0, 0], [0, 0, 0]], "leader": [1, 0, 1]}}, r"spanning tree"),
+    ],
+)
+def test_errors_name_file_key_and_expectation(tmp_path, patch, expect):
+    path = _write(tmp_path, {**BASE, **patch})
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    text = str(err.value)
+    assert str(path) in text
+    assert __import__("re").search(expect, text, flags=__import__("re").S), text
+
+
+def test_unknown_name_lists_builtins():
+    with pytest.raises(ScenarioError, match="open-field"):
+        load_scenario("no-such-scenario")
+
+
+def test_yaml_syntax_error(tmp_path):
+    path = tmp_path / "x.yaml"
+    path.write_text("name: [unclosed\n")
+    with pytest.raises(ScenarioError, match="not valid YAML"):
+        load_scenario(path)
+
+
+def test_overrides_and_degrees():
+    s = load_scenario("open-field", controller="smc", seed=7, duration=3.0)
+    assert (s.controller, s.seed, s.duration) == ("smc", 7, 3.0)
+    s = parse_scenario({**BASE, "leader": {"start": [1, 2, 90], "goal": [5, 0]}})
+    assert s.leader_start.theta == pytest.approx(1.5707963267948966)
+
+
+def test_start_poses_seeded():
+    data = {**BASE, "start": {"position_noise": 0.1}}
+    a = parse_scenario({**data, "seed": 1}).follower_starts()
+    b = parse_scenario({**data, "seed": 1}).follower_starts()
+    c = parse_scenario({**data, "seed": 2}).follower_starts()
+    assert a == b and a != c
+    exact = parse_scenario(BASE).follower_starts()
+    assert exact[0].x == pytest.approx(0.6) and exact[0].y == pytest.approx(0.0)
