@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -28,7 +29,7 @@ class Shape:
     def n(self) -> int:
         return len(self.radius)
 
-    @property
+    @cached_property
     def offsets(self) -> np.ndarray:
         """Cartesian offsets (n, 2) in the leader frame: r_i (cos phi_i, sin phi_i)."""
         return np.column_stack((self.radius * np.cos(self.angle), self.radius * np.sin(self.angle)))
@@ -98,6 +99,10 @@ class Formation:
     def n(self) -> int:
         return self.shape.n
 
+    @cached_property
+    def _still(self) -> np.ndarray:
+        return np.zeros((self.n, 2))
+
     @property
     def nominal_radius(self) -> float:
         if self.target is None:
@@ -108,10 +113,10 @@ class Formation:
         """Offsets p_i(t) and their rates dp_i/dt (n, 2) in the leader frame."""
         p0 = self.shape.offsets
         if self.target is None or t <= self.switch_at:
-            return p0, np.zeros_like(p0)
+            return p0, self._still
         p1 = self.target.offsets
         if t >= self.switch_at + self.switch_duration:
-            return p1, np.zeros_like(p1)
+            return p1, self._still
         b, db = _smoothstep((t - self.switch_at) / self.switch_duration)
         return p0 + b * (p1 - p0), (db / self.switch_duration) * (p1 - p0)
 

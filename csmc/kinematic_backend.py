@@ -25,14 +25,13 @@ class KinematicRobot:
 
     def read(self) -> RobotState:
         x, y, th = self.pose
-        ox, oy, oth = self.odom
-        return RobotState(
-            self.name,
-            self.stamp,
-            Pose2D(x, y, wrap_angle(th)),
-            Twist2D(*self.twist),
-            odometry=Pose2D(ox, oy, wrap_angle(oth)),
-        )
+        pose = Pose2D(x, y, wrap_angle(th))
+        if self.odom is self.pose:
+            odometry = pose
+        else:
+            ox, oy, oth = self.odom
+            odometry = Pose2D(ox, oy, wrap_angle(oth))
+        return RobotState(self.name, self.stamp, pose, Twist2D(*self.twist), odometry=odometry)
 
     def command(self, twist: Twist2D) -> None:
         if not twist.is_finite():
@@ -83,14 +82,16 @@ class KinematicBackend:
             _, wheels = geom.limit(r.cmd, self.max_wheel_speed)
             if wheel_noise is not None:
                 wheels = tuple(w + e for w, e in zip(wheels, wheel_noise[i].tolist(), strict=True))
-            tgt = geom.forward(wheels).as_tuple()
-            v0 = r.twist
-            avg = tuple(t + (v - t) * mean for v, t in zip(v0, tgt, strict=True))
-            r.twist = tuple(t + (v - t) * lag for v, t in zip(v0, tgt, strict=True))
-            r.pose = integrate_twist(*r.pose, *avg, dt)
-            if odo_noise is not None:
-                avg = tuple(a + e for a, e in zip(avg, odo_noise[i].tolist(), strict=True))
-            r.odom = integrate_twist(*r.odom, *avg, dt)
+            tx, ty, tw = geom.forward(wheels).as_tuple()
+            vx, vy, vw = r.twist
+            ax, ay, aw = tx + (vx - tx) * mean, ty + (vy - ty) * mean, tw + (vw - tw) * mean
+            r.twist = (tx + (vx - tx) * lag, ty + (vy - ty) * lag, tw + (vw - tw) * lag)
+            r.pose = integrate_twist(*r.pose, ax, ay, aw, dt)
+            if odo_noise is None:
+                r.odom = r.pose  # noiseless odometry integrates the same twist exactly
+            else:
+                nx, ny, nw = odo_noise[i].tolist()
+                r.odom = integrate_twist(*r.odom, ax + nx, ay + ny, aw + nw, dt)
             r.stamp = self._t + dt
         self._t += dt
 

@@ -52,7 +52,7 @@ class MecanumGeometry:
     def limit(self, twist: Twist2D, max_wheel_speed: float) -> tuple[Twist2D, tuple[float, float, float, float]]:
         """Scale all four wheels together so none exceeds the limit; the direction is kept."""
         wheels = self.inverse(twist)
-        peak = max(abs(w) for w in wheels)
+        peak = max(map(abs, wheels))
         if peak <= max_wheel_speed:
             return twist, wheels
         f = max_wheel_speed / peak

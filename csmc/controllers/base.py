@@ -55,7 +55,7 @@ class CommandLimits:
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))
 
 
 class FollowerController(ABC):

@@ -88,19 +88,20 @@ class CSMC(FollowerController):
     def _control(self, own: NeighbourMessage, peers: Mapping[int, NeighbourMessage]) -> Vec3:
         gains, d = self.gains, self.in_degree
         e_c = self._consensus_error(own, peers)
-        integral = self.integral
-        for k in range(3):  # Eq. 20: dead zone, then saturation at +-i_max
-            if abs(e_c[k]) < gains.epsilon:
-                integral[k] = 0.0
-            else:
-                integral[k] = min(max(integral[k] + e_c[k] * self.dt, -gains.i_max), gains.i_max)
-        sigma = tuple(gains.c[k] * e_c[k] + integral[k] for k in range(3))  # Eq. 12
         g = g_term(own, gains.c)
         n = self._neighbour_sum(peers)
-        kd = gains.k / d
-        u = tuple(
-            g[k] - n[k] / d + kd * sigma[k] / (abs(sigma[k]) + gains.delta)  # Eq. 14-16, 18, 19
-            for k in range(3)
-        )
-        self.e_c, self.sigma = e_c, sigma
-        return u
+        integral, c, eps, i_max = self.integral, gains.c, gains.epsilon, gains.i_max
+        kd, delta = gains.k / d, gains.delta
+        sigma = [0.0, 0.0, 0.0]
+        u = [0.0, 0.0, 0.0]
+        for k in range(3):
+            ek = e_c[k]
+            if abs(ek) < eps:  # Eq. 20: dead zone, then saturation at +-i_max
+                integral[k] = 0.0
+            else:
+                integral[k] = min(max(integral[k] + ek * self.dt, -i_max), i_max)
+            sk = c[k] * ek + integral[k]  # Eq. 12
+            sigma[k] = sk
+            u[k] = g[k] - n[k] / d + kd * sk / (abs(sk) + delta)  # Eq. 14-16, 18, 19
+        self.e_c, self.sigma = e_c, tuple(sigma)
+        return (u[0], u[1], u[2])
