@@ -1,0 +1,64 @@
+"""The runner: formation switching, comm impairments and odometry feedback in closed loop."""
+
+import numpy as np
+import pytest
+
+from csmc.formation import make_shape
+from csmc.runner import run
+from tests.conftest import make_scenario
+
+
+def _final_error(result, ticks=25):
+    a = result.log.arrays()
+    return np.linalg.norm(a["poses"][-ticks:, :, :2] - a["targets"][-ticks:, :, :2], axis=-1).max()
+
+
+def test_switch_reaches_the_target_shape():
+    scenario = make_scenario(
+        duration=20,
+        formation={
+            "shape": "triangle",
+            "radius": 0.6,
+            "switch": {"to": {"shape": "line", "radius": 0.6}, "at": 6, "duration": 6},
+        },
+    )
+    result = run(scenario, "kinematic")
+    a = result.log.arrays()
+    t = a["t"]
+    rel = a["poses"][-1, :, :2] - a["poses"][-1].mean(axis=0)[:2]
+    line = make_shape("line", 3, 0.6).offsets
+    th = a["targets"][-1, 0, 2]
+    c, s = np.cos(th), np.sin(th)
+    world_line = line @ np.array([[c, s], [-s, c]])
+    np.testing.assert_allclose(np.sort(rel[:, 1]), np.sort(world_line[:, 1]), atol=0.03)
+    during = (t > 6) & (t < 12)
+    assert _final_error(result) < 0.03
+    assert np.linalg.norm(a["poses"][during, :, :2] - a["targets"][during, :, :2], axis=-1).max() < 0.1
+
+
+@pytest.mark.parametrize("controller", ["csmc", "flocking"])
+def test_converges_with_delay_and_drops(controller):
+    scenario = make_scenario(controller=controller, comm={"delay_ticks": 3, "drop_prob": 0.3}, duration=25)
+    result = run(scenario, "kinematic")
+    assert _final_error(result) < 0.05 and result.faults == 0
+
+
+def test_odometry_feedback_drifts_from_truth():
+    base = dict(robot={"odometry_noise": 0.01}, duration=20)
+    truth = run(make_scenario(**base), "kinematic")
+    odo = run(make_scenario(**base, state_source="odometry"), "kinematic")
+    assert _final_error(truth) < 0.03
+    assert _final_error(odo) > _final_error(truth)  # the controller tracked its own drifting estimate
+
+
+def test_success_ends_the_run_early_and_writes_files(tmp_path):
+    scenario = make_scenario(leader={"start": [0, 0, 0], "waypoints": [[2, 0]], "max_speed": 0.3}, duration=60)
+    result = run(scenario, "kinematic", tmp_path)
+    assert result.metrics.success
+    assert result.log.t[-1] < 30
+    assert (tmp_path / "trajectory.csv").is_file() and (tmp_path / "scenario.json").is_file()
+
+
+def test_no_success_when_time_runs_out():
+    scenario = make_scenario(duration=5)
+    assert not run(scenario, "kinematic").metrics.success
