@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from csmc.formation import SHAPES, Formation, FormationError, make_shape
 from csmc.graph import Topology, TopologyError, build_topology
-from csmc.types import Pose2D
+from csmc.types import LeaderState, Pose2D, Twist2D
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -232,8 +232,6 @@ class Scenario(_Strict):
 
     def follower_starts(self) -> list[Pose2D]:
         """Start poses: each follower's slot around the leader's start, seeded perturbation added."""
-        from csmc.types import LeaderState, Twist2D
-
         leader = LeaderState(0.0, self.leader_start, Twist2D())
         slots = [q for q, _ in self.build_formation().desired(leader, 0.0)]
         rng = np.random.default_rng([self.seed, 1])

@@ -141,8 +141,12 @@ class Flocking(FollowerController):
         dist = np.hypot(d[:, 0], d[:, 1])
         z = (np.sqrt(1.0 + eps * dist**2) - 1.0) / eps
         d_b = sigma_norm(g.d_beta, eps)
-        rho = np.array([bump(v / d_b, g.h_beta) for v in z])
-        phi_b = rho * (np.vectorize(_sigma1)(z - d_b) - 1.0)
+        u = z / d_b
+        rho = np.where(
+            u < g.h_beta, 1.0, np.where(u <= 1.0, 0.5 * (1.0 + np.cos(np.pi * (u - g.h_beta) / (1.0 - g.h_beta))), 0.0)
+        )
+        w = z - d_b
+        phi_b = rho * (w / np.sqrt(1.0 + w * w) - 1.0)
         n = d / np.sqrt(1.0 + eps * dist**2)[:, None]
         unit = d / np.maximum(dist, 1e-9)[:, None]
         v_toward = unit[:, 0] * px + unit[:, 1] * py
