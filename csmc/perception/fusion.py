@@ -1,0 +1,168 @@
+"""LiDAR fusion in the virtual leader's frame (paper IV-C.1): project, merge, filter, re-scan."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from csmc.types import LaserScan, Pose2D
+
+FUSED_FRAME = "leader"
+IDENTITY = Pose2D()
+
+
+@dataclass(frozen=True, slots=True)
+class FusionConfig:
+    """Filter and re-scan parameters; lengths in m, the sensor offset in the robot's base frame.
+
+    `max_range` crops the fused cloud around the leader; `height_band` crops by z, where each
+    planar scan sits at `sensor_height`. Statistical outlier removal drops a point whose mean
+    distance to its `outlier_neighbors` nearest points exceeds the cloud's mean by
+    `outlier_std_ratio` standard deviations (0 neighbours turns it off). Points within
+    `footprint_radius + self_margin` of any formation robot are that robot, not an obstacle.
+    """
+
+    n_bins: int = 360
+    max_range: float = 8.0
+    sensor_height: float = 0.0
+    height_band: tuple[float, float] = (-0.05, 0.05)
+    outlier_neighbors: int = 6
+    outlier_std_ratio: float = 3.0
+    voxel_size: float | None = None
+    footprint_radius: float = 0.15
+    self_margin: float = 0.05
+    sensor_offset: Pose2D = IDENTITY
+
+    def __post_init__(self) -> None:
+        if self.n_bins < 1:
+            raise ValueError(f"FusionConfig.n_bins: expected at least 1 angular bin, got {self.n_bins}")
+        for key in ("max_range", "footprint_radius", "self_margin", "outlier_std_ratio"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"FusionConfig.{key}: expected a finite number >= 0, got {v!r}")
+        if self.outlier_neighbors < 0:
+            raise ValueError(f"FusionConfig.outlier_neighbors: expected >= 0, got {self.outlier_neighbors}")
+        if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ValueError(f"FusionConfig.voxel_size: expected None or a positive length, got {self.voxel_size!r}")
+        lo, hi = self.height_band
+        if not lo <= hi:
+            raise ValueError(f"FusionConfig.height_band: expected (z_min, z_max) with z_min <= z_max, got {lo, hi}")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FusedScan:
+    """The fused scan, its filtered cloud (M, 2) and each robot's returns (Fig. 2), all in the leader frame."""
+
+    scan: LaserScan
+    points: np.ndarray
+    robot_points: tuple[np.ndarray, ...]
+
+
+def _relative(pose: Pose2D, leader: Pose2D) -> tuple[float, float, float]:
+    """The pose expressed in the leader's frame: Rot(-theta_l) (p - p_l), theta - theta_l."""
+    c, s = math.cos(leader.theta), math.sin(leader.theta)
+    dx, dy = pose.x - leader.x, pose.y - leader.y
+    return c * dx + s * dy, -s * dx + c * dy, pose.theta - leader.theta
+
+
+def scan_points(scan: LaserScan) -> np.ndarray:
+    """Valid returns (K, 2) in the sensor frame: finite and within [range_min, range_max] (REP-117)."""
+    r = np.asarray(scan.ranges, dtype=float)
+    with np.errstate(invalid="ignore"):
+        keep = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
+    a = scan.angles[keep]
+    r = r[keep]
+    return np.column_stack((r * np.cos(a), r * np.sin(a)))
+
+
+def project_scans(
+    scans: Sequence[LaserScan | None],
+    poses: Sequence[Pose2D],
+    leader: Pose2D,
+    sensor_offset: Pose2D = IDENTITY,
+) -> list[np.ndarray]:
+    """Each robot's returns (K_i, 2) in the leader frame, from poses sampled at the scans' tick."""
+    if len(scans) != len(poses):
+        raise ValueError(f"fusion: expected one pose per scan, got {len(scans)} scans and {len(poses)} poses")
+    out = []
+    for i, (scan, pose) in enumerate(zip(scans, poses, strict=True)):
+        if not all(math.isfinite(v) for v in pose.as_tuple()):
+            raise ValueError(f"fusion: robot {i} pose must be finite, got {pose}")
+        if scan is None:
+            out.append(np.empty((0, 2)))
+            continue
+        p = scan_points(scan)
+        c, s = math.cos(sensor_offset.theta), math.sin(sensor_offset.theta)
+        p = p @ np.array([[c, s], [-s, c]]) + (sensor_offset.x, sensor_offset.y)
+        x, y, th = _relative(pose, leader)
+        c, s = math.cos(th), math.sin(th)
+        out.append(p @ np.array([[c, s], [-s, c]]) + (x, y))
+    return out
+
+
+def remove_robots(points: np.ndarray, robots: np.ndarray, radius: float) -> np.ndarray:
+    """Drop the points within `radius` of any formation robot (M, 2); followers see each other."""
+    if len(points) == 0 or len(robots) == 0:
+        return points
+    d2 = ((points[:, None, :] - robots[None, :, :]) ** 2).sum(axis=2)
+    return points[(d2 > radius * radius).all(axis=1)]
+
+
+def filter_cloud(clouds: Sequence[np.ndarray], config: FusionConfig) -> np.ndarray:
+    """Merge the robots' clouds in open3d, crop by range and height, remove outliers, down-sample."""
+    merged = o3d.geometry.PointCloud()
+    for pts in clouds:
+        xyz = np.column_stack((pts, np.full(len(pts), config.sensor_height)))
+        merged += o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    lo, hi = config.height_band
+    box = o3d.geometry.AxisAlignedBoundingBox(
+        (-config.max_range, -config.max_range, lo), (config.max_range,) * 2 + (hi,)
+    )
+    merged = merged.crop(box)
+    if config.outlier_neighbors > 0 and len(merged.points) > config.outlier_neighbors:
+        merged, _ = merged.remove_statistical_outlier(config.outlier_neighbors, config.outlier_std_ratio)
+    if config.voxel_size is not None:
+        merged = merged.voxel_down_sample(config.voxel_size)
+    return np.asarray(merged.points)[:, :2].copy()
+
+
+def bin_index(angles: np.ndarray, n_bins: int) -> np.ndarray:
+    """Angular bin of each angle: bin k covers [-pi + k inc, -pi + (k+1) inc); +pi is -pi (bin 0)."""
+    inc = 2.0 * math.pi / n_bins
+    k = np.floor((np.asarray(angles, dtype=float) + math.pi) / inc).astype(np.int64)
+    return np.mod(k, n_bins)
+
+
+def synthesize_scan(points: np.ndarray, stamp: float, n_bins: int, range_max: float) -> LaserScan:
+    """Nearest point per angular bin; bins cover [-pi, pi) exactly, beam angles at bin centres, empty = +inf."""
+    inc = 2.0 * math.pi / n_bins
+    ranges = np.full(n_bins, np.inf)
+    if len(points):
+        r = np.hypot(points[:, 0], points[:, 1])
+        keep = r <= range_max
+        np.minimum.at(ranges, bin_index(np.arctan2(points[keep, 1], points[keep, 0]), n_bins), r[keep])
+    return LaserScan(stamp, FUSED_FRAME, -math.pi + inc / 2, inc, 0.0, range_max, ranges)
+
+
+def fuse_scans(
+    scans: Sequence[LaserScan | None],
+    poses: Sequence[Pose2D],
+    leader: Pose2D,
+    stamp: float,
+    config: FusionConfig = FusionConfig(),
+) -> FusedScan:
+    """One LaserScan in the leader frame from every robot's scan and its pose at the same tick (IV-C.1).
+
+    `poses` are all the formation's robots (a robot without a fresh scan passes None), so
+    each robot's body is removed from every other robot's returns.
+    """
+    robot_points = tuple(project_scans(scans, poses, leader, config.sensor_offset))
+    robots = np.array([_relative(p, leader)[:2] for p in poses], dtype=float).reshape(-1, 2)
+    radius = config.footprint_radius + config.self_margin
+    clouds = [remove_robots(p, robots, radius) for p in robot_points]
+    points = filter_cloud(clouds, config)
+    return FusedScan(synthesize_scan(points, stamp, config.n_bins, config.max_range), points, robot_points)
