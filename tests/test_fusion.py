@@ -1,0 +1,252 @@
+"""LiDAR fusion: known geometry in the leader frame, own robots removed, exact bins at +-pi, invariances."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.perception.fusion import (
+    FusionConfig,
+    bin_index,
+    filter_cloud,
+    fuse_scans,
+    project_scans,
+    synthesize_scan,
+)
+from csmc.scenario import MapSpec
+from csmc.types import LaserScan, Pose2D
+from csmc.worldmap import WorldMap
+
+N_BEAMS = 360
+FOOTPRINT = 0.15
+
+
+def raycast(spec: dict, pose: Pose2D, n: int = N_BEAMS, range_max: float = 8.0) -> LaserScan:
+    """A noiseless scan from `pose` by sphere tracing the map's signed distance (beam 0 at -pi)."""
+    world = WorldMap(MapSpec.model_validate(spec))
+    a = -math.pi + 2.0 * math.pi * np.arange(n) / n
+    u = np.column_stack((np.cos(a + pose.theta), np.sin(a + pose.theta)))
+    t, hit = np.zeros(n), np.zeros(n, dtype=bool)
+    for _ in range(200):
+        act = ~hit & (t < range_max)
+        if not act.any():
+            break
+        d = world.distance(np.array([pose.x, pose.y]) + t[act, None] * u[act])
+        t[act] += d
+        hit[np.flatnonzero(act)[d < 1e-5]] = True
+    return LaserScan(0.0, "lidar", -math.pi, 2.0 * math.pi / n, 0.05, range_max, np.where(hit, t, np.inf))
+
+
+def formation_scans(spec: dict, poses: list[Pose2D]) -> list[LaserScan]:
+    """Each robot's scan of the map with the other robots in it as discs: followers see each other."""
+    out = []
+    for i, p in enumerate(poses):
+        others = [{"center": [q.x, q.y], "radius": FOOTPRINT} for j, q in enumerate(poses) if j != i]
+        out.append(raycast({**spec, "cylinders": spec.get("cylinders", []) + others}, p))
+    return out
+
+
+def world_pose(leader: Pose2D, r: float, phi: float, heading: float = 0.0) -> Pose2D:
+    c, s = math.cos(leader.theta), math.sin(leader.theta)
+    ox, oy = r * math.cos(phi), r * math.sin(phi)
+    return Pose2D(leader.x + c * ox - s * oy, leader.y + s * ox + c * oy, leader.theta + heading)
+
+
+# A corridor along world x: wall faces at y = +-0.75, open at both ends within range.
+CORRIDOR = {
+    "bounds": [[-20, -20], [20, 20]],
+    "walls": [
+        {"from": [-3, 0.8], "to": [3, 0.8], "thickness": 0.1},
+        {"from": [-3, -0.8], "to": [3, -0.8], "thickness": 0.1},
+    ],
+}
+LEADER = Pose2D(0.3, 0.0, 0.0)
+TRIANGLE = [world_pose(LEADER, 0.6, phi, h) for phi, h in ((0.0, 0.1), (2.0944, -0.4), (-2.0944, 0.7))]
+
+
+@pytest.fixture(scope="module")
+def corridor_fused():
+    return fuse_scans(formation_scans(CORRIDOR, TRIANGLE), TRIANGLE, LEADER, 12.5)
+
+
+def test_corridor_walls_at_their_known_leader_frame_distance(corridor_fused):
+    # every fused point lies on a wall face, |y| = 0.75 in the leader frame (leader on the centre line)
+    assert np.allclose(np.abs(corridor_fused.points[:, 1]), 0.75, atol=1e-3)
+    scan = corridor_fused.scan
+    inc = scan.angle_increment
+    finite = np.flatnonzero(np.isfinite(scan.ranges))
+    assert len(finite) > 200
+    for k in finite:
+        # the nearest return of bin k is a wall distance 0.75 / |sin a| for some a inside the bin
+        a = scan.angles[k] + np.linspace(-inc / 2, inc / 2, 41)
+        wall = 0.75 / np.abs(np.sin(a))
+        assert wall.min() - 2e-3 <= scan.ranges[k] <= wall.max() + 2e-3
+    for side in (math.pi / 2, -math.pi / 2):
+        k = int(np.argmin(np.abs(scan.angles - side)))
+        assert scan.ranges[k] == pytest.approx(0.75, abs=2e-3)
+    assert scan.stamp == 12.5 and scan.frame == "leader" and len(scan.ranges) == 360
+
+
+def test_own_robots_are_not_obstacles(corridor_fused):
+    robots = np.array([[p.x - LEADER.x, p.y - LEADER.y] for p in TRIANGLE])
+    d = np.hypot(*(corridor_fused.points[:, None, :] - robots[None]).transpose(2, 0, 1))
+    assert d.min() > FOOTPRINT + 0.05
+    # straight ahead the corridor is open, and follower 0 sits there: no return, not its body at 0.45 m
+    ahead = int(np.argmin(np.abs(corridor_fused.scan.angles)))
+    assert np.isinf(corridor_fused.scan.ranges[ahead])
+
+
+def test_without_the_self_filter_the_followers_would_shrink_the_formation():
+    scans = formation_scans(CORRIDOR, TRIANGLE)
+    raw = fuse_scans(scans, TRIANGLE, LEADER, 0.0, FusionConfig(footprint_radius=0.0, self_margin=0.0))
+    assert raw.scan.ranges.min() == pytest.approx(0.6 - FOOTPRINT, abs=0.01)
+
+
+def test_leader_frame_follows_the_leader_heading():
+    leader = Pose2D(1.0, -0.2, math.pi / 2)  # facing +y: the +x wall is on the leader's right
+    spec = {"bounds": [[-9, -9], [9, 9]], "walls": [{"from": [2.05, -3], "to": [2.05, 3], "thickness": 0.1}]}
+    poses = [world_pose(leader, 0.5, phi) for phi in (0.0, 2.0944, -2.0944)]
+    scan = fuse_scans(formation_scans(spec, poses), poses, leader, 0.0).scan
+    k = int(np.nanargmin(scan.ranges))
+    assert scan.angles[k] == pytest.approx(-math.pi / 2, abs=scan.angle_increment)
+    assert scan.ranges[k] == pytest.approx(1.0, abs=2e-3)
+
+
+def test_bins_cover_minus_pi_to_pi_exactly():
+    n = 360
+    inc = 2 * math.pi / n
+    assert bin_index(np.array([-math.pi]), n)[0] == 0
+    assert bin_index(np.array([math.pi]), n)[0] == 0  # +pi is the same direction as -pi
+    assert bin_index(np.array([math.pi - 1e-9]), n)[0] == n - 1
+    assert bin_index(np.array([-math.pi + inc + 1e-12]), n)[0] == 1
+    scan = synthesize_scan(np.zeros((0, 2)), 0.0, n, 8.0)
+    assert scan.angles[0] == pytest.approx(-math.pi + inc / 2)
+    assert scan.angles[-1] == pytest.approx(math.pi - inc / 2)
+    assert np.array_equal(bin_index(scan.angles, n), np.arange(n))
+
+
+def test_points_at_plus_and_minus_pi_land_in_the_same_bin_and_empty_bins_are_inf():
+    pts = np.array([[-2.0, 0.0], [-1.0, -0.0], [-3.0, 1e-9], [1.0, 0.0]])
+    scan = synthesize_scan(pts, 4.0, 8, 8.0)
+    assert scan.ranges[0] == 1.0  # (-1, -0) is -pi, (-2, 0) is +pi: one bin, nearest kept
+    assert scan.ranges[7] == pytest.approx(3.0)  # just below +pi
+    assert scan.ranges[4] == 1.0  # angle 0 is in [0, pi/4)
+    assert np.isinf(scan.ranges[[1, 2, 3, 5, 6]]).all()
+
+
+@given(st.floats(-math.pi, math.pi, exclude_max=True), st.integers(1, 2000))
+def test_every_angle_falls_in_the_bin_that_contains_it(a, n):
+    k = int(bin_index(np.array([a]), n)[0])
+    inc = 2 * math.pi / n
+    assert 0 <= k < n
+    lo = -math.pi + k * inc
+    assert lo - 1e-9 <= a < lo + inc + 1e-9 or (k == 0 and a > math.pi - 1e-9)
+
+
+def test_invalid_returns_and_out_of_band_heights_are_dropped():
+    r = np.array([np.nan, np.inf, 0.01, 9.0, 2.0, -1.0])
+    scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, r)
+    pts = project_scans([scan], [Pose2D()], Pose2D())[0]
+    assert pts.shape == (1, 2) and np.allclose(pts[0], (2.0 * math.cos(0.4), 2.0 * math.sin(0.4)))
+    high = FusionConfig(sensor_height=0.3, outlier_neighbors=0)
+    assert len(filter_cloud([pts], high)) == 0
+    assert len(filter_cloud([pts], FusionConfig(outlier_neighbors=0))) == 1
+
+
+def test_range_crop_around_the_leader():
+    pts = np.array([[1.0, 0.0], [0.0, 5.5], [-7.0, 0.0]])
+    cfg = FusionConfig(max_range=5.0, outlier_neighbors=0)
+    kept = filter_cloud([pts], cfg)
+    assert kept.shape == (1, 2)
+    assert np.isinf(synthesize_scan(np.array([[0.0, 5.5]]), 0.0, 4, 5.0).ranges).all()
+
+
+def test_outlier_removal_drops_a_stray_return_but_keeps_a_thin_pole():
+    spec = {
+        "bounds": [[-9, -9], [9, 9]],
+        "walls": [{"from": [-4, 3.05], "to": [4, 3.05]}, {"from": [-4, -3.05], "to": [4, -3.05]}],
+        "cylinders": [{"center": [2.0, 1.0], "radius": 0.05}],
+    }
+    leader = Pose2D()
+    poses = [world_pose(leader, 0.6, phi) for phi in (0.0, 2.0944, -2.0944)]
+    scans = formation_scans(spec, poses)
+    r = scans[0].ranges.copy()
+    k = int(np.argmin(np.abs(scans[0].angles + 0.6)))
+    r[k] = 1.6  # a mixed-pixel return in free space, 1.6 m out at -34 degrees
+    scans[0] = LaserScan(0.0, "lidar", scans[0].angle_min, scans[0].angle_increment, 0.05, 8.0, r)
+    fused = fuse_scans(scans, poses, leader, 0.0)
+    ang = scans[0].angles[k]
+    stray = np.array([0.6 + 1.6 * math.cos(ang), 1.6 * math.sin(ang)])
+    assert np.hypot(*(fused.points - stray).T).min() > 0.2
+    pole = np.hypot(fused.points[:, 0] - 2.0, fused.points[:, 1] - 1.0)
+    assert (pole < 0.06).sum() >= 3
+    kept_without = fuse_scans(scans, poses, leader, 0.0, FusionConfig(outlier_neighbors=0))
+    assert np.hypot(*(kept_without.points - stray).T).min() < 0.05
+
+
+def test_voxel_down_sampling_thins_the_cloud_but_keeps_the_nearest_range(corridor_fused):
+    scans = formation_scans(CORRIDOR, TRIANGLE)
+    thin = fuse_scans(scans, TRIANGLE, LEADER, 0.0, FusionConfig(voxel_size=0.2))
+    assert len(thin.points) < 0.5 * len(corridor_fused.points)
+    assert np.nanmin(thin.scan.ranges) == pytest.approx(0.75, abs=0.2)
+
+
+def test_sensor_offset_moves_the_returns():
+    scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
+    mounted = project_scans([scan], [Pose2D(1.0, 1.0, math.pi / 2)], Pose2D(), Pose2D(0.1, 0.0, math.pi))[0]
+    # sensor 0.1 m ahead facing backwards: the return is 0.9 m behind the robot, and the robot faces +y
+    assert np.allclose(mounted[0], (1.0, 1.0 - 0.9))
+
+
+def test_wrong_inputs_name_the_problem():
+    scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
+    with pytest.raises(ValueError, match="one pose per scan"):
+        fuse_scans([scan, scan], [Pose2D()], Pose2D(), 0.0)
+    with pytest.raises(ValueError, match="robot 1 pose must be finite"):
+        fuse_scans([scan, None], [Pose2D(), Pose2D(math.nan)], Pose2D(), 0.0)
+    with pytest.raises(ValueError, match="n_bins"):
+        FusionConfig(n_bins=0)
+
+
+@st.composite
+def worlds(draw):
+    """Random robot poses near the leader, each with a random 90-beam scan (some beams without return)."""
+    n = draw(st.integers(1, 4))
+    xy = st.floats(-1.5, 1.5)
+    poses = [Pose2D(draw(xy), draw(xy), draw(st.floats(-math.pi, math.pi))) for _ in range(n)]
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    scans = []
+    for _ in range(n):
+        r = rng.uniform(0.3, 6.0, 90)
+        r[rng.random(90) < 0.2] = np.inf
+        scans.append(LaserScan(0.0, "lidar", -math.pi, 2 * math.pi / 90, 0.05, 8.0, r))
+    leader = Pose2D(draw(xy), draw(xy), draw(st.floats(-math.pi, math.pi)))
+    return scans, poses, leader, draw(st.permutations(range(n)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(worlds())
+def test_fusion_does_not_depend_on_robot_order(world):
+    scans, poses, leader, order = world
+    a = fuse_scans(scans, poses, leader, 1.0)
+    b = fuse_scans([scans[i] for i in order], [poses[i] for i in order], leader, 1.0)
+    assert np.allclose(a.scan.ranges, b.scan.ranges, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(worlds(), st.floats(-10, 10), st.floats(-10, 10), st.floats(-math.pi, math.pi))
+def test_moving_the_whole_world_rigidly_leaves_the_fused_scan_unchanged(world, tx, ty, rot):
+    scans, poses, leader, _ = world
+    c, s = math.cos(rot), math.sin(rot)
+
+    def move(p: Pose2D) -> Pose2D:
+        return Pose2D(c * p.x - s * p.y + tx, s * p.x + c * p.y + ty, p.theta + rot)
+
+    a = fuse_scans(scans, poses, leader, 1.0)
+    b = fuse_scans(scans, [move(p) for p in poses], move(leader), 1.0)
+    assert np.allclose(a.scan.ranges, b.scan.ranges, rtol=0, atol=1e-9)
