@@ -1,0 +1,176 @@
+"""Adaptive scaling (Eq. 28): corridor shrink and recovery, the filter, the rate limit, all vs sector."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.formation import make_shape
+from csmc.perception.scaling import (
+    AdaptiveScaling,
+    ScaleFilter,
+    ScalingConfig,
+    compare_modes,
+    raw_scale,
+    scale_per_direction,
+    sector_mask,
+)
+from csmc.scenario import parse_scenario
+from csmc.types import LaserScan
+
+R = 0.6
+N = 360
+INC = 2 * math.pi / N
+ANGLES = -math.pi + INC / 2 + INC * np.arange(N)
+
+
+def fused(ranges: np.ndarray) -> LaserScan:
+    return LaserScan(0.0, "leader", -math.pi + INC / 2, INC, 0.0, 8.0, np.asarray(ranges, dtype=float))
+
+
+def corridor(half_width: float) -> LaserScan:
+    """The fused scan between two parallel walls half_width either side of the leader."""
+    with np.errstate(divide="ignore"):
+        d = half_width / np.abs(np.sin(ANGLES))
+    return fused(np.where(d <= 8.0, d, np.inf))
+
+
+OPEN = fused(np.full(N, np.inf))
+TRIANGLE = make_shape("triangle", 3, R).offsets
+
+
+def test_eq28_as_printed_gives_0_75_in_a_1_4_m_corridor():
+    cfg = ScalingConfig(d_safety=0.25)
+    assert raw_scale(corridor(0.7), R, cfg) == pytest.approx((0.7 - 0.25) / 0.6, abs=1e-3)  # > 0.7
+
+
+def test_with_the_robot_body_the_scale_falls_to_0_7_or_below_in_a_1_4_m_corridor():
+    scenario = parse_scenario(
+        {"name": "t", "leader": {"goal": [1, 0]}, "scaling": {"d_safety": 0.25}, "robot": {"footprint_radius": 0.15}}
+    )
+    cfg = ScalingConfig.from_scenario(scenario)
+    assert (cfg.s_min, cfg.s_max, cfg.d_safety, cfg.footprint_radius) == (0.6, 1.0, 0.25, 0.15)
+    assert raw_scale(corridor(0.7), R, cfg) <= 0.7
+    assert raw_scale(corridor(0.7), R, cfg) == pytest.approx(0.6)  # (0.7 - 0.25 - 0.15) / 0.6 = 0.5, clamped
+
+
+def test_shrinks_in_the_corridor_and_recovers_to_s_max_after_it():
+    cfg = ScalingConfig(d_safety=0.25, footprint_radius=0.15, time_constant=0.2, max_rate=0.3)
+    scaling = AdaptiveScaling(cfg, R)
+    dt = 0.02
+    trace = []
+    for k in range(int(14 / dt)):
+        t = k * dt
+        scan = corridor(0.7) if 2.0 <= t < 7.0 else OPEN
+        trace.append(scaling.update(scan, dt))
+    s = np.array([x[0] for x in trace])
+    t = dt * np.arange(len(s))
+    assert np.all(s[t < 2.0] == 1.0)
+    assert s[(t > 5.0) & (t < 7.0)].max() <= 0.7
+    assert s[(t > 5.0) & (t < 7.0)].min() == pytest.approx(0.6, abs=1e-6)
+    assert s[-1] == pytest.approx(1.0, abs=1e-6)
+    assert np.abs(np.diff(s)).max() <= cfg.max_rate * dt + 1e-12
+
+
+def test_rate_limit_and_time_constant():
+    step = ScaleFilter(ScalingConfig(time_constant=0.0, max_rate=0.1))
+    for _ in range(100):
+        s, s_dot = step.update(0.6, 0.02)
+    assert s == pytest.approx(0.8) and s_dot == pytest.approx(-0.1)
+    lag = ScaleFilter(ScalingConfig(time_constant=0.5, max_rate=100.0))
+    for _ in range(50):
+        s, _ = lag.update(0.6, 0.01)
+    assert s == pytest.approx(1.0 - 0.4 * (1.0 - math.exp(-1.0)), abs=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.one_of(st.floats(-5, 5), st.just(math.inf), st.just(-math.inf)), st.floats(1e-3, 0.5)),
+        min_size=1,
+        max_size=60,
+    ),
+    st.floats(0.0, 2.0),
+    st.floats(0.01, 5.0),
+    st.floats(0.1, 1.0),
+)
+def test_never_faster_than_the_rate_limit_and_always_within_bounds(steps, tau, rate, s_min):
+    cfg = ScalingConfig(s_min=s_min, s_max=1.0, time_constant=tau, max_rate=rate)
+    f = ScaleFilter(cfg)
+    prev = f.s
+    for s_raw, dt in steps:
+        s, s_dot = f.update(s_raw, dt)
+        assert abs(s - prev) <= rate * dt * (1 + 1e-9) + 1e-15
+        assert abs(s_dot) <= rate * (1 + 1e-9)
+        assert s_dot == pytest.approx((s - prev) / dt, abs=1e-9)
+        assert s_min - 1e-12 <= s <= 1.0 + 1e-12
+        prev = s
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(0.05, 9.0) | st.just(math.inf) | st.just(math.nan), min_size=N, max_size=N))
+def test_raw_scale_is_the_clamped_minimum_of_eq28(ranges):
+    cfg = ScalingConfig(d_safety=0.25, footprint_radius=0.15)
+    scan = fused(np.array(ranges))
+    s = raw_scale(scan, R, cfg)
+    d = np.array([r for r in ranges if not math.isnan(r)] or [math.inf])
+    assert s == pytest.approx(min(max((d.min() - 0.4) / R, 0.6), 1.0))
+
+
+def test_nan_bins_are_ignored_and_an_empty_scan_keeps_s_max():
+    r = np.full(N, np.inf)
+    r[10] = math.nan
+    assert raw_scale(fused(r), R, ScalingConfig()) == 1.0
+    r[20] = 0.55
+    s_theta = scale_per_direction(fused(r), R, ScalingConfig(d_safety=0.25))
+    assert s_theta[20] == pytest.approx(0.5) and np.isinf(s_theta[10])
+
+
+def test_sector_covers_the_followers_directions_across_plus_minus_pi():
+    cfg = ScalingConfig(footprint_radius=0.15, sector_margin=math.radians(10))
+    behind = np.array([[-0.6, 0.0]])
+    mask = sector_mask(ANGLES, behind, cfg)
+    half = math.asin(0.15 / (0.6 * 0.6)) + math.radians(10)
+    assert mask[0] and mask[-1]  # both sides of +-pi
+    gap = np.abs(np.angle(np.exp(1j * (ANGLES - math.pi))))
+    assert np.array_equal(mask, gap <= half)
+
+
+def test_sector_mode_ignores_an_obstacle_between_the_followers():
+    r = np.full(N, np.inf)
+    r[np.abs(ANGLES - math.radians(60)) < math.radians(3)] = 0.6  # a pole at 60 deg; followers at 0, +-120 deg
+    cfg = ScalingConfig(footprint_radius=0.15)
+    modes = compare_modes(fused(r), R, TRIANGLE, cfg)
+    assert modes["all"] == 0.6
+    assert modes["sector"] == 1.0
+
+
+def test_both_modes_agree_when_the_obstacle_is_on_a_follower():
+    r = np.full(N, np.inf)
+    r[np.abs(ANGLES - math.radians(120)) < math.radians(3)] = 0.9
+    modes = compare_modes(fused(r), R, TRIANGLE, ScalingConfig(footprint_radius=0.15))
+    assert modes["all"] == modes["sector"] == pytest.approx((0.9 - 0.4) / 0.6)
+
+
+def test_wrong_configuration_is_refused_with_the_expectation():
+    with pytest.raises(ValueError, match="s_min <= s_max"):
+        ScalingConfig(s_min=1.2, s_max=1.0)
+    with pytest.raises(ValueError, match="max_rate"):
+        ScalingConfig(max_rate=0.0)
+    with pytest.raises(ValueError, match="offsets"):
+        raw_scale(OPEN, R, ScalingConfig(mode="sector"))
+    with pytest.raises(ValueError, match="dt > 0"):
+        ScaleFilter(ScalingConfig()).update(0.8, 0.0)
+    with pytest.raises(ValueError, match="R > 0"):
+        raw_scale(OPEN, 0.0, ScalingConfig())
+
+
+def test_a_missing_scan_holds_the_last_target():
+    scaling = AdaptiveScaling(ScalingConfig(time_constant=0.0, max_rate=10.0, footprint_radius=0.15), R)
+    scaling.update(corridor(0.7), 0.1)
+    s, _ = scaling.update(None, 0.1)
+    assert s == pytest.approx(0.6)
