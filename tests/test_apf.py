@@ -1,0 +1,138 @@
+"""APF: follower repulsion ~ 1/d^2 inside d_safe, modulated by s, within limits; the leader's Delta v."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.controllers.base import CommandLimits
+from csmc.perception.apf import (
+    LEADER_APF,
+    RepulsionConfig,
+    adjust_follower,
+    corrected_navigation,
+    leader_correction,
+    repulsion,
+)
+from csmc.types import LaserScan, Pose2D, Twist2D
+
+N = 360
+INC = 2 * math.pi / N
+
+
+def scan_of(ranges: np.ndarray, frame: str = "lidar") -> LaserScan:
+    return LaserScan(0.0, frame, -math.pi, INC, 0.05, 8.0, np.asarray(ranges, dtype=float))
+
+
+def single(angle: float, r: float) -> LaserScan:
+    """One return at `angle` (rad, body frame), nothing else."""
+    ranges = np.full(N, np.inf)
+    ranges[int(round((angle + math.pi) / INC)) % N] = r
+    return scan_of(ranges)
+
+
+def wall(side: float, distance: float) -> LaserScan:
+    """A straight wall parallel to x at y = side * distance."""
+    a = -math.pi + INC * np.arange(N)
+    with np.errstate(divide="ignore"):
+        d = distance / (side * np.sin(a))
+    return scan_of(np.where((d > 0) & (d < 8), d, np.inf))
+
+
+CFG = RepulsionConfig(d_safe=0.3, gain=0.003, body_radius=0.15, d_floor=0.02, max_force=0.6)
+
+
+def test_no_obstacle_inside_d_safe_leaves_the_command_unchanged():
+    u = Twist2D(0.2, -0.1, 0.3)
+    assert adjust_follower(u, single(0.0, 0.15 + 0.31), 1.0, 0.6, CFG) == u
+    assert adjust_follower(u, None, 1.0, 0.6, CFG) == u
+
+
+def test_repulsion_points_away_and_grows_as_one_over_d_squared():
+    fx, fy = repulsion(single(math.pi / 2, 0.15 + 0.1), CFG)  # obstacle on the left, 0.1 m clearance
+    assert fx == pytest.approx(0.0, abs=1e-12) and fy < 0
+    for d in (0.01, 0.05, 0.1, 0.2, 0.29):
+        _, fy = repulsion(single(math.pi / 2, 0.15 + d), CFG)
+        assert -fy == pytest.approx(min(0.003 * (1 / d**2 - 1 / 0.3**2), 0.6))  # capped at max_force
+    f_far = -repulsion(single(math.pi / 2, 0.15 + 0.2), CFG)[1]
+    f_near = -repulsion(single(math.pi / 2, 0.15 + 0.1), CFG)[1]
+    assert f_near > 3 * f_far
+
+
+def test_the_push_is_weaker_when_the_formation_is_smaller():
+    u = Twist2D(0.1, 0.0, 0.0)
+    scan = single(0.0, 0.15 + 0.12)
+    full = adjust_follower(u, scan, 1.0, 0.6, CFG)
+    small = adjust_follower(u, scan, 0.6, 0.6, CFG)
+    assert full.vx < small.vx < u.vx
+    assert (u.vx - small.vx) == pytest.approx(0.6 * (u.vx - full.vx))
+
+
+def test_walls_on_both_sides_cancel_sideways():
+    both = np.minimum(wall(1, 0.35).ranges, wall(-1, 0.35).ranges)
+    fx, fy = repulsion(scan_of(both), CFG)
+    assert abs(fy) < 1e-9 and abs(fx) < 1e-9
+    _, fy_left = repulsion(wall(1, 0.35), CFG)
+    assert fy_left < 0
+
+
+def test_speed_and_wheel_limits_hold_and_omega_is_kept():
+    limits = CommandLimits(max_speed=0.5, max_omega=1.0, max_wheel_speed=12.0)
+    u = Twist2D(0.0, -0.5, 0.4)  # full speed to the right, obstacle on the left pushes further right
+    out = adjust_follower(u, single(math.pi / 2, 0.17), 1.0, limits, CFG)
+    assert math.hypot(out.vx, out.vy) <= 0.5 + 1e-12
+    assert max(abs(w) for w in limits.geometry.inverse(out)) <= 12.0 + 1e-9
+    speed_only = adjust_follower(Twist2D(0.0, 0.0, 0.4), single(math.pi / 2, 0.17), 1.0, 0.3, CFG)
+    assert math.hypot(speed_only.vx, speed_only.vy) == pytest.approx(0.3)
+    assert speed_only.omega == 0.4
+
+
+def test_the_scan_is_read_in_the_body_frame_through_the_sensor_mount():
+    backwards = RepulsionConfig(d_safe=0.3, gain=0.003, body_radius=0.15, sensor_offset=Pose2D(0.0, 0.0, math.pi))
+    fx, fy = repulsion(single(0.0, 0.25), backwards)  # "ahead" of a backwards LiDAR is behind the robot
+    assert fx > 0 and abs(fy) < 1e-9
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.floats(0.0, 10.0) | st.just(math.inf) | st.just(math.nan), min_size=N, max_size=N),
+    st.tuples(*(st.floats(-5, 5),) * 3),
+    st.floats(0.0, 2.0),
+)
+def test_never_nan_and_always_within_limits(ranges, u, s):
+    limits = CommandLimits(max_speed=0.6, max_omega=2.0, max_wheel_speed=20.0)
+    out = adjust_follower(Twist2D(*u), scan_of(np.array(ranges)), s, limits, CFG)
+    assert out.is_finite()
+    assert math.hypot(out.vx, out.vy) <= 0.6 + 1e-9 and abs(out.omega) <= 2.0 + 1e-12
+
+
+def test_a_non_finite_command_becomes_a_stop_and_a_bad_scale_is_refused():
+    assert adjust_follower(Twist2D(math.nan, 0.0, 0.0), None, 1.0, 0.6, CFG) == Twist2D()
+    with pytest.raises(ValueError, match="scale s >= 0"):
+        adjust_follower(Twist2D(), None, -0.1, 0.6, CFG)
+    with pytest.raises(ValueError, match="d_floor < d_safe"):
+        RepulsionConfig(d_safe=0.1, d_floor=0.2)
+
+
+def test_leader_moves_away_from_the_nearer_wall_scaled_by_s():
+    left_near = np.minimum(wall(1, 0.5).ranges, wall(-1, 0.9).ranges)
+    fused = scan_of(left_near, "leader")
+    full = leader_correction(fused, 1.0)
+    small = leader_correction(fused, 0.6)
+    assert full.vy < 0 and abs(full.vx) < 1e-9 and full.omega == 0.0
+    assert small.vy == pytest.approx(0.6 * full.vy)
+    assert math.hypot(full.vx, full.vy) <= LEADER_APF.max_force + 1e-12
+    centred = scan_of(np.minimum(wall(1, 0.7).ranges, wall(-1, 0.7).ranges), "leader")
+    assert abs(leader_correction(centred, 1.0).vy) < 1e-9
+
+
+def test_leader_velocity_keeps_its_speed_limit():
+    v = corrected_navigation(Twist2D(0.3, 0.0, 0.2), Twist2D(0.0, -0.1, 0.0), 0.3)
+    assert math.hypot(v.vx, v.vy) == pytest.approx(0.3) and v.vy < 0 and v.omega == 0.2
+    assert corrected_navigation(Twist2D(0.2, 0.0, 0.0), Twist2D(0.0, 0.05, 0.0), 0.3) == Twist2D(0.2, 0.05, 0.0)
+    with pytest.raises(ValueError, match="finite velocities"):
+        corrected_navigation(Twist2D(math.inf, 0.0, 0.0), Twist2D(), 0.3)
