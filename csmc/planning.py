@@ -172,21 +172,36 @@ def shortcut(grid: OccupancyGrid, path: np.ndarray, soft: float) -> np.ndarray:
     return np.array(out)
 
 
-def spline(grid: OccupancyGrid, path: np.ndarray, spacing: float) -> np.ndarray:
-    """A C2 spline through the waypoints resampled every `spacing` m; the waypoints if it leaves free space."""
+def _resample(path: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points every ~`spacing` m along the polyline, and their arc lengths."""
+    u = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))))
+    s = np.linspace(0.0, u[-1], max(2, int(math.ceil(u[-1] / spacing)) + 1))
+    return np.column_stack((np.interp(s, u, path[:, 0]), np.interp(s, u, path[:, 1]))), s
+
+
+def _is_clear(grid: OccupancyGrid, pts: np.ndarray) -> bool:
+    rows, cols = (np.floor((pts[:, k] - grid.origin[k]) / grid.resolution + 0.5).astype(int) for k in (1, 0))
+    inside = (rows >= 0) & (cols >= 0) & (rows < grid.shape[0]) & (cols < grid.shape[1])
+    return bool(inside.all() and (grid.clearance[rows, cols] >= grid.inflation).all())
+
+
+def spline(grid: OccupancyGrid, path: np.ndarray, spacing: float, tolerance: float = 0.2) -> np.ndarray:
+    """A cubic smoothing B-spline within ~`tolerance` m of the polyline, sampled every `spacing` m.
+
+    The tolerance halves until the spline stays in free space; after four tries the polyline is kept.
+    """
     if len(path) < 3:
         return path
-    seg = np.hypot(*np.diff(path, axis=0).T)
-    u = np.concatenate(([0.0], np.cumsum(seg)))
-    cs = interpolate.CubicSpline(u, path, bc_type="natural")
-    n = max(3, int(math.ceil(u[-1] / spacing)) + 1)
-    out = cs(np.linspace(0.0, u[-1], n))
-    rows, cols = (np.floor((out[:, k] - grid.origin[k]) / grid.resolution + 0.5).astype(int) for k in (1, 0))
-    if (rows < 0).any() or (cols < 0).any() or (rows >= grid.shape[0]).any() or (cols >= grid.shape[1]).any():
-        return path
-    if (grid.clearance[rows, cols] < grid.inflation).any():
-        return path
-    return out
+    dense, u = _resample(path, min(spacing, 0.1))
+    at = np.linspace(0.0, u[-1], max(3, int(math.ceil(u[-1] / spacing)) + 1))
+    for _ in range(5):
+        tck, _ = interpolate.splprep(dense.T, u=u, s=len(dense) * tolerance**2, k=3)
+        out = np.column_stack(interpolate.splev(at, tck))
+        out[0], out[-1] = path[0], path[-1]
+        if _is_clear(grid, out):
+            return out
+        tolerance /= 2
+    return path
 
 
 def plan_path(
@@ -199,13 +214,15 @@ def plan_path(
     wall_weight: float = 2.0,
     smooth: bool = True,
     spline_spacing: float | None = None,
+    spline_tolerance: float = 0.2,
 ) -> list[Point]:
     """Waypoints from start to goal for csmc.leader.PathLeader, clear of obstacles by `inflation` m.
 
     Cells closer than `inflation + soft_margin` to an obstacle cost up to (1 + wall_weight) times
     more, so the path keeps to the middle of passages. With `smooth`, line-of-sight
-    shortcutting; with `spline_spacing`, a cubic spline resampled at that spacing, kept only
-    when it stays clear. The first and last waypoints are exactly start and goal.
+    shortcutting; with `spline_spacing`, a smoothing cubic spline within `spline_tolerance` of
+    it, resampled at that spacing and kept only where it stays clear. The first and last
+    waypoints are exactly start and goal.
     """
     grid = occupancy_grid(spec, inflation, resolution)
     soft = inflation + soft_margin
@@ -216,7 +233,7 @@ def plan_path(
     if smooth:
         path = shortcut(grid, path, soft)
         if spline_spacing is not None:
-            path = spline(grid, path, spline_spacing)
+            path = spline(grid, path, spline_spacing, spline_tolerance)
     return [(float(x), float(y)) for x, y in path]
 
 

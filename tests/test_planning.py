@@ -1,0 +1,162 @@
+"""Global planning: clear of the s_min footprint, smoothed, usable by PathLeader, clear errors."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.leader import PathLeader
+from csmc.planning import (
+    PlanningError,
+    footprint_radius,
+    grid_path,
+    occupancy_grid,
+    path_clearance,
+    plan_for_scenario,
+    plan_path,
+)
+from csmc.scenario import MapSpec, parse_scenario
+from csmc.types import Pose2D
+
+RES = 0.05
+INFLATION = 0.51  # s_min R + footprint = 0.6 * 0.6 + 0.15
+
+
+def spec(**kw) -> MapSpec:
+    return MapSpec.model_validate({"bounds": [[-2, -4], [22, 4]], **kw})
+
+
+# A 24 m x 8 m map: a corridor, an L-turn down into a room with a box and two posts.
+BIG = spec(
+    walls=[
+        {"from": [0, 1.0], "to": [14, 1.0]},
+        {"from": [0, -1.0], "to": [12, -1.0]},
+        {"from": [14, 1.0], "to": [14, -3.8]},
+        {"from": [12, -1.0], "to": [12, -3.8]},
+    ],
+    boxes=[{"center": [17.5, 0.0], "size": [1.0, 2.0], "yaw": 20.0}],
+    cylinders=[{"center": [19.0, -2.0], "radius": 0.3}, {"center": [16.0, 2.5], "radius": 0.4}],
+)
+
+
+def test_path_joins_start_and_goal_and_stays_clear_of_the_inflated_map():
+    path = plan_path(BIG, (0.0, 0.0), (13.0, -3.0), INFLATION)
+    assert path[0] == (0.0, 0.0) and path[-1] == (13.0, -3.0)
+    assert path_clearance(BIG, path) >= INFLATION - RES
+    assert len(path) <= 8  # shortcutting leaves the corner points, not one per cell
+
+
+def test_paths_keep_to_the_middle_of_passages():
+    centred = plan_path(BIG, (0.0, 0.0), (13.0, -3.0), INFLATION)
+    hugging = plan_path(BIG, (0.0, 0.0), (13.0, -3.0), INFLATION, wall_weight=0.0)
+    assert path_clearance(BIG, centred) > path_clearance(BIG, hugging) + 0.1
+
+
+def test_an_empty_map_gives_the_straight_line():
+    path = plan_path(spec(), (-1.0, -3.0), (21.0, 3.0), INFLATION)
+    assert path == [(-1.0, -3.0), (21.0, 3.0)]
+
+
+def test_smoothing_shortens_the_grid_path():
+    grid = occupancy_grid(BIG, INFLATION, RES)
+    raw = grid_path(grid, (0.0, 0.0), (20.5, 2.5), BIG.bounds, soft=INFLATION + 0.3, weight=2.0)
+    smooth = np.array(plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION))
+    length = [np.hypot(*np.diff(p, axis=0).T).sum() for p in (raw, smooth)]
+    assert length[1] < length[0] and len(smooth) < len(raw) / 20
+    assert path_clearance(BIG, smooth.tolist()) >= INFLATION - RES
+
+
+def test_spline_option_stays_clear_and_is_dense():
+    path = plan_path(BIG, (0.0, 0.0), (13.0, -3.0), INFLATION, spline_spacing=0.1)
+    steps = np.hypot(*np.diff(np.array(path), axis=0).T)
+    assert len(path) > 100 and steps.max() < 0.15
+    assert path_clearance(BIG, path) >= INFLATION - RES
+
+
+def test_a_gap_narrower_than_the_s_min_footprint_is_not_taken():
+    def gap(width: float) -> MapSpec:
+        return spec(
+            walls=[
+                {"from": [5, -4], "to": [5, -width / 2 - 0.05]},
+                {"from": [5, width / 2 + 0.05], "to": [5, 4]},
+            ]
+        )
+
+    with pytest.raises(PlanningError, match=r"goal \[10.0, 0.0\] cannot be reached from the start \[0.0, 0.0\]"):
+        plan_path(gap(0.9), (0.0, 0.0), (10.0, 0.0), INFLATION)
+    path = plan_path(gap(1.3), (0.0, 0.0), (10.0, 0.0), INFLATION)
+    assert path_clearance(gap(1.3), path) >= INFLATION - RES
+
+
+def test_blocked_endpoints_are_refused_with_the_reason():
+    box = spec(boxes=[{"center": [8.0, 0.0], "size": [2.0, 2.0]}])
+    with pytest.raises(PlanningError, match=r"goal \[8.0, 0.0\] lies inside an obstacle"):
+        plan_path(box, (0.0, 0.0), (8.0, 0.0), INFLATION)
+    with pytest.raises(PlanningError, match=r"start \[6.7, 0.0\] is blocked: 0.300 m .* needs 0.510 m"):
+        plan_path(box, (6.7, 0.0), (0.0, 0.0), INFLATION)
+    with pytest.raises(PlanningError, match=r"goal \[30.0, 0.0\] lies outside the map bounds"):
+        plan_path(box, (0.0, 0.0), (30.0, 0.0), INFLATION)
+
+
+def scenario(**kw):
+    base = {
+        "name": "plan",
+        "map": {"bounds": [[-2, -4], [22, 4]], "walls": [{"from": [4, -4], "to": [4, 1.5]}]},
+        "leader": {"start": [0, 0, 0], "goal": [10, 0]},
+        "formation": {"shape": "triangle", "radius": 0.6},
+        "scaling": {"s_min": 0.6},
+        "robot": {"footprint_radius": 0.15},
+    }
+    return parse_scenario({**base, **kw})
+
+
+def test_scenario_plan_inflates_for_the_formation_at_s_min_and_drives_the_leader_to_the_goal():
+    sc = scenario()
+    assert footprint_radius(sc) == pytest.approx(INFLATION)
+    path = plan_for_scenario(sc)
+    assert path_clearance(sc.map, path) >= INFLATION - RES
+    assert max(y for _, y in path) > 1.5 + INFLATION - RES  # round the end of the wall
+    leader = PathLeader(path, Pose2D(0.0, 0.0, 0.0), 0.5, math.radians(90), 0.4, 0.1)
+    for _ in range(3000):
+        leader.advance(0.02)
+        if leader.reached:
+            break
+    assert leader.reached and math.hypot(leader.pose.x - 10.0, leader.pose.y) < 0.1
+
+
+def test_a_scenario_without_a_goal_or_map_is_refused():
+    with pytest.raises(PlanningError, match="expected a map"):
+        plan_for_scenario(scenario(map=None))
+    with pytest.raises(PlanningError, match="expected leader.goal"):
+        plan_for_scenario(scenario(leader={"start": [0, 0, 0], "waypoints": [[1, 0]]}))
+
+
+def test_24_by_8_m_at_5_cm_plans_within_half_a_second():
+    plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION)
+    t0 = time.perf_counter()
+    plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION)
+    assert time.perf_counter() - t0 < 0.5
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(0.5, 5.5), st.floats(-1.8, 1.8), st.floats(0.1, 0.6)), min_size=0, max_size=8),
+    st.floats(-1.5, 1.5),
+    st.floats(-1.5, 1.5),
+)
+def test_random_posts_give_a_clear_path_or_a_clear_error(posts, y0, y1):
+    m = MapSpec.model_validate(
+        {"bounds": [[-1, -2], [7, 2]], "cylinders": [{"center": [x, y], "radius": r} for x, y, r in posts]}
+    )
+    try:
+        path = plan_path(m, (-0.5, y0), (6.5, y1), 0.3)
+    except PlanningError as exc:
+        assert "start" in str(exc) or "goal" in str(exc)
+        return
+    assert path[0] == (-0.5, y0) and path[-1] == (6.5, y1)
+    assert path_clearance(m, path) >= 0.3 - RES
