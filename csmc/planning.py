@@ -44,12 +44,16 @@ class OccupancyGrid:
     def shape(self) -> tuple[int, int]:
         return self.clearance.shape
 
+    def cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the cells containing points (K, 2); may lie outside the grid."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        rows = np.floor((p[:, 1] - self.origin[1]) / self.resolution + 0.5).astype(int)
+        return rows, np.floor((p[:, 0] - self.origin[0]) / self.resolution + 0.5).astype(int)
+
     def cell(self, p: Point) -> tuple[int, int]:
         """The (row, col) of the cell containing p; may lie outside the grid."""
-        return (
-            int(math.floor((p[1] - self.origin[1]) / self.resolution + 0.5)),
-            int(math.floor((p[0] - self.origin[0]) / self.resolution + 0.5)),
-        )
+        rows, cols = self.cells(np.array([p]))
+        return int(rows[0]), int(cols[0])
 
     def centre(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """World (x, y) of cell centres (K, 2)."""
@@ -139,10 +143,8 @@ def _clearance_along(grid: OccupancyGrid, a: np.ndarray, b: np.ndarray) -> float
     """The smallest clearance at cells sampled every half cell along the segment a-b."""
     n = max(2, int(math.ceil(np.hypot(*(b - a)) / (0.5 * grid.resolution))) + 1)
     t = np.linspace(0.0, 1.0, n)[:, None]
-    p = a + t * (b - a)
-    rows = np.clip(np.floor((p[:, 1] - grid.origin[1]) / grid.resolution + 0.5).astype(int), 0, grid.shape[0] - 1)
-    cols = np.clip(np.floor((p[:, 0] - grid.origin[0]) / grid.resolution + 0.5).astype(int), 0, grid.shape[1] - 1)
-    return float(grid.clearance[rows, cols].min())
+    rows, cols = grid.cells(a + t * (b - a))
+    return float(grid.clearance[np.clip(rows, 0, grid.shape[0] - 1), np.clip(cols, 0, grid.shape[1] - 1)].min())
 
 
 def _corners(path: np.ndarray) -> np.ndarray:
@@ -180,7 +182,7 @@ def _resample(path: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]
 
 
 def _is_clear(grid: OccupancyGrid, pts: np.ndarray) -> bool:
-    rows, cols = (np.floor((pts[:, k] - grid.origin[k]) / grid.resolution + 0.5).astype(int) for k in (1, 0))
+    rows, cols = grid.cells(pts)
     inside = (rows >= 0) & (cols >= 0) & (rows < grid.shape[0]) & (cols < grid.shape[1])
     return bool(inside.all() and (grid.clearance[rows, cols] >= grid.inflation).all())
 

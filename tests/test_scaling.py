@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmc.formation import make_shape
+from csmc.perception.fusion import synthesize_scan
 from csmc.perception.scaling import (
     AdaptiveScaling,
     ScaleFilter,
@@ -174,3 +175,18 @@ def test_a_missing_scan_holds_the_last_target():
     scaling.update(corridor(0.7), 0.1)
     s, _ = scaling.update(None, 0.1)
     assert s == pytest.approx(0.6)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-3, 3), st.floats(-3, 3)), min_size=1, max_size=40),
+    st.sampled_from(["triangle", "line", "v"]),
+)
+def test_all_directions_keep_every_follower_d_safety_clear_unless_clamped_at_s_min(points, shape):
+    pts = np.array(points)
+    cfg = ScalingConfig(d_safety=0.25, footprint_radius=0.15)
+    offsets = make_shape(shape, 3, R).offsets
+    s = raw_scale(synthesize_scan(pts, 0.0, N, 8.0), R, cfg)
+    if s > cfg.s_min:
+        gaps = np.hypot(*(pts[:, None, :] - s * offsets[None]).transpose(2, 0, 1)) - cfg.footprint_radius
+        assert gaps.min() >= cfg.d_safety - 1e-9
