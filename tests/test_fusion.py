@@ -158,7 +158,7 @@ def test_invalid_returns_and_out_of_band_heights_are_dropped():
 
 
 def test_range_crop_around_the_leader():
-    pts = np.array([[1.0, 0.0], [0.0, 5.5], [-7.0, 0.0]])
+    pts = np.array([[1.0, 0.0], [0.0, 5.5], [-7.0, 0.0], [4.0, 4.0]])  # the last: in the box, beyond 5 m
     cfg = FusionConfig(max_range=5.0, outlier_neighbors=0)
     kept = filter_cloud([pts], cfg)
     assert kept.shape == (1, 2)

@@ -113,9 +113,14 @@ def remove_robots(points: np.ndarray, robots: np.ndarray, radius: float) -> np.n
 
 
 def filter_cloud(clouds: Sequence[np.ndarray], config: FusionConfig) -> np.ndarray:
-    """Merge the robots' clouds in open3d, crop by range and height, remove outliers, down-sample."""
+    """Merge the robots' clouds in open3d, crop by range and height, remove outliers, down-sample.
+
+    The range crop is radial around the leader, done on the arrays before the merge; open3d's
+    box crop takes the height band.
+    """
     merged = o3d.geometry.PointCloud()
     for pts in clouds:
+        pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= config.max_range]
         xyz = np.column_stack((pts, np.full(len(pts), config.sensor_height)))
         merged += o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     lo, hi = config.height_band
