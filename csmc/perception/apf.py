@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from csmc.controllers.base import CommandLimits
-from csmc.perception.fusion import IDENTITY, scan_points
+from csmc.perception.fusion import IDENTITY, scan_points, to_parent
 from csmc.types import LaserScan, Pose2D, Twist2D
 
 
@@ -50,11 +50,7 @@ def repulsion(scan: LaserScan | None, config: RepulsionConfig) -> tuple[float, f
     """Body-frame f_r ~ 1/d^2 of the nearest clearance, along the weighted mean push-away direction."""
     if scan is None:
         return 0.0, 0.0
-    p = scan_points(scan)
-    off = config.sensor_offset
-    if off != IDENTITY:
-        c, s = math.cos(off.theta), math.sin(off.theta)
-        p = p @ np.array([[c, s], [-s, c]]) + (off.x, off.y)
+    p = to_parent(scan_points(scan), config.sensor_offset)
     r = np.hypot(p[:, 0], p[:, 1])
     d = r - config.body_radius
     near = (d < config.d_safe) & (r > 0)

@@ -69,6 +69,12 @@ def _relative(pose: Pose2D, leader: Pose2D) -> tuple[float, float, float]:
     return c * dx + s * dy, -s * dx + c * dy, pose.theta - leader.theta
 
 
+def to_parent(points: np.ndarray, frame: Pose2D) -> np.ndarray:
+    """Points (K, 2) given in `frame` expressed in its parent: Rot(theta) p + (x, y)."""
+    c, s = math.cos(frame.theta), math.sin(frame.theta)
+    return points @ np.array([[c, s], [-s, c]]) + (frame.x, frame.y)
+
+
 def scan_points(scan: LaserScan) -> np.ndarray:
     """Valid returns (K, 2) in the sensor frame: finite and within [range_min, range_max] (REP-117)."""
     r = np.asarray(scan.ranges, dtype=float)
@@ -95,12 +101,8 @@ def project_scans(
         if scan is None:
             out.append(np.empty((0, 2)))
             continue
-        p = scan_points(scan)
-        c, s = math.cos(sensor_offset.theta), math.sin(sensor_offset.theta)
-        p = p @ np.array([[c, s], [-s, c]]) + (sensor_offset.x, sensor_offset.y)
-        x, y, th = _relative(pose, leader)
-        c, s = math.cos(th), math.sin(th)
-        out.append(p @ np.array([[c, s], [-s, c]]) + (x, y))
+        body = to_parent(scan_points(scan), sensor_offset)
+        out.append(to_parent(body, Pose2D(*_relative(pose, leader))))
     return out
 
 
