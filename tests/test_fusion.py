@@ -95,6 +95,10 @@ def test_own_robots_are_not_obstacles(corridor_fused):
     robots = np.array([[p.x - LEADER.x, p.y - LEADER.y] for p in TRIANGLE])
     d = np.hypot(*(corridor_fused.points[:, None, :] - robots[None]).transpose(2, 0, 1))
     assert d.min() > FOOTPRINT + 0.05
+    # the per-robot clouds (for inspection) are unfiltered: each robot sees the other two
+    for i, pts in enumerate(corridor_fused.robot_points):
+        others = np.delete(robots, i, axis=0)
+        assert np.hypot(*(pts[:, None, :] - others[None]).transpose(2, 0, 1)).min() < FOOTPRINT + 1e-3
     # straight ahead the corridor is open, and follower 0 sits there: no return, not its body at 0.45 m
     ahead = int(np.argmin(np.abs(corridor_fused.scan.angles)))
     assert np.isinf(corridor_fused.scan.ranges[ahead])
