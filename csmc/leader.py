@@ -7,8 +7,20 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from csmc.formation import Formation
 from csmc.kinematics import integrate_twist
-from csmc.types import LeaderState, Pose2D, Twist2D, wrap_angle
+from csmc.perception import (
+    AdaptiveScaling,
+    FusedScan,
+    FusionConfig,
+    ScalingConfig,
+    corrected_navigation,
+    fuse_scans,
+    leader_correction,
+)
+from csmc.planning import plan_for_scenario
+from csmc.scenario import Scenario
+from csmc.types import LeaderState, Pose2D, RobotState, Twist2D, wrap_angle
 
 
 class PathLeader:
@@ -88,8 +100,70 @@ class PathLeader:
     def state(self, t: float, scale: float = 1.0, scale_rate: float = 0.0) -> LeaderState:
         return LeaderState(t, self.pose, self.velocity, scale, scale_rate)
 
-    def advance(self, dt: float) -> None:
-        """Integrate one control period along an exact arc, then pick the next velocity."""
-        x, y, th = integrate_twist(*self.pose.as_tuple(), *self.velocity.as_tuple(), dt)
+    def advance(self, dt: float, velocity: Twist2D | None = None) -> None:
+        """Integrate one control period (with `velocity` in place of v_nav if given), then pick v_nav."""
+        v = self.velocity if velocity is None else velocity
+        x, y, th = integrate_twist(*self.pose.as_tuple(), *v.as_tuple(), dt)
         self.pose = Pose2D(x, y, wrap_angle(th))
         self._update_velocity()
+
+
+class VirtualLeader:
+    """Navigation, fused-scan scaling (Eq. 28) and the leader's APF, giving the LeaderState broadcast.
+
+    The paper's virtual leader (Fig. 5): it fuses the followers' scans in its own frame, sets
+    the formation scale s and s_dot from the fused scan, adds the APF correction Delta v (scaled
+    by s) to the navigation velocity, and moves holonomically with the result.
+    """
+
+    def __init__(self, scenario: Scenario, formation: Formation, sensor_offset: Pose2D | None = None) -> None:
+        ls = scenario.leader
+        if ls.waypoints or scenario.map is None:
+            path = scenario.leader_path()
+        else:
+            path = plan_for_scenario(scenario)
+        self.path = path
+        self.nav = PathLeader(
+            path,
+            scenario.leader_start,
+            ls.max_speed,
+            math.radians(ls.max_turn_rate_deg),
+            ls.lookahead,
+            ls.goal_tolerance,
+        )
+        self.max_speed = ls.max_speed
+        self.scaling = AdaptiveScaling(ScalingConfig.from_scenario(scenario), formation.nominal_radius)
+        self.fusion = FusionConfig(
+            footprint_radius=scenario.robot.footprint_radius, sensor_offset=sensor_offset or Pose2D()
+        )
+        self.fused: FusedScan | None = None
+        self.fresh = False
+        self.velocity = self.nav.velocity
+        self._stamps: tuple[float, ...] = ()
+
+    @property
+    def reached(self) -> bool:
+        return self.nav.reached
+
+    @property
+    def pose(self) -> Pose2D:
+        return self.nav.pose
+
+    def update(self, t: float, states: Sequence[RobotState], dt: float) -> LeaderState:
+        """This tick's broadcast: fuse fresh scans (poses of the same tick), then s, s_dot and v_nav + Delta v."""
+        stamps = tuple(s.scan.stamp for s in states if s.scan is not None)
+        self.fresh = bool(stamps) and stamps != self._stamps
+        if self.fresh:
+            self._stamps = stamps
+            self.fused = fuse_scans([s.scan for s in states], [s.pose for s in states], self.nav.pose, t, self.fusion)
+        s, s_dot = self.scaling.update(self.fused.scan if self.fresh else None, dt)
+        if self.fused is None or self.nav.reached:
+            self.velocity = self.nav.velocity
+        else:
+            self.velocity = corrected_navigation(
+                self.nav.velocity, leader_correction(self.fused.scan, s), self.max_speed
+            )
+        return LeaderState(t, self.nav.pose, self.velocity, s, s_dot)
+
+    def advance(self, dt: float) -> None:
+        self.nav.advance(dt, self.velocity)

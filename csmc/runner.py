@@ -16,10 +16,12 @@ from csmc import metrics as metrics_mod
 from csmc.comm import Comm
 from csmc.controllers import CommandLimits, FollowerController, make_controllers
 from csmc.kinematics import MecanumGeometry
-from csmc.leader import PathLeader
+from csmc.leader import VirtualLeader
+from csmc.perception import adjust_follower
 from csmc.robot import Backend, create_backend
+from csmc.scanlog import ScanFrame, ScanRecorder
 from csmc.scenario import Scenario
-from csmc.types import RobotState
+from csmc.types import Pose2D, RobotState
 from csmc.worldmap import WorldMap
 
 COLUMNS = (
@@ -96,15 +98,8 @@ def run(
         gains["c"] = tuple(gains["c"])
     controllers = make_controllers(scenario.controller, topology, limits, dt, gains)
     comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
-    ls = scenario.leader
-    leader = PathLeader(
-        scenario.leader_path(),
-        scenario.leader_start,
-        ls.max_speed,
-        math.radians(ls.max_turn_rate_deg),
-        ls.lookahead,
-        ls.goal_tolerance,
-    )
+    leader = VirtualLeader(scenario, formation, getattr(world, "lidar_offset", Pose2D()))
+    scans = ScanRecorder()
     robots = list(world.robots)
     if len(robots) != formation.n:
         raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -115,14 +110,21 @@ def run(
         for k in range(ticks):
             t = k * dt
             states = [r.read() for r in robots]
-            lead = leader.state(t)
+            seen = [_controller_pose(s, scenario.state_source) for s in states]
+            lead = leader.update(t, seen, dt)
+            if leader.fresh and out_dir is not None:
+                frame = ScanFrame(
+                    t, lead.scale, lead.pose, [s.pose for s in seen], [s.scan for s in seen], leader.fused.scan
+                )
+                scans.add(frame)
             desired = formation.desired(lead, t)
-            msgs = [
-                c.observe(_controller_pose(s, scenario.state_source), lead, d)
-                for c, s, d in zip(controllers, states, desired, strict=True)
-            ]
+            msgs = [c.observe(s, lead, d) for c, s, d in zip(controllers, seen, desired, strict=True)]
             inboxes = comm.exchange(msgs)
             cmds = [c.command(inboxes[i]) for i, c in enumerate(controllers)]
+            cmds = [
+                u if s.scan is None else adjust_follower(u, s.scan, lead.scale, limits)
+                for u, s in zip(cmds, seen, strict=True)
+            ]  # follower APF (IV-C.3), last stage before Robot.command()
             for r, u in zip(robots, cmds, strict=True):
                 r.command(u)
             log.t.append(t)
@@ -134,7 +136,7 @@ def run(
             log.faults.append([int(c.fault is not None) for c in controllers])
             if on_tick is not None:
                 on_tick(t, scenario.duration)
-            if leader.reached and _settled(states, desired, ls.goal_tolerance * 2):
+            if leader.reached and _settled(states, desired, scenario.leader.goal_tolerance * 2):
                 success = True
                 break
             leader.advance(dt)
@@ -148,6 +150,7 @@ def run(
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         write_run(out, scenario, log, result_metrics, backend_name, faults)
+        scans.save(out)
     return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
 
 

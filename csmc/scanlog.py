@@ -1,0 +1,95 @@
+"""Per-robot and fused scans of a run at the LiDAR rate: `scans.npz` in the run directory."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from csmc.types import LaserScan, Pose2D
+
+FILE = "scans.npz"
+
+
+@dataclass(frozen=True, eq=False)
+class ScanFrame:
+    """One LiDAR tick: the leader's and robots' poses, each robot's scan and the fused scan."""
+
+    stamp: float
+    scale: float
+    leader: Pose2D
+    poses: list[Pose2D]
+    scans: list[LaserScan | None]
+    fused: LaserScan
+
+
+class ScanRecorder:
+    """Collects frames in memory; `save` writes them as one compressed npz."""
+
+    def __init__(self) -> None:
+        self.frames: list[ScanFrame] = []
+
+    def add(self, frame: ScanFrame) -> None:
+        self.frames.append(frame)
+
+    def save(self, out_dir: Path) -> Path | None:
+        if not self.frames:
+            return None
+        f0 = self.frames[0]
+        n = len(f0.poses)
+        beams = max((len(s.ranges) for fr in self.frames for s in fr.scans if s is not None), default=0)
+        ranges = np.full((len(self.frames), n, beams), np.nan, dtype=np.float32)
+        meta = np.full((len(self.frames), n, 4), np.nan)
+        for k, fr in enumerate(self.frames):
+            for i, s in enumerate(fr.scans):
+                if s is not None:
+                    ranges[k, i, : len(s.ranges)] = s.ranges
+                    meta[k, i] = (s.angle_min, s.angle_increment, s.range_min, s.range_max)
+        fused = f0.fused
+        path = out_dir / FILE
+        np.savez_compressed(
+            path,
+            stamp=np.array([fr.stamp for fr in self.frames]),
+            scale=np.array([fr.scale for fr in self.frames]),
+            leader=np.array([fr.leader.as_tuple() for fr in self.frames]),
+            poses=np.array([[p.as_tuple() for p in fr.poses] for fr in self.frames]),
+            ranges=ranges,
+            scan_meta=meta,
+            fused=np.array([fr.fused.ranges for fr in self.frames], dtype=np.float32),
+            fused_meta=np.array([fused.angle_min, fused.angle_increment, fused.range_min, fused.range_max]),
+        )
+        return path
+
+
+def load_frames(run_dir: str | Path) -> list[ScanFrame]:
+    """Read a run's scans.npz back; a clear error when the run recorded none."""
+    path = Path(run_dir) / FILE
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no recorded scans; expected a run directory written by `csmc run` with a backend that has LiDAR"
+        )
+    d = np.load(path)
+    fa, fi, fmin, fmax = d["fused_meta"].tolist()
+    frames = []
+    for k, stamp in enumerate(d["stamp"].tolist()):
+        scans: list[LaserScan | None] = []
+        for i in range(d["poses"].shape[1]):
+            a0, inc, rmin, rmax = d["scan_meta"][k, i].tolist()
+            scans.append(
+                None
+                if math.isnan(a0)
+                else LaserScan(stamp, f"robot{i}", a0, inc, rmin, rmax, d["ranges"][k, i].astype(float))
+            )
+        frames.append(
+            ScanFrame(
+                stamp,
+                float(d["scale"][k]),
+                Pose2D(*d["leader"][k].tolist()),
+                [Pose2D(*p) for p in d["poses"][k].tolist()],
+                scans,
+                LaserScan(stamp, "leader", fa, fi, fmin, fmax, d["fused"][k].astype(float)),
+            )
+        )
+    return frames
