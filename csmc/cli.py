@@ -58,6 +58,12 @@ def _parser() -> argparse.ArgumentParser:
         default=0.15,
         help="footprint radius for collision counting (m)",
     )
+    i = sub.add_parser("inspect-scan", help="show a run's per-robot and fused scans in the leader frame (Fig. 2)")
+    i.add_argument("run_dir", type=Path, help="a run directory with scans.npz")
+    i.add_argument("--time", type=float, help="sample time (s); default: the moment of the smallest scale s")
+    i.add_argument("--png", type=Path, help="render to this PNG headless (open3d offscreen, else matplotlib)")
+    i.add_argument("--ply", type=Path, help="export the fused cloud (leader frame) as PLY")
+    i.add_argument("--show", action="store_true", help="open the open3d window (needs a display)")
     sub.add_parser("scenarios", help="list the built-in scenarios")
     sub.add_parser("backends", help="list the installed backends")
     return p
@@ -112,6 +118,16 @@ def _metrics(args: argparse.Namespace) -> int:
     return 0
 
 
+def _inspect(args: argparse.Namespace) -> int:
+    from csmc.perception.inspect import inspect
+
+    if args.png is None and args.ply is None and not args.show:
+        raise ValueError("expected at least one of --png FILE, --ply FILE or --show")
+    for line in inspect(args.run_dir, args.time, args.png, args.ply, args.show):
+        print(line)
+    return 0
+
+
 def _scenarios(_: argparse.Namespace) -> int:
     from csmc.scenario import builtin_scenarios, load_scenario
 
@@ -129,10 +145,16 @@ def main(argv: list[str] | None = None) -> int:
     from csmc.scenario import ScenarioError
 
     args = _parser().parse_args(argv)
-    handler = {"run": _run, "metrics": _metrics, "scenarios": _scenarios, "backends": _backends}[args.cmd]
+    handlers = {
+        "run": _run,
+        "metrics": _metrics,
+        "inspect-scan": _inspect,
+        "scenarios": _scenarios,
+        "backends": _backends,
+    }
     try:
-        return handler(args)
-    except (ScenarioError, UnknownBackendError, ValueError, FileNotFoundError) as exc:
+        return handlers[args.cmd](args)
+    except (ScenarioError, UnknownBackendError, ValueError, OSError, RuntimeError) as exc:
         print(f"csmc {args.cmd}: error: {exc}", file=sys.stderr)
         return 2
 

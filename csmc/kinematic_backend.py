@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
 from csmc.kinematics import MecanumGeometry, integrate_twist
 from csmc.scenario import Scenario
-from csmc.types import Pose2D, RobotState, Twist2D, wrap_angle
+from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
+from csmc.worldmap import WorldMap, synthetic_scan
 
 
 class KinematicRobot:
@@ -17,6 +19,7 @@ class KinematicRobot:
 
     def __init__(self, name: str, pose: Pose2D) -> None:
         self.name = name
+        self.scan: LaserScan | None = None
         self.pose = pose.as_tuple()
         self.odom = pose.as_tuple()
         self.twist = (0.0, 0.0, 0.0)
@@ -31,7 +34,7 @@ class KinematicRobot:
         else:
             ox, oy, oth = self.odom
             odometry = Pose2D(ox, oy, wrap_angle(oth))
-        return RobotState(self.name, self.stamp, pose, Twist2D(*self.twist), odometry=odometry)
+        return RobotState(self.name, self.stamp, pose, Twist2D(*self.twist), self.scan, odometry)
 
     def command(self, twist: Twist2D) -> None:
         if not twist.is_finite():
@@ -46,8 +49,10 @@ class KinematicBackend:
     """Commands pass IK with the wheel-speed limit, seeded wheel noise, FK, then a lag of time constant tau.
 
     The lag is integrated exactly over each step; the pose moves by the SE(2) exponential of
-    the step's mean twist. Odometry integrates the achieved twist plus seeded noise. Same seed,
-    same trajectory.
+    the step's mean twist. Odometry integrates the achieved twist plus seeded noise. In a world
+    with obstacles each robot gets an ideal 2D LiDAR at rates.lidar (ray-marched on the map,
+    the other robots as discs, seeded Gaussian range noise); `lidar=False` turns it off.
+    Same seed, same trajectory.
     """
 
     def __init__(
@@ -56,6 +61,7 @@ class KinematicBackend:
         seed: int = 0,
         starts: Sequence[Pose2D] | None = None,
         geometry: MecanumGeometry | None = None,
+        lidar: bool | None = None,
     ) -> None:
         spec = scenario.robot
         self.geometry = geometry or MecanumGeometry()
@@ -66,7 +72,15 @@ class KinematicBackend:
         starts = list(starts) if starts is not None else scenario.follower_starts()
         self.robots = [KinematicRobot(f"follower{i}", p) for i, p in enumerate(starts)]
         self._rng = np.random.default_rng([seed, 2])
+        self._scan_rng = np.random.default_rng([seed, 3])
         self._t = 0.0
+        self.world = WorldMap(scenario.map)
+        self.lidar = (not self.world.empty) if lidar is None else lidar
+        self.lidar_period = 1.0 / scenario.rates.lidar
+        self.lidar_noise = spec.lidar_noise
+        self.footprint = spec.footprint_radius
+        self._next_scan = 0.0
+        self._scan()
 
     def now(self) -> float:
         return self._t
@@ -94,6 +108,21 @@ class KinematicBackend:
                 r.odom = integrate_twist(*r.odom, ax + nx, ay + ny, aw + nw, dt)
             r.stamp = self._t + dt
         self._t += dt
+        self._scan()
+
+    def _scan(self) -> None:
+        """Fresh scans for every robot once a LiDAR period has passed."""
+        if not self.lidar or self._t + 1e-9 < self._next_scan:
+            return
+        self._next_scan += self.lidar_period
+        centres = np.array([r.pose[:2] for r in self.robots])
+        for i, r in enumerate(self.robots):
+            world = self.world.with_discs(np.delete(centres, i, axis=0), self.footprint)
+            scan = synthetic_scan(world, Pose2D(*r.pose), self._t)
+            if self.lidar_noise:
+                ranges = scan.ranges + self._scan_rng.normal(0.0, self.lidar_noise, len(scan.ranges))
+                scan = replace(scan, ranges=ranges)
+            r.scan = scan
 
     def close(self) -> None:
         for r in self.robots:

@@ -98,8 +98,9 @@ def run(
         gains["c"] = tuple(gains["c"])
     controllers = make_controllers(scenario.controller, topology, limits, dt, gains)
     comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
-    leader = VirtualLeader(scenario, formation, getattr(world, "lidar_offset", Pose2D()))
-    scans = ScanRecorder()
+    lidar_offset = getattr(world, "lidar_offset", Pose2D())
+    leader = VirtualLeader(scenario, formation, lidar_offset)
+    scans = ScanRecorder(lidar_offset)
     robots = list(world.robots)
     if len(robots) != formation.n:
         raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -113,10 +114,9 @@ def run(
             seen = [_controller_pose(s, scenario.state_source) for s in states]
             lead = leader.update(t, seen, dt)
             if leader.fresh and out_dir is not None:
-                frame = ScanFrame(
-                    t, lead.scale, lead.pose, [s.pose for s in seen], [s.scan for s in seen], leader.fused.scan
-                )
-                scans.add(frame)
+                fused = leader.fused
+                poses, raw = [s.pose for s in seen], [s.scan for s in seen]
+                scans.add(ScanFrame(t, lead.scale, lead.pose, poses, raw, fused.scan, fused.points))
             desired = formation.desired(lead, t)
             msgs = [c.observe(s, lead, d) for c, s, d in zip(controllers, seen, desired, strict=True)]
             inboxes = comm.exchange(msgs)

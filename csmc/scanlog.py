@@ -23,13 +23,18 @@ class ScanFrame:
     poses: list[Pose2D]
     scans: list[LaserScan | None]
     fused: LaserScan
+    cloud: np.ndarray
 
 
 class ScanRecorder:
-    """Collects frames in memory; `save` writes them as one compressed npz."""
+    """Collects frames in memory; `save` writes them as one compressed npz.
 
-    def __init__(self) -> None:
+    `sensor_offset` is the LiDAR's pose in the robot's base frame, needed to project the raw scans.
+    """
+
+    def __init__(self, sensor_offset: Pose2D | None = None) -> None:
         self.frames: list[ScanFrame] = []
+        self.sensor_offset = sensor_offset or Pose2D()
 
     def add(self, frame: ScanFrame) -> None:
         self.frames.append(frame)
@@ -59,12 +64,15 @@ class ScanRecorder:
             scan_meta=meta,
             fused=np.array([fr.fused.ranges for fr in self.frames], dtype=np.float32),
             fused_meta=np.array([fused.angle_min, fused.angle_increment, fused.range_min, fused.range_max]),
+            cloud=np.concatenate([fr.cloud.reshape(-1, 2) for fr in self.frames]),
+            cloud_index=np.cumsum([0] + [len(fr.cloud) for fr in self.frames]),
+            sensor_offset=np.array(self.sensor_offset.as_tuple()),
         )
         return path
 
 
-def load_frames(run_dir: str | Path) -> list[ScanFrame]:
-    """Read a run's scans.npz back; a clear error when the run recorded none."""
+def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
+    """Read a run's scans.npz back, with the sensor offset; a clear error when the run recorded none."""
     path = Path(run_dir) / FILE
     if not path.is_file():
         raise FileNotFoundError(
@@ -90,6 +98,7 @@ def load_frames(run_dir: str | Path) -> list[ScanFrame]:
                 [Pose2D(*p) for p in d["poses"][k].tolist()],
                 scans,
                 LaserScan(stamp, "leader", fa, fi, fmin, fmax, d["fused"][k].astype(float)),
+                d["cloud"][d["cloud_index"][k] : d["cloud_index"][k + 1]],
             )
         )
-    return frames
+    return frames, Pose2D(*d["sensor_offset"].tolist())

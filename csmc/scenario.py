@@ -157,6 +157,7 @@ class RobotSpec(_Strict):
     velocity_lag: NonNegative = 0.1
     actuator_noise: NonNegative = 0.0
     odometry_noise: NonNegative = 0.0
+    lidar_noise: NonNegative = 0.01
 
 
 class StartSpec(_Strict):

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from csmc.scenario import MapSpec
+from csmc.types import LaserScan, Pose2D
 
 
 class WorldMap:
@@ -54,3 +55,37 @@ class WorldMap:
             d = np.hypot(flat[:, None, 0] - self.discs[:, 0], flat[:, None, 1] - self.discs[:, 1]) - self.discs[:, 2]
             best = np.minimum(best, d.min(axis=1))
         return best.reshape(p.shape[:-1])
+
+    def with_discs(self, centres: np.ndarray, radius: float) -> WorldMap:
+        """The same world plus discs of one radius (other robots, seen by a robot's LiDAR)."""
+        out = WorldMap(None)
+        out.rects = self.rects
+        extra = np.column_stack((np.asarray(centres, dtype=float).reshape(-1, 2), np.full(len(centres), radius)))
+        out.discs = np.vstack((self.discs, extra))
+        return out
+
+    def raycast(
+        self, origin: tuple[float, float], angles: np.ndarray, max_range: float, tol: float = 1e-4
+    ) -> np.ndarray:
+        """Ranges along world-frame beam angles by sphere tracing the signed distance; +inf without a hit."""
+        a = np.asarray(angles, dtype=float)
+        u = np.column_stack((np.cos(a), np.sin(a)))
+        t, hit = np.zeros(len(a)), np.zeros(len(a), dtype=bool)
+        o = np.asarray(origin, dtype=float)
+        for _ in range(100):
+            act = ~hit & (t < max_range)
+            if not act.any():
+                break
+            d = self.distance(o + t[act, None] * u[act])
+            t[act] += d
+            hit[np.flatnonzero(act)[d < tol]] = True
+        return np.where(hit & (t <= max_range), t, np.inf)
+
+
+def synthetic_scan(
+    world: WorldMap, pose: Pose2D, stamp: float = 0.0, beams: int = 360, range_min: float = 0.05, range_max: float = 8.0
+) -> LaserScan:
+    """A noiseless planar scan from `pose` (beam 0 at -pi in the sensor frame), REP-117 conventions."""
+    a = -math.pi + 2.0 * math.pi * np.arange(beams) / beams
+    r = world.raycast((pose.x, pose.y), a + pose.theta, range_max)
+    return LaserScan(stamp, "lidar", -math.pi, 2.0 * math.pi / beams, range_min, range_max, r)

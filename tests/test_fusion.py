@@ -19,26 +19,15 @@ from csmc.perception.fusion import (
 )
 from csmc.scenario import MapSpec
 from csmc.types import LaserScan, Pose2D
-from csmc.worldmap import WorldMap
+from csmc.worldmap import WorldMap, synthetic_scan
 
 N_BEAMS = 360
 FOOTPRINT = 0.15
 
 
 def raycast(spec: dict, pose: Pose2D, n: int = N_BEAMS, range_max: float = 8.0) -> LaserScan:
-    """A noiseless scan from `pose` by sphere tracing the map's signed distance (beam 0 at -pi)."""
-    world = WorldMap(MapSpec.model_validate(spec))
-    a = -math.pi + 2.0 * math.pi * np.arange(n) / n
-    u = np.column_stack((np.cos(a + pose.theta), np.sin(a + pose.theta)))
-    t, hit = np.zeros(n), np.zeros(n, dtype=bool)
-    for _ in range(200):
-        act = ~hit & (t < range_max)
-        if not act.any():
-            break
-        d = world.distance(np.array([pose.x, pose.y]) + t[act, None] * u[act])
-        t[act] += d
-        hit[np.flatnonzero(act)[d < 1e-5]] = True
-    return LaserScan(0.0, "lidar", -math.pi, 2.0 * math.pi / n, 0.05, range_max, np.where(hit, t, np.inf))
+    """A noiseless scan from `pose` (beam 0 at -pi)."""
+    return synthetic_scan(WorldMap(MapSpec.model_validate(spec)), pose, beams=n, range_max=range_max)
 
 
 def formation_scans(spec: dict, poses: list[Pose2D]) -> list[LaserScan]:

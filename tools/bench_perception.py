@@ -23,25 +23,10 @@ from csmc.perception.scaling import AdaptiveScaling, ScalingConfig
 from csmc.planning import grid_path, occupancy_grid, plan_path
 from csmc.scenario import MapSpec
 from csmc.types import LaserScan, Pose2D
-from csmc.worldmap import WorldMap
+from csmc.worldmap import WorldMap, synthetic_scan
 
 FOOTPRINT = 0.15
 RADIUS = 0.6
-
-
-def raycast(world: WorldMap, pose: Pose2D, n: int = 360, range_max: float = 8.0) -> LaserScan:
-    """A noiseless scan by sphere tracing the map's signed distance (beam 0 at -pi)."""
-    a = -math.pi + 2.0 * math.pi * np.arange(n) / n
-    u = np.column_stack((np.cos(a + pose.theta), np.sin(a + pose.theta)))
-    t, hit = np.zeros(n), np.zeros(n, dtype=bool)
-    for _ in range(100):
-        act = ~hit & (t < range_max)
-        if not act.any():
-            break
-        d = world.distance(np.array([pose.x, pose.y]) + t[act, None] * u[act])
-        t[act] += d
-        hit[np.flatnonzero(act)[d < 1e-4]] = True
-    return LaserScan(0.0, "lidar", -math.pi, 2.0 * math.pi / n, 0.05, range_max, np.where(hit, t, np.inf))
 
 
 def formation_scans(spec: dict, poses: list[Pose2D]) -> list[LaserScan]:
@@ -50,7 +35,7 @@ def formation_scans(spec: dict, poses: list[Pose2D]) -> list[LaserScan]:
     for i, p in enumerate(poses):
         others = [{"center": [q.x, q.y], "radius": FOOTPRINT} for j, q in enumerate(poses) if j != i]
         world = WorldMap(MapSpec.model_validate({**spec, "cylinders": spec.get("cylinders", []) + others}))
-        out.append(raycast(world, p))
+        out.append(synthetic_scan(world, p))
     return out
 
 

@@ -1,0 +1,167 @@
+"""`csmc inspect-scan`: a run's per-robot and fused scans in the leader frame, coloured as in Fig. 2."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from csmc.perception.fusion import project_scans, scan_points
+from csmc.scanlog import ScanFrame, load_frames
+
+# Fig. 2: robot 1 blue, robot 2 green, robot 3 red; more robots continue the palette.
+ROBOT_COLOURS = (
+    (0.15, 0.35, 1.0),
+    (0.1, 0.85, 0.2),
+    (1.0, 0.15, 0.1),
+    (1.0, 0.6, 0.0),
+    (0.7, 0.2, 0.9),
+    (0.0, 0.8, 0.8),
+)
+FUSED_COLOUR = (1.0, 1.0, 1.0)
+BACKGROUND = (0.0, 0.0, 0.0, 1.0)
+
+
+@dataclass(frozen=True, eq=False)
+class SceneCloud:
+    """What one inspection shows, all in the leader frame: robots' returns, fused cloud, robot positions."""
+
+    stamp: float
+    scale: float
+    robot_points: list[np.ndarray]
+    fused_points: np.ndarray
+    robots: np.ndarray
+
+
+def pick_frame(frames: list[ScanFrame], time: float | None) -> ScanFrame:
+    """The frame nearest `time`, or without one the tightest moment of the run (smallest s)."""
+    if time is None:
+        return min(frames, key=lambda f: f.scale)
+    return min(frames, key=lambda f: abs(f.stamp - time))
+
+
+def scene(run_dir: str | Path, time: float | None = None) -> SceneCloud:
+    frames, offset = load_frames(run_dir)
+    f = pick_frame(frames, time)
+    robot_points = project_scans(f.scans, f.poses, f.leader, offset)
+    c, s = np.cos(f.leader.theta), np.sin(f.leader.theta)
+    rel = np.array([[p.x - f.leader.x, p.y - f.leader.y] for p in f.poses]) @ np.array([[c, -s], [s, c]])
+    fused = f.cloud if len(f.cloud) else scan_points(f.fused)
+    return SceneCloud(f.stamp, f.scale, robot_points, np.asarray(fused), rel)
+
+
+def _cloud(points: np.ndarray, colour: tuple[float, float, float], z: float = 0.0) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack((points, np.full(len(points), z)))))
+    pc.paint_uniform_color(colour)
+    return pc
+
+
+def _marker(xy: np.ndarray, colour: tuple[float, float, float], radius: float = 0.15) -> o3d.geometry.LineSet:
+    a = np.linspace(0, 2 * np.pi, 25)
+    pts = np.column_stack((xy[0] + radius * np.cos(a), xy[1] + radius * np.sin(a), np.zeros_like(a)))
+    lines = np.column_stack((np.arange(24), np.arange(1, 25)))
+    ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(pts), o3d.utility.Vector2iVector(lines))
+    ls.paint_uniform_color(colour)
+    return ls
+
+
+def geometries(sc: SceneCloud) -> list[tuple[str, o3d.geometry.Geometry]]:
+    """Robots' returns slightly below the fused cloud, so the white fused scan stays on top."""
+    out: list[tuple[str, o3d.geometry.Geometry]] = []
+    for i, pts in enumerate(sc.robot_points):
+        colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
+        out.append((f"robot{i + 1}", _cloud(pts, colour, -0.01)))
+        out.append((f"robot{i + 1}_body", _marker(sc.robots[i], colour)))
+    out.append(("fused", _cloud(sc.fused_points, FUSED_COLOUR, 0.01)))
+    out.append(("leader", _marker(np.zeros(2), (0.6, 0.6, 0.6), 0.08)))
+    return out
+
+
+def offscreen_available() -> bool:
+    """Probe open3d's offscreen renderer in a child process: without a Vulkan device it may abort."""
+    probe = "from open3d.visualization import rendering; rendering.OffscreenRenderer(8, 8).render_to_image()"
+    try:
+        return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def _extent(sc: SceneCloud) -> tuple[np.ndarray, float]:
+    pts = np.vstack([*sc.robot_points, sc.fused_points, sc.robots, np.zeros((1, 2))])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return (lo + hi) / 2, float(max(hi - lo) / 2 + 0.5)
+
+
+def render_open3d(sc: SceneCloud, png: Path, size: tuple[int, int] = (1280, 960)) -> None:
+    from open3d.visualization import rendering
+
+    r = rendering.OffscreenRenderer(*size)
+    r.scene.set_background(BACKGROUND)
+    points = rendering.MaterialRecord()
+    points.shader, points.point_size = "defaultUnlit", 4.0
+    lines = rendering.MaterialRecord()
+    lines.shader, lines.line_width = "unlitLine", 2.0
+    for name, g in geometries(sc):
+        r.scene.add_geometry(name, g, lines if isinstance(g, o3d.geometry.LineSet) else points)
+    centre, half = _extent(sc)
+    r.scene.camera.set_projection(
+        rendering.Camera.Projection.Ortho, -half * size[0] / size[1], half * size[0] / size[1], -half, half, 0.1, 100.0
+    )
+    r.scene.camera.look_at([*centre, 0.0], [*centre, 20.0], [1.0, 0.0, 0.0])
+    o3d.io.write_image(str(png), r.render_to_image())
+
+
+def render_matplotlib(sc: SceneCloud, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 6), facecolor="black")
+    ax.set_facecolor("black")
+    for i, pts in enumerate(sc.robot_points):
+        colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
+        ax.scatter(pts[:, 1], pts[:, 0], s=4, color=colour, label=f"robot {i + 1}")
+        ax.add_patch(plt.Circle((sc.robots[i, 1], sc.robots[i, 0]), 0.15, fill=False, color=colour))
+    ax.scatter(sc.fused_points[:, 1], sc.fused_points[:, 0], s=3, color=FUSED_COLOUR, label="fused")
+    ax.set_aspect("equal")
+    ax.invert_xaxis()
+    ax.set_title(f"t = {sc.stamp:.2f} s, s = {sc.scale:.3f} (leader frame, x up)", color="white")
+    ax.legend(facecolor="black", labelcolor="white")
+    fig.savefig(png, dpi=120, facecolor="black")
+    plt.close(fig)
+
+
+def write_ply(sc: SceneCloud, ply: Path) -> None:
+    if not o3d.io.write_point_cloud(str(ply), _cloud(sc.fused_points, FUSED_COLOUR)):
+        raise OSError(f"{ply}: open3d could not write the point cloud")
+
+
+def show(sc: SceneCloud) -> None:
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        raise RuntimeError("--show needs a display (DISPLAY or WAYLAND_DISPLAY); use --png for a headless image")
+    o3d.visualization.draw_geometries([g for _, g in geometries(sc)], window_name=f"fused scan, t = {sc.stamp:.2f} s")
+
+
+def inspect(run_dir: Path, time: float | None, png: Path | None, ply: Path | None, show_window: bool) -> list[str]:
+    """Do what was asked; return the lines to print."""
+    sc = scene(run_dir, time)
+    said = [f"frame t = {sc.stamp:.2f} s, scale s = {sc.scale:.3f}, {len(sc.fused_points)} fused points"]
+    if png is not None:
+        if offscreen_available():
+            render_open3d(sc, png)
+            said.append(f"wrote {png} (open3d offscreen renderer)")
+        else:
+            render_matplotlib(sc, png)
+            said.append(f"wrote {png} with matplotlib: no Vulkan device for open3d's offscreen renderer here")
+    if ply is not None:
+        write_ply(sc, ply)
+        said.append(f"wrote {ply} ({len(sc.fused_points)} points, leader frame, z = 0)")
+    if show_window:
+        show(sc)
+    return said
