@@ -78,7 +78,8 @@ def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
         raise FileNotFoundError(
             f"{path}: no recorded scans; expected a run directory written by `csmc run` with a backend that has LiDAR"
         )
-    d = np.load(path)
+    with np.load(path) as npz:
+        d = {k: npz[k] for k in npz.files}  # an NpzFile decompresses on every access
     fa, fi, fmin, fmax = d["fused_meta"].tolist()
     frames = []
     for k, stamp in enumerate(d["stamp"].tolist()):

@@ -71,7 +71,7 @@ def _marker(xy: np.ndarray, colour: tuple[float, float, float], radius: float = 
 
 
 def geometries(sc: SceneCloud) -> list[tuple[str, o3d.geometry.Geometry]]:
-    """Robots' returns slightly below the fused cloud, so the white fused scan stays on top."""
+    """Robots' returns below the fused cloud: drawn larger, their colours ring the white fused points."""
     out: list[tuple[str, o3d.geometry.Geometry]] = []
     for i, pts in enumerate(sc.robot_points):
         colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
@@ -103,11 +103,14 @@ def render_open3d(sc: SceneCloud, png: Path, size: tuple[int, int] = (1280, 960)
     r = rendering.OffscreenRenderer(*size)
     r.scene.set_background(BACKGROUND)
     points = rendering.MaterialRecord()
-    points.shader, points.point_size = "defaultUnlit", 4.0
+    points.shader, points.point_size = "defaultUnlit", 7.0
+    fused = rendering.MaterialRecord()
+    fused.shader, fused.point_size = "defaultUnlit", 3.0
     lines = rendering.MaterialRecord()
     lines.shader, lines.line_width = "unlitLine", 2.0
     for name, g in geometries(sc):
-        r.scene.add_geometry(name, g, lines if isinstance(g, o3d.geometry.LineSet) else points)
+        material = lines if isinstance(g, o3d.geometry.LineSet) else fused if name == "fused" else points
+        r.scene.add_geometry(name, g, material)
     centre, half = _extent(sc)
     r.scene.camera.set_projection(
         rendering.Camera.Projection.Ortho, -half * size[0] / size[1], half * size[0] / size[1], -half, half, 0.1, 100.0
@@ -126,9 +129,9 @@ def render_matplotlib(sc: SceneCloud, png: Path) -> None:
     ax.set_facecolor("black")
     for i, pts in enumerate(sc.robot_points):
         colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
-        ax.scatter(pts[:, 1], pts[:, 0], s=4, color=colour, label=f"robot {i + 1}")
+        ax.scatter(pts[:, 1], pts[:, 0], s=14, color=colour, label=f"robot {i + 1}")
         ax.add_patch(plt.Circle((sc.robots[i, 1], sc.robots[i, 0]), 0.15, fill=False, color=colour))
-    ax.scatter(sc.fused_points[:, 1], sc.fused_points[:, 0], s=3, color=FUSED_COLOUR, label="fused")
+    ax.scatter(sc.fused_points[:, 1], sc.fused_points[:, 0], s=2, color=FUSED_COLOUR, label="fused")
     ax.set_aspect("equal")
     ax.invert_xaxis()
     ax.set_title(f"t = {sc.stamp:.2f} s, s = {sc.scale:.3f} (leader frame, x up)", color="white")

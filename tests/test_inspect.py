@@ -1,0 +1,88 @@
+"""`csmc inspect-scan`: scans recorded by a run, rendered as in Fig. 2, exported as PLY."""
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from csmc.cli import main
+from csmc.perception import inspect as insp
+from csmc.runner import run
+from csmc.scanlog import load_frames
+from tests.conftest import make_scenario
+
+WALLS = {
+    "bounds": [[-2, -3], [22, 3]],
+    "walls": [{"from": [-1, 0.9], "to": [21, 0.9]}, {"from": [-1, -0.9], "to": [21, -0.9]}],
+}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scanrun")
+    scenario = make_scenario(map=WALLS, duration=4, start={})
+    run(scenario, "kinematic", out)
+    return out
+
+
+def test_run_records_scans_at_the_lidar_rate(run_dir):
+    frames, offset = load_frames(run_dir)
+    stamps = np.array([f.stamp for f in frames])
+    assert len(frames) == 40 and np.allclose(np.diff(stamps), 0.1)
+    f = frames[10]
+    assert len(f.scans) == 3 and all(len(s.ranges) == 360 for s in f.scans)
+    assert np.isfinite(f.fused.ranges).any() and f.fused.frame == "leader"
+    assert offset.as_tuple() == (0.0, 0.0, 0.0)
+
+
+def _colour_pixels(png):
+    """Pixels by hue: renderers tone-map, so classify by the dominant channel, not exact values."""
+    img = np.asarray(o3d.io.read_image(str(png))).astype(int)[..., :3]
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return {
+        "blue": int(((b > r + 50) & (b > g + 20)).sum()),
+        "green": int(((g > r + 50) & (g > b + 50)).sum()),
+        "red": int(((r > g + 80) & (r > b + 80)).sum()),
+        "white": int(((img.min(axis=-1) > 190) & (img.max(axis=-1) - img.min(axis=-1) < 30)).sum()),
+    }
+
+
+@pytest.mark.parametrize("renderer", ["open3d", "matplotlib"])
+def test_png_shows_each_robot_in_its_colour_and_the_fused_scan(run_dir, tmp_path, monkeypatch, renderer):
+    if renderer == "open3d" and not insp.offscreen_available():
+        pytest.skip("no Vulkan device for open3d's offscreen renderer on this machine")
+    if renderer == "matplotlib":
+        monkeypatch.setattr(insp, "offscreen_available", lambda: False)
+    png = tmp_path / "scan.png"
+    said = insp.inspect(run_dir, 2.0, png, None, False)
+    assert renderer in said[-1] and said[0].startswith("frame t = 2.00 s")
+    pixels = _colour_pixels(png)
+    assert all(n > 20 for n in pixels.values()), pixels
+
+
+def test_ply_holds_the_fused_cloud_in_the_leader_frame(run_dir, tmp_path):
+    ply = tmp_path / "fused.ply"
+    insp.inspect(run_dir, 2.0, None, ply, False)
+    pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
+    frames, _ = load_frames(run_dir)
+    frame = insp.pick_frame(frames, 2.0)
+    np.testing.assert_allclose(pts[:, :2], frame.cloud, atol=1e-6)
+    lateral = np.abs(pts[:, 1])
+    assert np.all(np.abs(lateral - 0.85) < 0.05)  # both walls' faces, 0.85 m either side of the leader
+
+
+def test_default_frame_is_the_tightest_and_errors_are_clear(run_dir, tmp_path, capsys):
+    frames, _ = load_frames(run_dir)
+    assert insp.pick_frame(frames, None).scale == min(f.scale for f in frames)
+    assert main(["inspect-scan", str(tmp_path)]) == 2
+    assert "expected at least one of --png" in capsys.readouterr().err
+    assert main(["inspect-scan", str(tmp_path), "--png", str(tmp_path / "x.png")]) == 2
+    assert "no recorded scans" in capsys.readouterr().err
+    monkeypatch_env = {"DISPLAY": "", "WAYLAND_DISPLAY": ""}
+    import os
+
+    old = {k: os.environ.pop(k, None) for k in monkeypatch_env}
+    try:
+        assert main(["inspect-scan", str(run_dir), "--show"]) == 2
+        assert "needs a display" in capsys.readouterr().err
+    finally:
+        os.environ.update({k: v for k, v in old.items() if v is not None})
