@@ -108,6 +108,16 @@ class PathLeader:
         self._update_velocity()
 
 
+def leader_path(scenario: Scenario) -> list[tuple[float, float]]:
+    """The leader's polyline: the scenario's waypoints, else a path planned on its map, else straight to the goal.
+
+    Planning runs before anything moves, so an unreachable goal is an error before the run starts.
+    """
+    if scenario.leader.waypoints or scenario.map is None:
+        return scenario.leader_path()
+    return plan_for_scenario(scenario)
+
+
 class VirtualLeader:
     """Navigation, fused-scan scaling (Eq. 28) and the leader's APF, giving the LeaderState broadcast.
 
@@ -116,12 +126,15 @@ class VirtualLeader:
     by s) to the navigation velocity, and moves holonomically with the result.
     """
 
-    def __init__(self, scenario: Scenario, formation: Formation, sensor_offset: Pose2D | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        formation: Formation,
+        path: Sequence[tuple[float, float]] | None = None,
+        sensor_offset: Pose2D | None = None,
+    ) -> None:
         ls = scenario.leader
-        if ls.waypoints or scenario.map is None:
-            path = scenario.leader_path()
-        else:
-            path = plan_for_scenario(scenario)
+        path = leader_path(scenario) if path is None else path
         self.path = path
         self.nav = PathLeader(
             path,

@@ -16,13 +16,13 @@ from csmc import metrics as metrics_mod
 from csmc.comm import Comm
 from csmc.controllers import CommandLimits, FollowerController, make_controllers
 from csmc.kinematics import MecanumGeometry
-from csmc.leader import VirtualLeader
+from csmc.leader import VirtualLeader, leader_path
 from csmc.perception import adjust_follower
 from csmc.robot import Backend, create_backend
 from csmc.scanlog import ScanFrame, ScanRecorder
 from csmc.scenario import Scenario
 from csmc.types import Pose2D, RobotState
-from csmc.worldmap import WorldMap
+from csmc.worldmap import WorldMap, check_starts
 
 COLUMNS = (
     "t", "robot", "x", "y", "theta", "x_d", "y_d", "theta_d", "scale",
@@ -80,6 +80,8 @@ def run(
     formation = scenario.build_formation()
     topology = scenario.build_topology(formation.n)
     dt = 1.0 / scenario.rates.control
+    path = leader_path(scenario)
+    check_starts(WorldMap(scenario.map), scenario.follower_starts(), scenario.robot.footprint_radius, scenario.name)
     world = (
         backend
         if not isinstance(backend, str)
@@ -99,7 +101,7 @@ def run(
     controllers = make_controllers(scenario.controller, topology, limits, dt, gains)
     comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
     lidar_offset = getattr(world, "lidar_offset", Pose2D())
-    leader = VirtualLeader(scenario, formation, lidar_offset)
+    leader = VirtualLeader(scenario, formation, path, lidar_offset)
     scans = ScanRecorder(lidar_offset)
     robots = list(world.robots)
     if len(robots) != formation.n:

@@ -16,7 +16,13 @@ class WorldMap:
     def __init__(self, spec: MapSpec | None) -> None:
         rects = []
         discs = []
+        self.labels: list[str] = []
         if spec is not None:
+            self.labels = [
+                *(f"map.walls[{k}] from {list(w.start)} to {list(w.to)}" for k, w in enumerate(spec.walls)),
+                *(f"map.boxes[{k}] at {list(b.center)}" for k, b in enumerate(spec.boxes)),
+                *(f"map.cylinders[{k}] at {list(c.center)}" for k, c in enumerate(spec.cylinders)),
+            ]
             for w in spec.walls:
                 (x0, y0), (x1, y1) = w.start, w.to
                 rects.append(
@@ -38,28 +44,36 @@ class WorldMap:
     def empty(self) -> bool:
         return len(self.rects) == 0 and len(self.discs) == 0
 
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (m) from each point (K, 2) to each obstacle (K, rects + discs), labels' order."""
+        flat = np.asarray(points, dtype=float).reshape(-1, 2)
+        cx, cy, hx, hy, yaw = (self.rects[:, k] for k in range(5))
+        dx, dy = flat[:, None, 0] - cx, flat[:, None, 1] - cy
+        c, s = np.cos(yaw), np.sin(yaw)
+        lx, ly = np.abs(c * dx + s * dy) - hx, np.abs(-s * dx + c * dy) - hy
+        rect = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0)) + np.minimum(np.maximum(lx, ly), 0)
+        disc = np.hypot(flat[:, None, 0] - self.discs[:, 0], flat[:, None, 1] - self.discs[:, 1]) - self.discs[:, 2]
+        return np.hstack((rect, disc))
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m) from each point (..., 2) to the nearest obstacle; inf with none."""
         p = np.asarray(points, dtype=float)
-        flat = p.reshape(-1, 2)
-        best = np.full(len(flat), np.inf)
-        if len(self.rects):
-            cx, cy, hx, hy, yaw = (self.rects[:, k] for k in range(5))
-            dx, dy = flat[:, None, 0] - cx, flat[:, None, 1] - cy
-            c, s = np.cos(yaw), np.sin(yaw)
-            lx, ly = np.abs(c * dx + s * dy) - hx, np.abs(-s * dx + c * dy) - hy
-            outside = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0))
-            inside = np.minimum(np.maximum(lx, ly), 0)
-            best = np.minimum(best, (outside + inside).min(axis=1))
-        if len(self.discs):
-            d = np.hypot(flat[:, None, 0] - self.discs[:, 0], flat[:, None, 1] - self.discs[:, 1]) - self.discs[:, 2]
-            best = np.minimum(best, d.min(axis=1))
-        return best.reshape(p.shape[:-1])
+        if self.empty:
+            return np.full(p.shape[:-1], np.inf)
+        return self.distances(p).min(axis=1).reshape(p.shape[:-1])
+
+    def nearest(self, point: tuple[float, float]) -> tuple[float, str]:
+        """The signed distance to the nearest obstacle and that obstacle's label."""
+        if self.empty:
+            return math.inf, "no obstacle"
+        d = self.distances(np.array([point]))[0]
+        k = int(np.argmin(d))
+        return float(d[k]), self.labels[k] if k < len(self.labels) else f"robot disc {k - len(self.labels)}"
 
     def with_discs(self, centres: np.ndarray, radius: float) -> WorldMap:
         """The same world plus discs of one radius (other robots, seen by a robot's LiDAR)."""
         out = WorldMap(None)
-        out.rects = self.rects
+        out.rects, out.labels = self.rects, self.labels
         extra = np.column_stack((np.asarray(centres, dtype=float).reshape(-1, 2), np.full(len(centres), radius)))
         out.discs = np.vstack((self.discs, extra))
         return out
@@ -89,3 +103,19 @@ def synthetic_scan(
     a = -math.pi + 2.0 * math.pi * np.arange(beams) / beams
     r = world.raycast((pose.x, pose.y), a + pose.theta, range_max)
     return LaserScan(stamp, "lidar", -math.pi, 2.0 * math.pi / beams, range_min, range_max, r)
+
+
+class StartBlockedError(ValueError):
+    """A robot's start pose overlaps an obstacle of the scenario map."""
+
+
+def check_starts(world: WorldMap, starts: list[Pose2D], footprint: float, source: str) -> None:
+    """Refuse start poses whose footprint touches an obstacle, naming the robot and the obstacle."""
+    for i, p in enumerate(starts):
+        d, label = world.nearest((p.x, p.y))
+        if d < footprint:
+            raise StartBlockedError(
+                f"{source}: follower {i} starts at ({p.x:.2f}, {p.y:.2f}) with {d - footprint:+.2f} m clearance "
+                f"to {label}; expected its {footprint} m footprint clear of every obstacle: move leader.start, "
+                "shrink the formation or move the obstacle"
+            )
