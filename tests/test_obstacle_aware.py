@@ -1,5 +1,6 @@
 """The obstacle-aware layer in closed loop: scaling, APF and planning pass corridors without collisions."""
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -16,33 +17,29 @@ SCENARIOS = ["corridor", "sparse-dense", str(TURN)]
 BACKENDS = [b for b in ("kinematic", "pybullet") if b in available_backends()]
 
 
-@pytest.fixture(
-    scope="module", params=[(s, b) for b in BACKENDS for s in SCENARIOS], ids=lambda p: f"{Path(p[0]).stem}-{p[1]}"
-)
-def result(request):
-    scenario, backend = request.param
-    return run(load_scenario(scenario), backend), scenario, backend
+@functools.cache
+def _run(scenario: str, backend: str):
+    return run(load_scenario(scenario), backend)
 
 
-def test_passes_without_collisions_and_reaches_the_goal(result):
-    r, _, _ = result
-    assert r.metrics.collisions == 0, r.metrics
-    assert r.metrics.success, r.metrics
-    assert r.metrics.min_clearance > 0
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("scenario", SCENARIOS, ids=lambda s: Path(s).stem)
+def test_passes_without_collisions_and_reaches_the_goal(scenario, backend):
+    m = _run(scenario, backend).metrics
+    assert m.collisions == 0, m
+    assert m.success, m
+    assert m.min_clearance > 0, m
 
 
-def test_formation_shrinks_in_the_corridor_and_recovers(result):
-    r, scenario, _ = result
-    if scenario != "corridor":
-        pytest.skip("the corridor's geometry is the one with known numbers")
-    a = r.log.arrays()
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_formation_shrinks_in_the_corridor_and_recovers(backend):
+    a = _run("corridor", backend).log.arrays()
     leader_x = a["targets"][:, :, 0].mean(axis=1)
     scale = a["scale"]
     inside = (leader_x > 6) & (leader_x < 12)  # well inside the 1.4 m corridor (x from 4 to 14)
     assert scale[inside].max() <= 0.7
     assert scale[-1] == pytest.approx(1.0)
-    dt = np.diff(a["t"])
-    assert np.all(np.abs(np.diff(scale)) <= 0.3 * dt + 1e-9)  # never faster than the rate limit
+    assert np.all(np.abs(np.diff(scale)) <= 0.3 * np.diff(a["t"]) + 1e-9)  # never faster than the rate limit
 
 
 def test_unreachable_goal_is_refused_before_the_run(tmp_path):
