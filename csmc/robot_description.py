@@ -1,0 +1,149 @@
+"""Wheel geometry from the robot's URDF (yourdfpy): one source of truth for the sim and the hardware."""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from csmc.kinematics import WHEELS, MecanumGeometry
+
+URDF_NAME = "mecanum.urdf"
+
+
+def default_urdf_path() -> Path:
+    """The packaged robot: urdf/mecanum.urdf of the source tree that csmc runs from (pip install -e .)."""
+    path = Path(__file__).resolve().parent.parent / "urdf" / URDF_NAME
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: the robot description is missing; expected urdf/{URDF_NAME} next to the csmc package "
+            "(install from a source checkout with `pip install -e .`, or pass urdf_path)"
+        )
+    return path
+
+
+@dataclass(frozen=True)
+class WheelHull:
+    """A wheel's roller hull seen from its hub: radius below the axle over one turn of the wheel."""
+
+    angles: np.ndarray
+    radius: np.ndarray
+
+    @property
+    def effective_radius(self) -> float:
+        """Mean contact radius over a turn: what the hub's angle turns into distance rolled."""
+        return float(self.radius.mean())
+
+    @property
+    def ripple(self) -> float:
+        """Peak-to-peak out-of-roundness (m): the base height ripple a rigid ground would show."""
+        return float(self.radius.max() - self.radius.min())
+
+
+def _origin(joint) -> np.ndarray:
+    return np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
+
+
+def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
+    """A roller's capsule (segment ends and radius, in the link frame) from its collision elements.
+
+    A roller is written either as one cylinder (its segment) and a sphere at each end, or as
+    spheres alone; the hull of both is the capsule.
+    """
+    ends, radii = [], []
+    for c in link.collisions:
+        tf = np.eye(4) if c.origin is None else np.asarray(c.origin, dtype=float)
+        g = c.geometry
+        if g.cylinder is not None:
+            half = g.cylinder.length / 2
+            ends += [tf @ (0, 0, half, 1), tf @ (0, 0, -half, 1)]
+            radii.append(g.cylinder.radius)
+        elif g.sphere is not None:
+            ends.append(tf @ (0, 0, 0, 1))
+            radii.append(g.sphere.radius)
+        else:
+            raise ValueError(f"roller link {link.name!r}: expected cylinder and sphere collisions (a capsule)")
+    if not ends or max(radii) - min(radii) > 1e-9:
+        raise ValueError(f"roller link {link.name!r}: expected a capsule of one radius, got radii {radii}")
+    pts = np.array(ends)[:, :3]
+    gap = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    i, k = np.unravel_index(int(gap.argmax()), gap.shape)
+    return pts[i], pts[k], radii[0]
+
+
+def wheel_hulls(urdf_path: str | Path | None = None) -> dict[str, WheelHull]:
+    """The roller hull of each wheel (FL, FR, RL, RR), sampled at 0.05 degree steps of the hub angle."""
+    return _hulls(_load(urdf_path))
+
+
+def _hulls(robot) -> dict[str, WheelHull]:
+    joints = {j.name: j for j in robot.joints}
+    children: dict[str, list] = {}
+    for j in robot.joints:
+        children.setdefault(j.parent, []).append(j)
+    links = {link.name: link for link in robot.links}
+    phi = np.radians(np.arange(0.0, 360.0, 0.05))
+    out = {}
+    for w in WHEELS:
+        hub_joint = joints[f"wheel_{w}_joint"]
+        axis = np.asarray(hub_joint.axis, dtype=float)
+        if not np.allclose(np.abs(axis), (0, 1, 0)):
+            raise ValueError(f"wheel_{w}_joint: expected the hub axis along y (0 1 0), got {axis.tolist()}")
+        segs = []
+        for rj in children.get(hub_joint.child, []):
+            a, b, r = _capsule(links[rj.child])
+            tf = _origin(rj)
+            segs.append(((tf @ np.append(a, 1.0))[:3], (tf @ np.append(b, 1.0))[:3], r))
+        if len(segs) < 2:
+            raise ValueError(f"wheel_{w}_joint: expected passive rollers on the hub link, found {len(segs)}")
+        depth = np.full_like(phi, -np.inf)
+        c, s = np.cos(phi), np.sin(phi)
+        for lo, hi, r in segs:
+            for p in (lo, hi):
+                # z of the point after turning the hub by phi about y, negated: depth below the axle
+                depth = np.maximum(depth, p[0] * s - p[2] * c + r)
+        out[w] = WheelHull(phi, depth)
+    return out
+
+
+def _load(urdf_path: str | Path | None):
+    import yourdfpy
+
+    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
+    return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False).robot
+
+
+def load_geometry(urdf_path: str | Path | None = None) -> MecanumGeometry:
+    """Wheel radius (effective rolling radius of the roller hull), lx and ly from the URDF's hub joints."""
+    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
+    return _geometry(str(path.resolve()), path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _geometry(path: str, _mtime_ns: int) -> MecanumGeometry:
+    """load_geometry, parsed once per file version (yourdfpy takes most of a second)."""
+    robot = _load(path)
+    joints = {j.name: j for j in robot.joints}
+    missing = [f"wheel_{w}_joint" for w in WHEELS if f"wheel_{w}_joint" not in joints]
+    if missing:
+        raise ValueError(f"{path}: expected hub joints {', '.join(missing)}")
+    xy = np.array([_origin(joints[f"wheel_{w}_joint"])[:2, 3] for w in WHEELS])
+    signs = np.sign(xy)
+    if not np.array_equal(signs, [[1, 1], [1, -1], [-1, 1], [-1, -1]]):
+        raise ValueError(
+            f"hub joints: expected FL, FR, RL, RR at (+x +y), (+x -y), (-x +y), (-x -y), got {xy.tolist()}"
+        )
+    lx, ly = np.abs(xy[:, 0]), np.abs(xy[:, 1])
+    if np.ptp(lx) > 1e-6 or np.ptp(ly) > 1e-6:
+        raise ValueError(f"hub joints: expected a symmetric base (equal |x| and |y|), got {xy.tolist()}")
+    hulls = _hulls(robot)
+    radii = [h.effective_radius for h in hulls.values()]
+    if max(radii) - min(radii) > 1e-6:
+        raise ValueError(f"wheels: expected equal rolling radii, got {radii}")
+    r = float(np.mean(radii))
+    if not math.isfinite(r) or r <= 0:
+        raise ValueError(f"wheels: expected a positive rolling radius, got {r}")
+    return MecanumGeometry(wheel_radius=r, lx=float(lx.mean()), ly=float(ly.mean()))

@@ -1,0 +1,161 @@
+"""The `pybullet` backend: URDF Mecanum robots on the scenario's map, physics apart from control, a batch LiDAR."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+from csmc.kinematics import MecanumGeometry
+from csmc.robot_description import default_urdf_path, load_geometry, wheel_hulls
+from csmc.scenario import Scenario
+from csmc.types import Pose2D
+from sim.capsules import pybullet_urdf
+from sim.collisions import ContactCounter
+from sim.lidar import Lidar, LidarSpec
+from sim.robot import PyBulletRobot
+from sim.world import StartPoseError, build, check_starts
+
+# Solver iterations per physics step: the smallest count whose twist error stays flat on the
+# fidelity manoeuvres (tools/bench_sim.py --sweep; docs/sim.md has the table).
+SOLVER_ITERATIONS = 5
+SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
+SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
+
+
+class PyBulletBackend:
+    """A world of URDF Mecanum robots. step(dt) advances the physics clock to the next control deadline.
+
+    Physics runs at scenario.rates.physics; a control step of dt runs as many physics steps as
+    bring the physics clock nearest to the accumulated control time (5, 5, 5, 5, 4 for 50 Hz
+    control at 240 Hz), so the clocks never drift apart. LiDAR scans refresh at
+    scenario.rates.lidar, at the physics step where each scan falls due. Same seed, same run.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int = 0,
+        gui: bool = False,
+        starts: Sequence[Pose2D] | None = None,
+        urdf: str | Path | None = None,
+        lidar: LidarSpec | None = None,
+        solver_iterations: int = SOLVER_ITERATIONS,
+        realtime: bool | None = None,
+    ) -> None:
+        spec = scenario.robot
+        rates = scenario.rates
+        self.rate = rates.physics
+        self.lidar_rate = rates.lidar
+        urdf_path = Path(urdf) if urdf is not None else default_urdf_path()
+        self.geometry: MecanumGeometry = load_geometry(urdf_path)
+        starts = list(starts) if starts is not None else scenario.follower_starts()
+        names = [f"follower{i}" for i in range(len(starts))]
+        check_starts(scenario.map, names, starts, spec.footprint_radius)
+        self.gui = gui
+        self.realtime = gui if realtime is None else realtime
+        self._cid = p.connect(p.GUI if gui else p.DIRECT)
+        if self._cid < 0:
+            raise RuntimeError("pybullet: could not connect (a GUI needs a display; only one GUI per process)")
+        cid = self._cid
+        try:
+            p.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
+            p.setPhysicsEngineParameter(
+                fixedTimeStep=1.0 / self.rate,
+                numSubSteps=0,
+                numSolverIterations=solver_iterations,
+                enableConeFriction=0,
+                deterministicOverlappingPairs=1,
+                physicsClientId=cid,
+            )
+            if gui:
+                p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=cid)
+                x0, y0 = starts[0].x, starts[0].y
+                p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)
+            self.plane, self.obstacles = build(cid, scenario.map)
+            model, _ = pybullet_urdf(urdf_path)
+            spawn = max(float(h.radius.max()) for h in wheel_hulls(urdf_path).values()) + SPAWN_CLEARANCE
+            rng_act = np.random.default_rng([seed, 2])
+            rng_odo = np.random.default_rng([seed, 3])
+            self.robots = [
+                PyBulletRobot(cid, n, model, s, spawn, self.geometry, spec, rng_act, rng_odo)
+                for n, s in zip(names, starts, strict=True)
+            ]
+            self._refuse_overlaps()
+            for _ in range(SETTLE_STEPS):
+                p.stepSimulation(physicsClientId=cid)
+            for r in self.robots:
+                r.reset_odometry()
+            self.lidar = Lidar(cid, lidar or LidarSpec(), np.random.default_rng([seed, 4]))
+            self.contacts = ContactCounter(cid, [r.body for r in self.robots], [o.body for o in self.obstacles])
+        except BaseException:
+            p.disconnect(physicsClientId=cid)
+            raise
+        self._steps = 0
+        self._control_time = 0.0
+        self._lidar_ticks = 0
+        self._wall = time.perf_counter()
+        self._scan()
+
+    def _refuse_overlaps(self) -> None:
+        """The exact check after placement: no robot's collision shapes may touch an obstacle or a robot."""
+        p.performCollisionDetection(physicsClientId=self._cid)
+        name = {r.body: r.name for r in self.robots}
+        key = {o.body: o.key for o in self.obstacles}
+        for c in p.getContactPoints(physicsClientId=self._cid):
+            a, b, d = c[1], c[2], c[8]
+            if d < 0 and a != b and a in name and (b in name or b in key):
+                other = name.get(b) or key[b]
+                raise StartPoseError(
+                    f"{name[a]} starts overlapping {other} by {-d:.3f} m (its collision shapes, not just the "
+                    "footprint disc); expected clear start poses"
+                )
+
+    @property
+    def collisions(self) -> int:
+        """Contact onsets so far, robot-robot and robot-obstacle (sim/collisions.py)."""
+        return self.contacts.count
+
+    def now(self) -> float:
+        return self._steps / self.rate
+
+    def _scan(self) -> None:
+        frames = [r.lidar_frame() for r in self.robots]
+        scans, hits = self.lidar.scan(self.now(), frames, [r.body for r in self.robots], [r.name for r in self.robots])
+        for r, s, h in zip(self.robots, scans, hits, strict=True):
+            r.scan, r.scan_hits = s, h
+        self._lidar_ticks += 1
+
+    def step(self, dt: float) -> None:
+        if not dt > 0:
+            raise ValueError(f"step: expected dt > 0 s, got {dt}")
+        self._control_time += dt
+        target = round(self._control_time * self.rate)
+        n = target - self._steps
+        cid = self._cid
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=cid)
+            self._steps += 1
+            if self._steps * self.lidar_rate >= self._lidar_ticks * self.rate:
+                self._scan()
+        elapsed = n / self.rate
+        stamp = self.now()
+        for r in self.robots:
+            if elapsed > 0:
+                r.update_odometry(elapsed)
+            r.invalidate(stamp)
+        self.contacts.update()
+        if self.realtime:
+            lag = self._wall + stamp - time.perf_counter()
+            if lag > 0:
+                time.sleep(lag)
+
+    def close(self) -> None:
+        if self._cid is not None and p.isConnected(physicsClientId=self._cid):
+            for r in self.robots:
+                r.stop()
+            p.disconnect(physicsClientId=self._cid)
+        self._cid = None

@@ -1,0 +1,79 @@
+"""Fuse a URDF's capsule decompositions (cylinder + two end spheres) into PyBullet's native capsules.
+
+URDF 1.0 has no capsule, so tools/make_mecanum_urdf.py writes each roller as the exact
+decomposition. Loaded as is, PyBullet builds a three-child compound per roller; the fused native
+btCapsuleShape is the same solid, steps 20-25 % faster and gives one contact per roller
+instead of a cylinder edge and a sphere fighting (docs/sim.md has the measurement).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+_TOL = 1e-9
+
+
+def _xyz(el: ET.Element | None) -> tuple[float, float, float]:
+    if el is None:
+        return (0.0, 0.0, 0.0)
+    return tuple(float(v) for v in el.get("xyz", "0 0 0").split())  # type: ignore[return-value]
+
+
+def _rpy(el: ET.Element | None) -> tuple[float, float, float]:
+    if el is None:
+        return (0.0, 0.0, 0.0)
+    return tuple(float(v) for v in el.get("rpy", "0 0 0").split())  # type: ignore[return-value]
+
+
+def _fuse_link(link: ET.Element) -> bool:
+    """Replace [cylinder at identity, sphere at +L/2, sphere at -L/2] (equal radii) by one capsule."""
+    cols = link.findall("collision")
+    if len(cols) != 3:
+        return False
+    cyl = [c for c in cols if c.find("geometry/cylinder") is not None]
+    sph = [c for c in cols if c.find("geometry/sphere") is not None]
+    if len(cyl) != 1 or len(sph) != 2:
+        return False
+    body = cyl[0]
+    g = body.find("geometry/cylinder")
+    r, length = float(g.get("radius")), float(g.get("length"))
+    origin = body.find("origin")
+    if any(abs(v) > _TOL for v in _rpy(origin)):
+        return False
+    cx, cy, cz = _xyz(origin)
+    ends = sorted(_xyz(s.find("origin"))[2] for s in sph)
+    for s, z in zip(sorted(sph, key=lambda s: _xyz(s.find("origin"))[2]), ends, strict=True):
+        x, y, _ = _xyz(s.find("origin"))
+        if abs(float(s.find("geometry/sphere").get("radius")) - r) > _TOL or abs(x - cx) > _TOL or abs(y - cy) > _TOL:
+            return False
+        if any(abs(v) > _TOL for v in _rpy(s.find("origin"))) or not math.isfinite(z):
+            return False
+    if abs(ends[0] - (cz - length / 2)) > _TOL or abs(ends[1] - (cz + length / 2)) > _TOL:
+        return False
+    for c in sph:
+        link.remove(c)
+    g.tag = "capsule"
+    return True
+
+
+def pybullet_urdf(path: str | Path) -> tuple[Path, int]:
+    """A copy of the URDF for PyBullet with capsules fused; returns its path and how many were fused.
+
+    The copy lives in the temp directory under a name derived from the source's content, so
+    every backend of a process (and of later processes) reuses it.
+    """
+    src = Path(path)
+    text = src.read_bytes()
+    tree = ET.ElementTree(ET.fromstring(text))
+    fused = sum(_fuse_link(link) for link in tree.getroot().iter("link"))
+    digest = hashlib.sha256(text).hexdigest()[:16]
+    out = Path(tempfile.gettempdir()) / f"csmc-sim-{src.stem}-{digest}.urdf"
+    if not out.is_file():
+        with tempfile.NamedTemporaryFile("wb", dir=out.parent, suffix=".part", delete=False) as f:
+            tree.write(f, encoding="utf-8", xml_declaration=True)
+        Path(f.name).replace(out)
+    return out, fused

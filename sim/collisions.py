@@ -1,0 +1,42 @@
+"""Collision counting from PyBullet contact points: one count per onset of contact per pair of bodies."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import pybullet as p
+
+RELEASE = 0.002  # m: a touching pair counts as apart again only once its gap exceeds this (hysteresis)
+
+
+class ContactCounter:
+    """Counts robot-robot and robot-obstacle contact onsets; ground contacts are not collisions.
+
+    A pair is in contact when a contact point between them has distance <= 0 and stays in
+    contact until no point is nearer than RELEASE, so resting contact that chatters around zero
+    distance counts once.
+    """
+
+    def __init__(self, cid: int, robots: Iterable[int], obstacles: Iterable[int]) -> None:
+        self._cid = cid
+        self.robots = frozenset(robots)
+        self.obstacles = frozenset(obstacles)
+        self.touching: set[frozenset[int]] = set()
+        self.count = 0
+        self.onsets: list[frozenset[int]] = []
+
+    def update(self) -> int:
+        """Check the current contact points (after a physics step); returns the new onsets."""
+        near: dict[frozenset[int], float] = {}
+        for c in p.getContactPoints(physicsClientId=self._cid):
+            a, b = c[1], c[2]
+            if a == b or not ({a, b} & self.robots) or not ({a, b} <= self.robots | self.obstacles):
+                continue
+            key = frozenset((a, b))
+            near[key] = min(near.get(key, c[8]), c[8])
+        now = {k for k, d in near.items() if d <= 0.0 or (k in self.touching and d < RELEASE)}
+        new = now - self.touching
+        self.touching = now
+        self.onsets.extend(sorted(new, key=sorted))
+        self.count += len(new)
+        return len(new)

@@ -1,0 +1,118 @@
+"""A planar 2D LiDAR for every robot at once: one rayTestBatch per tick, REP-117 ranges, seeded noise."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from csmc.types import LaserScan
+
+MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
+RECAST_OFFSET = 1e-4  # m past an own-body hit where its ray starts again
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """Beam count, range limits (m) and Gaussian range noise std dev (m); the scan covers 360 degrees."""
+
+    beams: int = 360
+    range_min: float = 0.12
+    range_max: float = 8.0
+    noise: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.beams < 1:
+            raise ValueError(f"lidar beams: expected at least 1, got {self.beams}")
+        if not (0 < self.range_min < self.range_max and math.isfinite(self.range_max)):
+            raise ValueError(
+                f"lidar range: expected 0 < range_min < range_max < inf, got {self.range_min}, {self.range_max}"
+            )
+        if not (self.noise >= 0 and math.isfinite(self.noise)):
+            raise ValueError(f"lidar noise: expected a std dev >= 0 in m, got {self.noise}")
+
+    @property
+    def angle_min(self) -> float:
+        return -math.pi
+
+    @property
+    def angle_increment(self) -> float:
+        return 2.0 * math.pi / self.beams
+
+
+def cast(cid: int, origins: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """rayTestBatch in chunks of at most MAX_BATCH rays on all threads: (hit body ids, hit fractions)."""
+    uids = np.empty(len(origins), dtype=int)
+    frac = np.empty(len(origins))
+    for k in range(0, len(origins), MAX_BATCH):
+        res = p.rayTestBatch(
+            origins[k : k + MAX_BATCH].tolist(),
+            targets[k : k + MAX_BATCH].tolist(),
+            numThreads=0,
+            physicsClientId=cid,
+        )
+        uids[k : k + len(res)] = [r[0] for r in res]
+        frac[k : k + len(res)] = [r[2] for r in res]
+    return uids, frac
+
+
+class Lidar:
+    """Scans of all robots in one batch. Rays start range_min out from the lidar_link origin.
+
+    A real LiDAR reports nothing nearer than range_min, so starting there loses nothing, and the
+    ray can never start inside the robot's own housing (radius 0.035 m < 0.12 m). The scan plane
+    lies above the robot's own body, but a tilted robot could still see itself: such hits are
+    filtered by body id and those rays re-cast from just past the hit.
+    """
+
+    def __init__(self, cid: int, spec: LidarSpec, rng: np.random.Generator) -> None:
+        self._cid = cid
+        self.spec = spec
+        self._rng = rng
+        a = spec.angle_min + spec.angle_increment * np.arange(spec.beams)
+        self._dirs = np.column_stack((np.cos(a), np.sin(a), np.zeros_like(a)))
+        self.batches = 0  # rayTestBatch calls of the first pass, one per tick (tests check it)
+
+    def scan(
+        self, stamp: float, frames: Sequence[tuple[np.ndarray, np.ndarray]], bodies: Sequence[int], names: Sequence[str]
+    ) -> tuple[list[LaserScan], list[np.ndarray]]:
+        """One scan per robot from its lidar frame (origin, rotation); also the body id each beam hit."""
+        s = self.spec
+        n, b = len(frames), s.beams
+        dirs = np.concatenate([self._dirs @ rot.T for _, rot in frames])
+        origin = np.repeat(np.array([o for o, _ in frames]), b, axis=0)
+        start = origin + s.range_min * dirs
+        end = origin + s.range_max * dirs
+        uids, frac = cast(self._cid, start, end)
+        self.batches += 1
+        own = np.repeat(np.asarray(bodies), b)
+        dist = s.range_min + frac * (s.range_max - s.range_min)
+        mine = uids == own
+        while mine.any():
+            idx = np.flatnonzero(mine)
+            seg = dist[idx] + RECAST_OFFSET
+            r_uid, r_frac = cast(self._cid, origin[idx] + seg[:, None] * dirs[idx], end[idx])
+            uids[idx] = r_uid
+            dist[idx] = seg + r_frac * (s.range_max - seg)
+            mine = np.zeros_like(mine)
+            mine[idx] = r_uid == own[idx]
+        ranges = np.where(uids >= 0, dist, np.inf)
+        if s.noise:
+            noise = self._rng.normal(0.0, s.noise, n * b)
+            ranges = np.where(np.isfinite(ranges), np.clip(ranges + noise, s.range_min, s.range_max), ranges)
+        scans = [
+            LaserScan(
+                stamp,
+                f"{names[i]}/lidar_link",
+                s.angle_min,
+                s.angle_increment,
+                s.range_min,
+                s.range_max,
+                ranges[i * b : (i + 1) * b].copy(),
+            )
+            for i in range(n)
+        ]
+        return scans, [uids[i * b : (i + 1) * b].copy() for i in range(n)]

@@ -1,0 +1,167 @@
+"""One URDF Mecanum robot in PyBullet: body-twist commands through IK to hub motors, truth and odometry reads."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+from csmc.kinematics import WHEELS, MecanumGeometry, integrate_twist
+from csmc.scenario import RobotSpec
+from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
+from sim.world import BODY, MASKS, ROLLER
+
+HUB_JOINTS = tuple(f"wheel_{w}_joint" for w in WHEELS)
+LIDAR_LINK = "lidar_link"
+
+
+def yaw_of(q: tuple[float, float, float, float]) -> float:
+    """Heading of a quaternion (x, y, z, w) about world z."""
+    x, y, z, w = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class PyBulletRobot:
+    """A follower in the PyBullet world; the backend steps physics and refreshes odometry and scans."""
+
+    def __init__(
+        self,
+        cid: int,
+        name: str,
+        urdf: Path,
+        start: Pose2D,
+        spawn_height: float,
+        geometry: MecanumGeometry,
+        spec: RobotSpec,
+        rng_actuator: np.random.Generator,
+        rng_odometry: np.random.Generator,
+    ) -> None:
+        self.name = name
+        self._cid = cid
+        self.geometry = geometry
+        self.max_wheel_speed = spec.max_wheel_speed
+        self.actuator_noise = spec.actuator_noise
+        self.odometry_noise = spec.odometry_noise
+        self._rng_act = rng_actuator
+        self._rng_odo = rng_odometry
+        self.body = p.loadURDF(
+            str(urdf),
+            (start.x, start.y, spawn_height),
+            p.getQuaternionFromEuler((0.0, 0.0, start.theta)),
+            physicsClientId=cid,
+        )
+        info = [
+            p.getJointInfo(self.body, j, physicsClientId=cid)
+            for j in range(p.getNumJoints(self.body, physicsClientId=cid))
+        ]
+        names = {i[1].decode(): i[0] for i in info}
+        links = {i[12].decode(): i[0] for i in info}
+        missing = [j for j in HUB_JOINTS if j not in names] + ([LIDAR_LINK] if LIDAR_LINK not in links else [])
+        if missing:
+            raise ValueError(f"{urdf}: expected joints/links {', '.join(missing)} in the robot description")
+        self.hubs = [names[j] for j in HUB_JOINTS]
+        self.lidar_link = links[LIDAR_LINK]
+        self.rollers = [i[0] for i in info if i[2] == p.JOINT_REVOLUTE and i[0] not in self.hubs]
+        self.wheel_torque = [info[j][10] for j in self.hubs]  # URDF <limit effort>, N m
+        if min(self.wheel_torque) <= 0:
+            raise ValueError(f"{urdf}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
+        local = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3]
+        if max(abs(v) for v in local) > 1e-9:
+            raise ValueError(f"{urdf}: expected base_link's inertial origin at the link origin, got {local}")
+        self._configure(info)
+        self.cmd = Twist2D()
+        self.wheel_targets = (0.0, 0.0, 0.0, 0.0)
+        self.odom = start.as_tuple()
+        self._hub_angles = self._hub_positions()
+        self.scan: LaserScan | None = None
+        self.scan_hits: np.ndarray | None = None
+        self.stamp = 0.0
+        self._state: RobotState | None = None
+        self.command(Twist2D())
+
+    def _configure(self, info: list) -> None:
+        """Passive rollers (motors off), no artificial damping, roller contacts with the ground only when touching."""
+        cid, body = self._cid, self.body
+        p.setJointMotorControlArray(
+            body, self.rollers, p.VELOCITY_CONTROL, forces=[0.0] * len(self.rollers), physicsClientId=cid
+        )
+        for j in range(-1, len(info)):
+            # pybullet's default damping (0.04 (1 + |v|), quadratic) would brake the free rollers,
+            # which spin at up to 60 rad/s, and cost 2 % of strafing speed
+            p.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
+            if j in self.rollers:
+                p.setCollisionFilterGroupMask(body, j, ROLLER, MASKS[ROLLER], physicsClientId=cid)
+                # speculative manifold points (up to the 2 cm breaking threshold) make no solver rows
+                p.changeDynamics(body, j, contactProcessingThreshold=0.0, physicsClientId=cid)
+            elif j in self.hubs:
+                p.setCollisionFilterGroupMask(body, j, 0, 0, physicsClientId=cid)
+            else:
+                p.setCollisionFilterGroupMask(body, j, BODY, MASKS[BODY], physicsClientId=cid)
+
+    def _hub_positions(self) -> np.ndarray:
+        states = p.getJointStates(self.body, self.hubs, physicsClientId=self._cid)
+        return np.array([s[0] for s in states])
+
+    def command(self, twist: Twist2D) -> None:
+        """Body twist -> IK with the wheel-speed limit (direction kept) -> hub velocity targets."""
+        if not twist.is_finite():
+            raise ValueError(f"{self.name}: expected a finite twist, got {twist}")
+        self.cmd = twist
+        _, wheels = self.geometry.limit(twist, self.max_wheel_speed)
+        if self.actuator_noise:
+            wheels = tuple((np.asarray(wheels) + self._rng_act.normal(0.0, self.actuator_noise, 4)).tolist())
+        self.wheel_targets = tuple(float(w) for w in wheels)
+        p.setJointMotorControlArray(
+            self.body,
+            self.hubs,
+            p.VELOCITY_CONTROL,
+            targetVelocities=self.wheel_targets,
+            forces=self.wheel_torque,
+            physicsClientId=self._cid,
+        )
+
+    def stop(self) -> None:
+        self.command(Twist2D())
+
+    def reset_odometry(self) -> None:
+        """Start odometry at the current true pose and encoder angles (after the robots settle)."""
+        self.odom = self.truth()[0].as_tuple()
+        self._hub_angles = self._hub_positions()
+
+    def update_odometry(self, dt: float) -> None:
+        """Encoder odometry: mean hub speeds over the step (angle deltas / dt) plus seeded noise, FK, integrated."""
+        angles = self._hub_positions()
+        wheels = (angles - self._hub_angles) / dt
+        self._hub_angles = angles
+        if self.odometry_noise:
+            wheels = wheels + self._rng_odo.normal(0.0, self.odometry_noise / self.geometry.wheel_radius, 4)
+        v = self.geometry.forward(tuple(wheels.tolist()))
+        self.odom = integrate_twist(*self.odom, v.vx, v.vy, v.omega, dt)
+
+    def invalidate(self, stamp: float) -> None:
+        """Physics moved on: the next read() queries PyBullet again."""
+        self.stamp = stamp
+        self._state = None
+
+    def truth(self) -> tuple[Pose2D, Twist2D]:
+        """Ground-truth planar pose of base_link and its body-frame twist."""
+        pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+        lin, ang = p.getBaseVelocity(self.body, physicsClientId=self._cid)
+        th = yaw_of(orn)
+        c, s = math.cos(th), math.sin(th)
+        return Pose2D(pos[0], pos[1], th), Twist2D(c * lin[0] + s * lin[1], -s * lin[0] + c * lin[1], ang[2])
+
+    def read(self) -> RobotState:
+        if self._state is None:
+            pose, twist = self.truth()
+            ox, oy, oth = self.odom
+            self._state = RobotState(self.name, self.stamp, pose, twist, self.scan, Pose2D(ox, oy, wrap_angle(oth)))
+        return self._state
+
+    def lidar_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """Origin and rotation matrix of the lidar_link frame (the URDF frame, not the link's COM)."""
+        state = p.getLinkState(self.body, self.lidar_link, physicsClientId=self._cid)
+        rot = np.array(p.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+        return np.array(state[4]), rot

@@ -1,0 +1,114 @@
+"""The scenario's map in PyBullet: a ground plane, walls, boxes and cylinders; start poses checked against it."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import pybullet as p
+
+from csmc.scenario import MapSpec
+from csmc.types import Pose2D
+from csmc.worldmap import WorldMap
+
+OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.115 m) and the robots
+
+# Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
+# the LiDAR housing) touch each other, obstacles and the ground. Hubs carry no shape.
+GROUND, ROLLER, BODY, OBSTACLE = 1, 2, 4, 8
+MASKS = {GROUND: ROLLER, ROLLER: GROUND, BODY: BODY | OBSTACLE, OBSTACLE: BODY}
+
+
+class StartPoseError(ValueError):
+    """A start pose that overlaps an obstacle or another robot; names both and the clearance."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle of the map: its PyBullet body and the scenario key it came from."""
+
+    body: int
+    key: str
+
+
+def _describe(spec: MapSpec) -> list[tuple[str, MapSpec]]:
+    """Each obstacle as (key and description, a MapSpec holding only it) for per-obstacle distances."""
+    out = []
+    for i, w in enumerate(spec.walls):
+        out.append(
+            (
+                f"map.walls[{i}] (from {list(w.start)} to {list(w.to)})",
+                MapSpec(bounds=spec.bounds, walls=[w]),
+            )
+        )
+    for i, b in enumerate(spec.boxes):
+        out.append(
+            (f"map.boxes[{i}] (center {list(b.center)}, size {list(b.size)})", MapSpec(bounds=spec.bounds, boxes=[b]))
+        )
+    for i, c in enumerate(spec.cylinders):
+        out.append(
+            (
+                f"map.cylinders[{i}] (center {list(c.center)}, radius {c.radius})",
+                MapSpec(bounds=spec.bounds, cylinders=[c]),
+            )
+        )
+    return out
+
+
+def check_starts(spec: MapSpec | None, names: Sequence[str], starts: Sequence[Pose2D], radius: float) -> None:
+    """Refuse start poses whose footprint disc (radius m) overlaps an obstacle or another robot's."""
+    pts = [(s.x, s.y) for s in starts]
+    if spec is not None:
+        for key, single in _describe(spec):
+            d = WorldMap(single).distance(pts) - radius
+            for name, (x, y), c in zip(names, pts, d.tolist(), strict=True):
+                if c < 0:
+                    raise StartPoseError(
+                        f"{name} starts at ({x:.3f}, {y:.3f}) inside {key}: footprint clearance {c:.3f} m with "
+                        f"footprint radius {radius} m; expected >= 0 (move leader.start, the formation or the obstacle)"
+                    )
+    for i in range(len(pts)):
+        for k in range(i + 1, len(pts)):
+            gap = math.dist(pts[i], pts[k]) - 2 * radius
+            if gap < 0:
+                raise StartPoseError(
+                    f"{names[i]} and {names[k]} start {math.dist(pts[i], pts[k]):.3f} m apart, closer than two "
+                    f"footprint radii ({2 * radius} m); expected a larger formation radius or smaller start noise"
+                )
+
+
+def _static(cid: int, shape: int, x: float, y: float, yaw: float) -> int:
+    body = p.createMultiBody(
+        baseMass=0,
+        baseCollisionShapeIndex=shape,
+        basePosition=(x, y, OBSTACLE_HEIGHT / 2),
+        baseOrientation=p.getQuaternionFromEuler((0, 0, yaw)),
+        physicsClientId=cid,
+    )
+    p.setCollisionFilterGroupMask(body, -1, OBSTACLE, MASKS[OBSTACLE], physicsClientId=cid)
+    return body
+
+
+def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
+    """Create the ground plane and the map's obstacles; returns the plane's body and the obstacles."""
+    plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid)
+    p.setCollisionFilterGroupMask(plane, -1, GROUND, MASKS[GROUND], physicsClientId=cid)
+    obstacles: list[Obstacle] = []
+    if spec is None:
+        return plane, obstacles
+    h = OBSTACLE_HEIGHT / 2
+    for i, w in enumerate(spec.walls):
+        (x0, y0), (x1, y1) = w.start, w.to
+        half = math.hypot(x1 - x0, y1 - y0) / 2
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(half, w.thickness / 2, h), physicsClientId=cid)
+        yaw = math.atan2(y1 - y0, x1 - x0)
+        obstacles.append(Obstacle(_static(cid, shape, (x0 + x1) / 2, (y0 + y1) / 2, yaw), f"map.walls[{i}]"))
+    for i, b in enumerate(spec.boxes):
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(b.size[0] / 2, b.size[1] / 2, h), physicsClientId=cid)
+        body = _static(cid, shape, b.center[0], b.center[1], math.radians(b.yaw))
+        obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
+    for i, c in enumerate(spec.cylinders):
+        shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=c.radius, height=OBSTACLE_HEIGHT, physicsClientId=cid)
+        obstacles.append(Obstacle(_static(cid, shape, c.center[0], c.center[1], 0.0), f"map.cylinders[{i}]"))
+    return plane, obstacles
