@@ -10,9 +10,10 @@ import numpy as np
 import pybullet as p
 
 from csmc.types import LaserScan
+from sim.world import LIDAR_SEES
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
-RECAST_OFFSET = 1e-4  # m past an own-body hit where its ray starts again
+OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
 
 
 @dataclass(frozen=True)
@@ -43,16 +44,22 @@ class LidarSpec:
         return 2.0 * math.pi / self.beams
 
 
-def cast(cid: int, origins: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """rayTestBatch in chunks of at most MAX_BATCH rays on all threads: (hit body ids, hit fractions)."""
+def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """rayTestBatch in chunks of at most MAX_BATCH rays on all threads: (hit body ids, hit fractions).
+
+    hit=None gives each ray's nearest hit; hit=k gives its k-th hit in Bullet's (unsorted) order.
+    """
     uids = np.empty(len(origins), dtype=int)
     frac = np.empty(len(origins))
+    extra = {} if hit is None else {"reportHitNumber": hit}
     for k in range(0, len(origins), MAX_BATCH):
         res = p.rayTestBatch(
             origins[k : k + MAX_BATCH].tolist(),
             targets[k : k + MAX_BATCH].tolist(),
             numThreads=0,
+            collisionFilterMask=LIDAR_SEES,
             physicsClientId=cid,
+            **extra,
         )
         uids[k : k + len(res)] = [r[0] for r in res]
         frac[k : k + len(res)] = [r[2] for r in res]
@@ -64,8 +71,9 @@ class Lidar:
 
     A real LiDAR reports nothing nearer than range_min, so starting there loses nothing, and the
     ray can never start inside the robot's own housing (radius 0.035 m < 0.12 m). The scan plane
-    lies above the robot's own body, but a tilted robot could still see itself: such hits are
-    filtered by body id and those rays re-cast from just past the hit.
+    lies 0.03 m above the robot's own body, so on flat ground no beam can reach it. For a tilted
+    robot, beams whose nearest hit is its own body are re-cast listing every hit along the beam,
+    and the nearest hit on anything else is kept.
     """
 
     def __init__(self, cid: int, spec: LidarSpec, rng: np.random.Generator) -> None:
@@ -89,16 +97,10 @@ class Lidar:
         uids, frac = cast(self._cid, start, end)
         self.batches += 1
         own = np.repeat(np.asarray(bodies), b)
+        idx = np.flatnonzero(uids == own)
+        if len(idx):
+            uids[idx], frac[idx] = self._others(start[idx], end[idx], own[idx])
         dist = s.range_min + frac * (s.range_max - s.range_min)
-        mine = uids == own
-        while mine.any():
-            idx = np.flatnonzero(mine)
-            seg = dist[idx] + RECAST_OFFSET
-            r_uid, r_frac = cast(self._cid, origin[idx] + seg[:, None] * dirs[idx], end[idx])
-            uids[idx] = r_uid
-            dist[idx] = seg + r_frac * (s.range_max - seg)
-            mine = np.zeros_like(mine)
-            mine[idx] = r_uid == own[idx]
         ranges = np.where(uids >= 0, dist, np.inf)
         if s.noise:
             noise = self._rng.normal(0.0, s.noise, n * b)
@@ -116,3 +118,15 @@ class Lidar:
             for i in range(n)
         ]
         return scans, [uids[i * b : (i + 1) * b].copy() for i in range(n)]
+
+    def _others(self, start: np.ndarray, end: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hit on any body but `own` along each beam, from its first OWN_HIT_DEPTH hits."""
+        uid = np.full(len(start), -1)
+        frac = np.ones(len(start))
+        for k in range(OWN_HIT_DEPTH):
+            u, f = cast(self._cid, start, end, hit=k)
+            better = (u >= 0) & (u != own) & (f < frac)
+            uid[better], frac[better] = u[better], f[better]
+            if np.all(u < 0):
+                break
+        return uid, frac

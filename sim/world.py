@@ -15,9 +15,11 @@ from csmc.worldmap import WorldMap
 OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.115 m) and the robots
 
 # Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
-# the LiDAR housing) touch each other, obstacles and the ground. Hubs carry no shape.
-GROUND, ROLLER, BODY, OBSTACLE = 1, 2, 4, 8
-MASKS = {GROUND: ROLLER, ROLLER: GROUND, BODY: BODY | OBSTACLE, OBSTACLE: BODY}
+# the LiDAR housing) touch each other and obstacles; hubs carry no shape. Bullet's ray tests
+# belong to group 1 (DefaultFilter), so RAY in a mask makes a body visible to the LiDAR.
+RAY, GROUND, ROLLER, BODY, OBSTACLE = 1, 2, 4, 8, 16
+MASKS = {GROUND: ROLLER | RAY, ROLLER: GROUND, BODY: BODY | OBSTACLE | RAY, OBSTACLE: BODY | RAY}
+LIDAR_SEES = GROUND | BODY | OBSTACLE
 
 
 class StartPoseError(ValueError):

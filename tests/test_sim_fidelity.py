@@ -1,0 +1,87 @@
+"""Driving the IK through the physics gives the commanded twist: rollers, friction and hub motors included."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.scenario import parse_scenario
+from csmc.types import Pose2D, Twist2D
+from sim.backend import PyBulletBackend
+
+SCENARIO = parse_scenario(
+    {
+        "name": "flat",
+        "leader": {"waypoints": [[1, 0]]},
+        "formation": {"shape": "custom", "followers": [{"radius": 0, "angle_deg": 0}]},
+    }
+)
+DT = 0.02
+
+
+def drive(cmd: tuple[float, float, float], settle: float = 1.0, measure: float = 2.0, heading: float = 0.3):
+    """Mean achieved body twist over `measure` s after `settle` s, and the base height's peak-to-peak."""
+    b = PyBulletBackend(SCENARIO, starts=[Pose2D(0.0, 0.0, heading)])
+    try:
+        r = b.robots[0]
+        r.command(Twist2D(*cmd))
+        for _ in range(round(settle / DT)):
+            b.step(DT)
+        twists, z = [], []
+        for _ in range(round(measure / DT)):
+            b.step(DT)
+            twists.append(r.read().twist.as_tuple())
+            z.append(p.getBasePositionAndOrientation(r.body, physicsClientId=b._cid)[0][2])
+        return np.mean(twists, axis=0), max(z) - min(z), b.geometry
+    finally:
+        b.close()
+
+
+def twist_error(achieved: np.ndarray, cmd: tuple[float, float, float], k: float) -> float:
+    """|achieved - commanded| / |commanded| with omega as rim speed k omega (m/s), so all parts weigh alike."""
+    w = np.array([1.0, 1.0, k])
+    return float(np.linalg.norm((achieved - np.asarray(cmd)) * w) / np.linalg.norm(np.asarray(cmd) * w))
+
+
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        pytest.param((0.5, 0.0, 0.0), id="forward"),
+        pytest.param((-0.5, 0.0, 0.0), id="backward"),
+        pytest.param((0.0, 0.5, 0.0), id="strafe-left"),
+        pytest.param((0.0, -0.5, 0.0), id="strafe-right"),
+        pytest.param((0.5 / math.sqrt(2), 0.5 / math.sqrt(2), 0.0), id="diagonal"),
+        pytest.param((0.0, 0.0, 2.0), id="rotate-in-place"),
+        pytest.param((0.3, 0.2, 0.8), id="combined"),
+    ],
+)
+def test_achieved_twist_within_5_percent_and_height_ripple_under_2_mm(cmd):
+    achieved, ripple, geom = drive(cmd)
+    assert twist_error(achieved, cmd, geom.k) < 0.05, achieved
+    assert ripple < 0.002
+
+
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(
+    st.floats(0.05, 0.5),
+    st.floats(-math.pi, math.pi),
+    st.floats(-1.0, 1.0),
+)
+def test_any_twist_up_to_half_a_metre_per_second(speed, direction, omega):
+    cmd = (speed * math.cos(direction), speed * math.sin(direction), omega)
+    achieved, ripple, geom = drive(cmd, settle=0.6, measure=1.0)
+    assert twist_error(achieved, cmd, geom.k) < 0.05, (cmd, achieved)
+    assert ripple < 0.002
+
+
+def test_a_robot_left_alone_stays_put():
+    """Locked hubs hold the base: the solver's creep stays under 1 mm/s and 0.3 degree/s."""
+    achieved, ripple, _ = drive((0.0, 0.0, 0.0), settle=0.5, measure=2.0)
+    assert np.hypot(achieved[0], achieved[1]) < 1e-3
+    assert abs(achieved[2]) < math.radians(0.3)
+    assert ripple < 1e-4

@@ -1,0 +1,170 @@
+"""The batch LiDAR: known distances in a box room, other robots seen, own body never hit, REP-117, one batch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import sim.lidar as lidar_mod
+from csmc.scenario import parse_scenario
+from csmc.types import LaserScan, Pose2D
+from sim.backend import PyBulletBackend
+from sim.lidar import LidarSpec
+
+HX, HY = 2.0, 1.5  # inner half sizes of the room (m)
+T = 0.1  # wall thickness
+
+
+def scenario(walls: bool = True, n: int = 1):
+    m = {
+        "bounds": [[-3, -3], [3, 3]],
+        "walls": [
+            {"from": [-HX - T, HY + T / 2], "to": [HX + T, HY + T / 2], "thickness": T},
+            {"from": [-HX - T, -HY - T / 2], "to": [HX + T, -HY - T / 2], "thickness": T},
+            {"from": [HX + T / 2, -HY - T], "to": [HX + T / 2, HY + T], "thickness": T},
+            {"from": [-HX - T / 2, -HY - T], "to": [-HX - T / 2, HY + T], "thickness": T},
+        ]
+        if walls
+        else [],
+    }
+    followers = [{"radius": 0.6, "angle_deg": 360 * i / n} for i in range(n)]
+    return parse_scenario(
+        {
+            "name": "room",
+            "map": m,
+            "leader": {"waypoints": [[1, 0]]},
+            "formation": {"shape": "custom", "followers": followers},
+        }
+    )
+
+
+def room_distance(x: float, y: float, angle: np.ndarray) -> np.ndarray:
+    """Analytic distance from (x, y) along world angles to the inner faces of the room."""
+    c, s = np.cos(angle), np.sin(angle)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (HX - x) / c, np.where(c < 0, (-HX - x) / c, np.inf))
+        ty = np.where(s > 0, (HY - y) / s, np.where(s < 0, (-HY - y) / s, np.inf))
+    return np.minimum(tx, ty)
+
+
+@settings(max_examples=5, deadline=None, derandomize=True)
+@given(st.floats(-1.2, 1.2), st.floats(-0.8, 0.8), st.floats(-math.pi, math.pi))
+def test_box_room_reads_the_known_wall_distances_within_the_noise(x, y, yaw):
+    spec = LidarSpec(noise=0.01)
+    b = PyBulletBackend(scenario(), starts=[Pose2D(x, y, yaw)], lidar=spec)
+    try:
+        scan = b.robots[0].read().scan
+        pose = b.robots[0].read().pose
+        origin, _ = b.robots[0].lidar_frame()
+    finally:
+        b.close()
+    assert isinstance(scan, LaserScan) and len(scan.ranges) == 360
+    assert (scan.range_min, scan.range_max) == (0.12, 8.0)
+    want = room_distance(origin[0], origin[1], scan.angles + pose.theta)
+    err = scan.ranges - want
+    assert np.all(np.isfinite(scan.ranges))
+    assert np.abs(err).max() < 5 * spec.noise  # every beam within 5 sigma
+    assert abs(err.mean()) < 3 * spec.noise / math.sqrt(360)  # unbiased
+    assert 0.8 * spec.noise < err.std() < 1.2 * spec.noise  # the noise is the one asked for
+
+
+def test_noise_free_ranges_are_exact_and_rays_start_at_the_lidar_frame():
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0.4, -0.3, 0.7)], lidar=LidarSpec(noise=0.0))
+    try:
+        r = b.robots[0]
+        origin, rot = r.lidar_frame()
+        com = p.getLinkState(r.body, r.lidar_link, physicsClientId=b._cid)[0]
+        scan, pose = r.read().scan, r.read().pose
+    finally:
+        b.close()
+    # the lidar_link frame is the scan centre, 0.01 m above the housing's centre of mass
+    assert origin[2] - com[2] == pytest.approx(0.01, abs=1e-6)
+    assert np.allclose(origin[:2], (pose.x, pose.y), atol=1e-6)
+    want = room_distance(origin[0], origin[1], scan.angles + pose.theta)
+    assert np.abs(scan.ranges - want).max() < 1e-3
+
+
+def test_no_return_is_positive_infinity():
+    b = PyBulletBackend(scenario(walls=False), starts=[Pose2D(0, 0, 0)])
+    try:
+        ranges = b.robots[0].read().scan.ranges
+    finally:
+        b.close()
+    assert np.all(np.isposinf(ranges))  # REP-117; the noise does not touch infinities
+
+
+def test_a_robot_beside_another_sees_it():
+    starts = [Pose2D(0.0, 0.0, 0.0), Pose2D(0.0, 0.6, 0.0)]
+    b = PyBulletBackend(scenario(walls=False, n=2), starts=starts, lidar=LidarSpec(noise=0.0))
+    try:
+        a, other = b.robots
+        scan, hits = a.read().scan, a.scan_hits
+        scan_b = other.read().scan
+    finally:
+        b.close()
+    left = int(np.argmin(np.abs(scan.angles - math.pi / 2)))
+    assert hits[left] == other.body
+    assert scan.ranges[left] == pytest.approx(0.6 - 0.035, abs=0.005)  # to the near side of its LiDAR housing
+    seen = np.isfinite(scan.ranges)
+    assert seen.sum() >= 5 and np.all(np.abs(scan.angles[seen] - math.pi / 2) < 0.2)
+    right = int(np.argmin(np.abs(scan_b.angles + math.pi / 2)))
+    assert scan_b.ranges[right] == pytest.approx(0.565, abs=0.005)
+
+
+@settings(max_examples=5, deadline=None, derandomize=True)
+@given(st.floats(-1.0, 1.0), st.floats(-0.6, 0.6), st.floats(-math.pi, math.pi))
+def test_no_beam_ever_hits_its_own_body(x, y, yaw):
+    starts = [Pose2D(x, y, yaw), Pose2D(x + 0.45 * math.cos(yaw), y + 0.45 * math.sin(yaw), -yaw)]
+    b = PyBulletBackend(scenario(n=2), starts=starts)
+    try:
+        for _ in range(10):
+            b.step(0.02)
+        for r in b.robots:
+            assert not np.any(r.scan_hits == r.body)
+            assert np.all(np.isfinite(r.read().scan.ranges))  # the room is closed
+    finally:
+        b.close()
+
+
+def test_hits_on_the_own_body_id_are_filtered_and_re_cast():
+    """Pretending the neighbour is the robot's own body: its beams pass it and read the wall behind."""
+    starts = [Pose2D(0.0, 0.0, 0.0), Pose2D(0.0, 0.6, 0.0)]
+    b = PyBulletBackend(scenario(n=2), starts=starts, lidar=LidarSpec(noise=0.0))
+    try:
+        a, other = b.robots
+        frame = a.lidar_frame()
+        scans, hits = b.lidar.scan(0.0, [frame], [other.body], [a.name])
+    finally:
+        b.close()
+    left = int(np.argmin(np.abs(scans[0].angles - math.pi / 2)))
+    assert not np.any(hits[0] == other.body)
+    assert scans[0].ranges[left] == pytest.approx(HY - frame[0][1], abs=1e-3)
+
+
+def test_one_batch_per_tick_for_all_robots_in_chunks(monkeypatch):
+    calls: list[tuple[int, int]] = []
+    real = p.rayTestBatch
+
+    def counting(frm, to, **kw):
+        assert kw["numThreads"] == 0
+        calls.append((len(frm), kw["physicsClientId"]))
+        return real(frm, to, **kw)
+
+    monkeypatch.setattr(lidar_mod.p, "rayTestBatch", counting)
+    b = PyBulletBackend(scenario(n=3), lidar=LidarSpec(beams=6000))  # 18000 rays: two chunks
+    try:
+        assert [n for n, _ in calls] == [16383, 18000 - 16383]
+        calls.clear()
+        stamps = []
+        for _ in range(50):  # 1 s of 50 Hz control: 10 LiDAR ticks at 10 Hz
+            b.step(0.02)
+            stamps.append(b.robots[0].read().scan.stamp)
+        assert len(calls) == 20 and b.lidar.batches == 11
+        assert sorted(set(stamps)) == pytest.approx([0.1 * k for k in range(11)])  # t = 0 until the first tick
+    finally:
+        b.close()

@@ -1,0 +1,169 @@
+"""The generated Mecanum URDF: reproducible, well-formed, physically plausible, and consistent with the IK."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pytest
+import yourdfpy
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.kinematics import WHEELS
+from csmc.robot_description import default_urdf_path, load_geometry, wheel_hulls
+from csmc.types import Twist2D
+from sim.capsules import pybullet_urdf
+
+ROOT = Path(__file__).resolve().parent.parent
+URDF = ROOT / "urdf" / "mecanum.urdf"
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location("make_mecanum_urdf", ROOT / "tools" / "make_mecanum_urdf.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return yourdfpy.URDF.load(str(URDF), build_scene_graph=False, load_meshes=False).robot
+
+
+def _tf(origin) -> np.ndarray:
+    return np.eye(4) if origin is None else np.asarray(origin, dtype=float)
+
+
+def test_regenerating_gives_the_committed_file(tmp_path):
+    out = tmp_path / "mecanum.urdf"
+    assert _generator().main(["--out", str(out)]) == 0
+    assert out.read_bytes() == URDF.read_bytes(), "urdf/mecanum.urdf is stale: run tools/make_mecanum_urdf.py"
+
+
+def test_default_path_is_the_packaged_urdf():
+    assert default_urdf_path() == URDF
+
+
+@pytest.mark.skipif(shutil.which("check_urdf") is None, reason="check_urdf (liburdfdom-tools) not installed")
+def test_check_urdf_accepts_it():
+    res = subprocess.run(["check_urdf", str(URDF)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "Error" not in res.stderr and "Error" not in res.stdout, res.stderr
+    assert "root Link: base_link" in res.stdout
+
+
+def test_links_joints_and_rollers(robot):
+    links = {link.name for link in robot.links}
+    joints = {j.name: j for j in robot.joints}
+    assert {"base_link", "lidar_link"} <= links
+    for w in WHEELS:
+        hub = joints[f"wheel_{w}_joint"]
+        assert hub.type == "continuous" and hub.parent == "base_link"
+        assert hub.limit.effort > 0 and hub.limit.velocity > 0
+        rollers = [j for j in robot.joints if j.parent == hub.child]
+        assert len(rollers) == 12
+        assert all(j.type == "continuous" for j in rollers)
+    assert joints["lidar_joint"].type == "fixed" and joints["lidar_joint"].child == "lidar_link"
+
+
+def test_mass_and_size(robot):
+    mass = sum(link.inertial.mass for link in robot.links)
+    assert mass == pytest.approx(3.0, abs=1e-6)
+    g = load_geometry()
+    assert g.wheel_radius == pytest.approx(0.04, abs=0.001)
+    assert (g.lx, g.ly) == (pytest.approx(0.1), pytest.approx(0.1))
+
+
+def test_every_inertia_is_physical_and_sized_to_its_link(robot):
+    for link in robot.links:
+        m, inertia = link.inertial.mass, np.asarray(link.inertial.inertia, dtype=float)
+        ev = np.linalg.eigvalsh(inertia)
+        assert m > 0 and np.all(ev > 0), link.name
+        a, b, c = sorted(ev)
+        assert c <= a + b + 1e-12, f"{link.name}: principal moments break the triangle inequality"
+        # a solid of this mass inside a 0.3 m box has moments of at most m (0.3^2) / 6
+        assert c <= m * 0.3**2 / 6, link.name
+        # and none is implausibly light for a part at least 5 mm across
+        assert a >= m * 0.005**2 / 12, link.name
+
+
+def _roller_axes(robot, wheel: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(centre, axis) of each roller of a wheel, in the hub frame."""
+    hub = next(j for j in robot.joints if j.name == f"wheel_{wheel}_joint")
+    out = []
+    for j in robot.joints:
+        if j.parent == hub.child:
+            tf = _tf(j.origin)
+            out.append((tf[:3, 3], tf[:3, :3] @ np.asarray(j.axis, dtype=float)))
+    return out
+
+
+def test_roller_axes_sit_at_45_degrees_to_the_hub_axis(robot):
+    for w in WHEELS:
+        for _, axis in _roller_axes(robot, w):
+            angle = math.degrees(math.acos(abs(axis @ (0, 1, 0)) / np.linalg.norm(axis)))
+            assert angle == pytest.approx(45.0, abs=1e-6)
+
+
+def test_ground_contact_roller_axes(robot):
+    expected = {"fl": (1, -1), "fr": (1, 1), "rl": (1, 1), "rr": (1, -1)}
+    for w in WHEELS:
+        centre, axis = min(_roller_axes(robot, w), key=lambda ca: ca[0][2])  # the lowest roller
+        ground = axis[:2] / np.linalg.norm(axis[:2])
+        want = np.array(expected[w]) / math.sqrt(2)
+        assert abs(ground @ want) == pytest.approx(1.0, abs=1e-9), (w, ground)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.floats(-0.5, 0.5),
+    st.floats(-0.5, 0.5),
+    st.floats(-2.0, 2.0),
+)
+def test_ik_wheel_speeds_roll_without_sliding_along_the_contact_rollers(robot, vx, vy, w):
+    """The DESIGN.md IK is the no-slip condition of the URDF's ground-contact rollers."""
+    g = load_geometry()
+    wheels = g.inverse(Twist2D(vx, vy, w))
+    joints = {j.name: j for j in robot.joints}
+    for name, ww in zip(WHEELS, wheels, strict=True):
+        x, y = _tf(joints[f"wheel_{name}_joint"].origin)[:2, 3]
+        _, axis = min(_roller_axes(robot, name), key=lambda ca: ca[0][2])
+        # velocity of the contact point's material: base motion at the wheel, minus the rim speed
+        v = np.array([vx - w * y - ww * g.wheel_radius, vy + w * x])
+        assert abs(v @ axis[:2]) < 1e-9
+
+
+def test_hull_is_round_and_its_mean_is_the_wheel_radius():
+    hulls = wheel_hulls()
+    g = load_geometry()
+    for h in hulls.values():
+        assert h.radius.min() <= g.wheel_radius <= h.radius.max()
+        assert h.ripple < 0.5e-3  # the capsule span is chosen to keep out-of-roundness small
+
+
+def test_loads_in_pybullet_raw_and_with_fused_capsules():
+    fused, count = pybullet_urdf(URDF)
+    assert count == 48
+    cid = p.connect(p.DIRECT)
+    try:
+        # raw: the decomposition (pybullet meshes the cylinder) plus two spheres; fused: one capsule
+        for path, want in ((URDF, 3), (fused, 1)):
+            body = p.loadURDF(str(path), physicsClientId=cid)
+            n = p.getNumJoints(body, physicsClientId=cid)
+            assert n == 53
+            names = {p.getJointInfo(body, j, physicsClientId=cid)[1].decode() for j in range(n)}
+            assert {f"wheel_{w}_joint" for w in WHEELS} <= names
+            roller = next(j for j in range(n) if p.getJointInfo(body, j, physicsClientId=cid)[1].startswith(b"roller_"))
+            shapes = [s[2] for s in p.getCollisionShapeData(body, roller, physicsClientId=cid)]
+            assert len(shapes) == want
+            assert shapes == [p.GEOM_CAPSULE] if want == 1 else shapes.count(p.GEOM_SPHERE) == 2
+    finally:
+        p.disconnect(physicsClientId=cid)
