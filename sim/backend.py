@@ -30,7 +30,7 @@ class PyBulletBackend:
     """A world of URDF Mecanum robots. step(dt) advances the physics clock to the next control deadline.
 
     Physics runs at scenario.rates.physics; a control step of dt runs as many physics steps as
-    bring the physics clock nearest to the accumulated control time (5, 5, 5, 5, 4 for 50 Hz
+    bring the physics clock nearest to the accumulated control time (5, 5, 4, 5, 5 for 50 Hz
     control at 240 Hz), so the clocks never drift apart. LiDAR scans refresh at
     scenario.rates.lidar, at the physics step where each scan falls due. Same seed, same run.
     """
@@ -56,6 +56,14 @@ class PyBulletBackend:
         names = [f"follower{i}" for i in range(len(starts))]
         check_starts(scenario.map, names, starts, spec.footprint_radius)
         self.gui = gui
+        self.solver_iterations = solver_iterations
+        self.engine_parameters = {
+            "fixedTimeStep": 1.0 / self.rate,
+            "numSubSteps": 0,
+            "numSolverIterations": solver_iterations,
+            "enableConeFriction": 0,
+            "deterministicOverlappingPairs": 1,
+        }
         self.realtime = gui if realtime is None else realtime
         self._cid = p.connect(p.GUI if gui else p.DIRECT)
         if self._cid < 0:
@@ -63,14 +71,7 @@ class PyBulletBackend:
         cid = self._cid
         try:
             p.setGravity(0.0, 0.0, -9.81, physicsClientId=cid)
-            p.setPhysicsEngineParameter(
-                fixedTimeStep=1.0 / self.rate,
-                numSubSteps=0,
-                numSolverIterations=solver_iterations,
-                enableConeFriction=0,
-                deterministicOverlappingPairs=1,
-                physicsClientId=cid,
-            )
+            p.setPhysicsEngineParameter(**self.engine_parameters, physicsClientId=cid)
             if gui:
                 p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=cid)
                 x0, y0 = starts[0].x, starts[0].y

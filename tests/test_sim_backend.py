@@ -1,0 +1,211 @@
+"""The pybullet backend's contract: registry, clocks, determinism, odometry, collisions, start checks, limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmc.robot import Backend, Robot, backend_factory, create_backend
+from csmc.robot_description import load_geometry
+from csmc.scenario import load_scenario, parse_scenario
+from csmc.types import Pose2D, Twist2D
+from sim.backend import PyBulletBackend
+from sim.world import StartPoseError
+
+
+def scenario(n: int = 1, robot: dict | None = None, **map_keys):
+    followers = [{"radius": 0.6, "angle_deg": 360 * i / n} for i in range(n)]
+    data = {
+        "name": "t",
+        "leader": {"waypoints": [[1, 0]]},
+        "formation": {"shape": "custom", "followers": followers},
+        "robot": robot or {},
+    }
+    if map_keys:
+        data["map"] = {"bounds": [[-5, -5], [5, 5]], **map_keys}
+    return parse_scenario(data)
+
+
+def test_registered_as_pybullet_and_satisfies_the_protocols():
+    assert backend_factory("pybullet") is PyBulletBackend
+    b = create_backend("pybullet", load_scenario("open-field"), seed=0)
+    try:
+        assert isinstance(b, Backend) and all(isinstance(r, Robot) for r in b.robots)
+        assert [r.name for r in b.robots] == ["follower0", "follower1", "follower2"]
+        assert b.geometry == load_geometry()
+        assert b.collisions == 0
+        info = p.getConnectionInfo(physicsClientId=b._cid)
+        assert info["connectionMethod"] == p.DIRECT  # headless unless gui=True
+    finally:
+        b.close()
+        b.close()  # closing twice is harmless
+
+
+def test_engine_settings_of_the_issue():
+    b = PyBulletBackend(scenario())
+    try:
+        assert b.engine_parameters["enableConeFriction"] == 0
+        assert b.engine_parameters["deterministicOverlappingPairs"] == 1
+        params = p.getPhysicsEngineParameters(physicsClientId=b._cid)  # what pybullet reports back
+        assert params["fixedTimeStep"] == pytest.approx(1 / 240)
+        assert params["numSolverIterations"] == b.solver_iterations
+        r = b.robots[0]
+        assert len(r.rollers) == 48
+        for j in r.rollers:  # passive: the default velocity motor has no force left
+            assert p.getJointState(r.body, j, physicsClientId=b._cid)[3] == 0.0
+        assert r.wheel_torque == [pytest.approx(0.4)] * 4
+    finally:
+        b.close()
+
+
+def test_physics_clock_runs_apart_from_control_and_never_drifts():
+    b = PyBulletBackend(scenario())
+    try:
+        counts = []
+        for _ in range(50):
+            before = b._steps
+            b.step(0.02)
+            counts.append(b._steps - before)
+        assert set(counts) == {4, 5} and sum(counts[:5]) == 24  # 4.8 physics steps per 50 Hz tick
+        assert b._steps == 240 and b.now() == pytest.approx(1.0, abs=1e-12)
+        assert b.robots[0].read().stamp == b.now()
+    finally:
+        b.close()
+
+
+def noisy():
+    return scenario(n=3, robot={"actuator_noise": 0.3, "odometry_noise": 0.02})
+
+
+def trajectory(seed: int, steps: int = 60) -> list:
+    b = PyBulletBackend(noisy(), seed=seed)
+    out = []
+    try:
+        for k in range(steps):
+            for i, r in enumerate(b.robots):
+                r.command(Twist2D(0.3 * math.cos(k / 10 + i), 0.2, 0.5 * math.sin(k / 7)))
+            b.step(0.02)
+            for r in b.robots:
+                s = r.read()
+                out.append((s.pose.as_tuple(), s.twist.as_tuple(), s.odometry.as_tuple(), s.scan.ranges.tobytes()))
+    finally:
+        b.close()
+    return out
+
+
+def test_same_seed_same_trajectory_bit_for_bit():
+    a, b = trajectory(7), trajectory(7)
+    assert a == b
+    c = trajectory(8)
+    assert c != a
+
+
+def test_odometry_integrates_the_wheels_and_drifts_only_with_noise():
+    for noise, lo, hi in ((0.0, 0.0, 0.05), (0.05, 0.01, 1.0)):
+        b = PyBulletBackend(scenario(robot={"odometry_noise": noise}), starts=[Pose2D(0, 0, 0)])
+        try:
+            r = b.robots[0]
+            r.command(Twist2D(0.3, 0.1, 0.3))
+            for _ in range(150):
+                b.step(0.02)
+            s = r.read()
+        finally:
+            b.close()
+        moved = math.hypot(s.pose.x, s.pose.y)
+        gap = math.hypot(s.pose.x - s.odometry.x, s.pose.y - s.odometry.y)
+        assert moved > 0.5
+        assert lo <= gap / moved <= hi, (noise, gap, moved)
+
+
+def test_wheel_speed_limit_scales_the_whole_command():
+    b = PyBulletBackend(scenario(robot={"max_wheel_speed": 10.0}))
+    try:
+        r = b.robots[0]
+        r.command(Twist2D(2.0, 1.0, 0.0))
+        w = np.array(r.wheel_targets)
+        assert np.abs(w).max() == pytest.approx(10.0)
+        v = b.geometry.forward(tuple(w))
+        assert v.vy / v.vx == pytest.approx(0.5)  # direction kept
+        with pytest.raises(ValueError, match="finite twist"):
+            r.command(Twist2D(math.nan, 0.0, 0.0))
+    finally:
+        b.close()
+
+
+def test_hub_torque_never_exceeds_the_motor_limit():
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
+    try:
+        r = b.robots[0]
+        r.command(Twist2D(0.6, 0.0, 0.0))  # a step: the motors saturate while accelerating
+        peak = 0.0
+        speeds = []
+        for _ in range(25):
+            b.step(0.02)
+            torques = [s[3] for s in p.getJointStates(r.body, r.hubs, physicsClientId=b._cid)]
+            peak = max(peak, max(abs(t) for t in torques))
+            speeds.append(r.read().twist.vx)
+    finally:
+        b.close()
+    assert peak <= 0.4 + 1e-9
+    assert speeds[0] < 0.6  # 4 x 0.4 N m / 0.04 m on 3 kg: not instantaneous
+    assert speeds[-1] == pytest.approx(0.6, rel=0.05)
+
+
+def test_robots_driven_into_each_other_count_one_collision():
+    starts = [Pose2D(0.0, 0.0, 0.0), Pose2D(0.5, 0.0, 0.0)]
+    b = PyBulletBackend(scenario(n=2), starts=starts)
+    try:
+        for _ in range(25):
+            b.step(0.02)
+        assert b.collisions == 0  # standing on rollers is no collision
+        b.robots[0].command(Twist2D(0.3, 0.0, 0.0))
+        for _ in range(150):  # 3 s pushing: resting contact counts once
+            b.step(0.02)
+        assert b.collisions == 1
+        assert b.contacts.onsets == [frozenset((b.robots[0].body, b.robots[1].body))]
+    finally:
+        b.close()
+
+
+def test_a_robot_into_a_wall_counts_one_collision_per_onset():
+    wall = [{"from": [1.0, -2.0], "to": [1.0, 2.0], "thickness": 0.1}]
+    b = PyBulletBackend(scenario(walls=wall), starts=[Pose2D(0.0, 0.0, 0.0)])
+    try:
+        r = b.robots[0]
+        for cmd, ticks in (((0.3, 0, 0), 150), ((-0.3, 0, 0), 50), ((0.3, 0, 0), 100)):
+            r.command(Twist2D(*cmd))
+            for _ in range(ticks):
+                b.step(0.02)
+        assert b.collisions == 2
+        assert b.contacts.onsets[0] == frozenset((r.body, b.obstacles[0].body))
+    finally:
+        b.close()
+
+
+@settings(max_examples=8, deadline=None, derandomize=True)
+@given(st.sampled_from(["walls", "boxes", "cylinders"]), st.floats(-0.1, 0.1), st.floats(-0.1, 0.1))
+def test_a_start_inside_an_obstacle_is_refused_naming_both(kind, dx, dy):
+    start = Pose2D(0.0, 0.0, 0.0)
+    obstacle = {
+        "walls": {"from": [dx - 1, dy], "to": [dx + 1, dy], "thickness": 0.1},
+        "boxes": {"center": [dx, dy], "size": [0.3, 0.3]},
+        "cylinders": {"center": [dx, dy], "radius": 0.1},
+    }[kind]
+    with pytest.raises(StartPoseError, match=rf"follower0 starts at .* inside map\.{kind}\[0\]"):
+        PyBulletBackend(scenario(**{kind: [obstacle]}), starts=[start])
+
+
+def test_robots_starting_on_top_of_each_other_are_refused():
+    with pytest.raises(StartPoseError, match="follower0 and follower1 start 0.200 m apart"):
+        PyBulletBackend(scenario(n=2), starts=[Pose2D(0, 0, 0), Pose2D(0.2, 0, 0)])
+
+
+def test_a_clear_start_next_to_an_obstacle_is_accepted():
+    box = [{"center": [0.6, 0.0], "size": [0.4, 0.4]}]  # 0.4 m from the robot's centre: clear
+    b = PyBulletBackend(scenario(boxes=box), starts=[Pose2D(0.0, 0.0, 0.0)])
+    b.close()

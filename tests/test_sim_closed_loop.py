@@ -1,0 +1,48 @@
+"""CSMC closes the loop through the physics: open-field tracks as well as on the kinematic model (within 2x)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from csmc.cli import main
+from csmc.runner import run
+from csmc.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def open_field():
+    return load_scenario("open-field").model_copy(update={"duration": 30.0})
+
+
+def test_csmc_on_open_field_tracks_within_2x_of_the_kinematic_backend(open_field):
+    pb = run(open_field, "pybullet")
+    kin = run(open_field, "kinematic")
+    assert pb.backend == "pybullet"
+    assert len(pb.log.t) == len(kin.log.t) == 1500
+    assert pb.metrics.j_overall <= 2.0 * kin.metrics.j_overall, (pb.metrics.j_overall, kin.metrics.j_overall)
+    assert pb.metrics.collisions == 0
+    assert pb.metrics.min_robot_distance > 0.5
+
+
+def test_controllers_can_run_on_wheel_odometry(open_field):
+    odo = open_field.model_copy(update={"duration": 10.0, "state_source": "odometry"})
+    truth = open_field.model_copy(update={"duration": 10.0})
+    a, b = run(odo, "pybullet"), run(truth, "pybullet")
+    assert a.metrics.j_overall != b.metrics.j_overall  # the controllers saw a different pose
+    assert a.metrics.j_overall < 3 * b.metrics.j_overall + 0.05  # and odometry is good enough to hold formation
+
+
+@pytest.mark.parametrize("name", ["corridor", "sparse-dense"])
+def test_csmc_run_writes_the_run_files_headless_under_pybullet(tmp_path, name, capsys):
+    out = tmp_path / name
+    code = main(
+        ["run", name, "--controller", "csmc", "--backend", "pybullet", "--duration", "4", "--quiet", "--out", str(out)]
+    )
+    assert code == 0, capsys.readouterr().err
+    assert {"trajectory.csv", "metrics.json", "scenario.json"} <= {f.name for f in out.iterdir()}
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["backend"] == "pybullet" and isinstance(m["collisions"], int)
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * 200  # header, 3 robots x 4 s x 50 Hz
