@@ -50,7 +50,6 @@ class PyBulletRobot:
             str(urdf),
             (start.x, start.y, spawn_height),
             p.getQuaternionFromEuler((0.0, 0.0, start.theta)),
-            flags=p.URDF_USE_IMPLICIT_CYLINDER,  # true cylinders (the LiDAR housing), not meshed ones
             physicsClientId=cid,
         )
         info = [

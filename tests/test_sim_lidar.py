@@ -84,7 +84,7 @@ def test_noise_free_ranges_are_exact_and_rays_start_at_the_lidar_frame():
         b.close()
     # the lidar_link frame is the scan centre, 0.01 m above the housing's centre of mass
     assert origin[2] - com[2] == pytest.approx(0.01, abs=1e-6)
-    assert np.allclose(origin[:2], (pose.x, pose.y), atol=1e-6)
+    assert np.allclose(origin[:2], (pose.x, pose.y), atol=1e-4)  # 0.16 m above the base, tilted by < 1 mrad
     want = room_distance(origin[0], origin[1], scan.angles + pose.theta)
     assert np.abs(scan.ranges - want).max() < 1e-3
 

@@ -54,7 +54,11 @@ class Dimensions:
     lidar_radius: float = 0.035
     lidar_height: float = 0.04
     lidar_mass: float = 0.17  # an RPLIDAR A1
-    lidar_scan_z: float = 0.075  # scan plane above the base_link origin (the axle plane)
+    # Scan plane above the base_link origin (the axle plane): 0.2 m above the ground on a mast,
+    # clear of the bounding boxes of every robot's rollers and body, which ray casts would
+    # otherwise test shape by shape (13 ms instead of 2 ms per 10-robot scan, docs/sim.md).
+    lidar_scan_z: float = 0.16
+    mast_radius: float = 0.008
     lidar_scan_below_top: float = 0.01  # scan plane below the housing's top
     wheel_effort: float = 0.4  # N m, a 12 V geared DC motor's rated torque
     wheel_velocity: float = 34.5  # rad/s, its no-load speed (330 rpm)
@@ -122,6 +126,8 @@ def generate(d: Dimensions = Dimensions()) -> str:
     if base_mass <= 0:
         raise ValueError(f"total_mass {d.total_mass} kg leaves no mass for the base (wheels {4 * wheel_mass:.3f} kg)")
     base_i = _box_inertia(base_mass, *d.chassis)
+    mast_top = d.lidar_scan_z + d.lidar_scan_below_top - d.lidar_height
+    mast_len = mast_top - d.footprint_top
     fp_h = d.footprint_top - d.footprint_bottom
     fp_z = (d.footprint_top + d.footprint_bottom) / 2
     lines = [
@@ -142,6 +148,11 @@ def generate(d: Dimensions = Dimensions()) -> str:
         f'      <origin xyz="{_v(0, 0, d.chassis_z)}" rpy="0 0 0"/>',
         f'      <geometry><box size="{_v(*d.chassis)}"/></geometry>',
         '      <material name="chassis"/>',
+        "    </visual>",
+        "    <visual>",
+        f'      <origin xyz="{_v(0, 0, (d.footprint_top + mast_top) / 2)}" rpy="0 0 0"/>',
+        f'      <geometry><cylinder radius="{_f(d.mast_radius)}" length="{_f(mast_len)}"/></geometry>',
+        '      <material name="hub"/>',
         "    </visual>",
         '    <collision name="footprint">',
         f'      <origin xyz="{_v(0, 0, fp_z)}" rpy="0 0 0"/>',
@@ -222,9 +233,12 @@ def generate(d: Dimensions = Dimensions()) -> str:
         f'      <geometry><cylinder radius="{_f(d.lidar_radius)}" length="{_f(d.lidar_height)}"/></geometry>',
         '      <material name="lidar"/>',
         "    </visual>",
-        "    <collision>",
-        f'      <origin xyz="{_v(0, 0, housing_centre)}" rpy="0 0 0"/>',
-        f'      <geometry><cylinder radius="{_f(d.lidar_radius)}" length="{_f(d.lidar_height)}"/></geometry>',
+        # A sphere centred in the scan plane cuts that plane in the housing's own circle, so other
+        # robots' beams read the same ranges; Bullet casts rays against it 4x faster than against
+        # a cylinder (docs/sim.md). Contacts between robots go through the footprint box.
+        '    <collision name="scan_section">',
+        '      <origin xyz="0 0 0" rpy="0 0 0"/>',
+        f'      <geometry><sphere radius="{_f(d.lidar_radius)}"/></geometry>',
         "    </collision>",
         "  </link>",
         '  <joint name="lidar_joint" type="fixed">',

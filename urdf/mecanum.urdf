@@ -16,6 +16,11 @@
       <geometry><box size="0.26 0.16 0.06"/></geometry>
       <material name="chassis"/>
     </visual>
+    <visual>
+      <origin xyz="0 0 0.0875" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.008" length="0.085"/></geometry>
+      <material name="hub"/>
+    </visual>
     <collision name="footprint">
       <origin xyz="0 0 0.01" rpy="0 0 0"/>
       <geometry><box size="0.29 0.24 0.07"/></geometry>
@@ -1600,14 +1605,14 @@
       <geometry><cylinder radius="0.035" length="0.04"/></geometry>
       <material name="lidar"/>
     </visual>
-    <collision>
-      <origin xyz="0 0 -0.01" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.035" length="0.04"/></geometry>
+    <collision name="scan_section">
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><sphere radius="0.035"/></geometry>
     </collision>
   </link>
   <joint name="lidar_joint" type="fixed">
     <parent link="base_link"/>
     <child link="lidar_link"/>
-    <origin xyz="0 0 0.075" rpy="0 0 0"/>
+    <origin xyz="0 0 0.16" rpy="0 0 0"/>
   </joint>
 </robot>

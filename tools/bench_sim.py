@@ -1,0 +1,218 @@
+"""PyBullet backend benchmark: real-time factor of the full pipeline on the corridor, and its cost over bare physics.
+
+`python tools/bench.py sim` runs `run()`; `python tools/bench_sim.py --sweep` measures drive fidelity
+and physics cost against the solver iteration count (the table in docs/sim.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable
+
+import numpy as np
+import pybullet as p
+
+from csmc.runner import run as run_pipeline
+from csmc.scenario import Scenario, load_scenario, parse_scenario
+from csmc.types import Pose2D, Twist2D
+from sim.backend import SOLVER_ITERATIONS, PyBulletBackend
+
+DURATION = 20.0  # s of simulated time per measurement: the formation reaches the corridor's mouth
+TARGETS = {3: ">= 10", 10: ">= 2"}
+RATIO_TARGET = "<= 1.25"
+
+
+def corridor(n: int) -> Scenario:
+    """The corridor with n followers: the triangle for 3, a polygon otherwise (radius 1 m for 10: no overlaps)."""
+    base = load_scenario("corridor")
+    if n == 3:
+        formation = base.formation
+    else:
+        formation = base.formation.model_copy(update={"shape": "polygon", "count": n, "radius": 0.6 if n < 8 else 1.0})
+    data = base.model_dump(by_alias=True)
+    data.update(formation=formation.model_dump(exclude_none=True), duration=DURATION, name=f"corridor-{n}")
+    return parse_scenario(data, f"corridor with {n} robots")
+
+
+class Timers:
+    """Wall time spent inside chosen pybullet calls, by wrapping them for the duration of a run."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = names
+        self.total: dict[str, float] = defaultdict(float)
+        self._saved: dict[str, Callable] = {}
+
+    def __enter__(self) -> Timers:
+        for name in self.names:
+            real = getattr(p, name)
+            self._saved[name] = real
+
+            def timed(*a, _real=real, _name=name, **kw):
+                t = time.perf_counter()
+                try:
+                    return _real(*a, **kw)
+                finally:
+                    self.total[_name] += time.perf_counter() - t
+
+            setattr(p, name, timed)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for name, real in self._saved.items():
+            setattr(p, name, real)
+
+
+def full_pipeline(sc: Scenario) -> tuple[float, int, dict[str, float]]:
+    """Wall time of csmc.runner.run (LiDAR, control, logging, metrics) on an already built world."""
+    world = PyBulletBackend(sc, seed=sc.seed)
+    with Timers(("stepSimulation", "rayTestBatch", "getContactPoints")) as timers:
+        t = time.perf_counter()
+        result = run_pipeline(sc, world)
+        wall = time.perf_counter() - t
+    ticks = len(result.log.t)
+    return wall, ticks, dict(timers.total)
+
+
+def bare_physics(sc: Scenario, steps: int) -> float:
+    """Wall time of the same number of stepSimulation calls on the same world, robots driving forward."""
+    world = PyBulletBackend(sc, seed=sc.seed)
+    try:
+        for r in world.robots:
+            r.command(Twist2D(sc.leader.max_speed, 0.0, 0.0))
+        cid = world._cid
+        t = time.perf_counter()
+        for _ in range(steps):
+            p.stepSimulation(physicsClientId=cid)
+        return time.perf_counter() - t
+    finally:
+        world.close()
+
+
+def measure(n: int, repeats: int = 2) -> dict[str, float]:
+    """Best of `repeats` for each of the two timings (the machine is shared; the best is the least disturbed)."""
+    sc = corridor(n)
+    best_full, best_bare, shares = math.inf, math.inf, {}
+    for _ in range(repeats):
+        wall, ticks, timers = full_pipeline(sc)
+        sim_time = ticks / sc.rates.control
+        steps = round(sim_time * sc.rates.physics)
+        bare = bare_physics(sc, steps)
+        if wall < best_full:
+            best_full, shares = wall, {k: v / wall for k, v in timers.items()}
+        best_bare = min(best_bare, bare)
+    return {
+        "sim_time": sim_time,
+        "rtf": sim_time / best_full,
+        "ratio": best_full / best_bare,
+        "bare_rtf": sim_time / best_bare,
+        "physics_share": shares.get("stepSimulation", 0.0),
+        "lidar_share": shares.get("rayTestBatch", 0.0),
+        "contacts_share": shares.get("getContactPoints", 0.0),
+    }
+
+
+def run() -> dict[str, dict]:
+    figures: dict[str, dict] = {}
+    for n in (3, 5, 10):
+        m = measure(n)
+        rest = 1.0 - m["physics_share"] - m["lidar_share"] - m["contacts_share"]
+        note = (
+            f"{m['sim_time']:.0f} s of corridor, solver iterations {SOLVER_ITERATIONS}; wall time: physics "
+            f"{100 * m['physics_share']:.0f} %, LiDAR rays {100 * m['lidar_share']:.0f} %, contact queries "
+            f"{100 * m['contacts_share']:.0f} %, control/leader/logging/state reads {100 * rest:.0f} %"
+        )
+        figures[f"rtf_{n}_robots"] = {
+            "value": m["rtf"],
+            "unit": "x real time",
+            "target": TARGETS.get(n, ""),
+            "note": note,
+        }
+        figures[f"pipeline_over_bare_{n}_robots"] = {
+            "value": m["ratio"],
+            "unit": "wall time ratio",
+            "target": RATIO_TARGET,
+            "note": f"bare stepSimulation alone runs at {m['bare_rtf']:.1f}x real time",
+        }
+    return figures
+
+
+MANOEUVRES = {
+    "forward": (0.5, 0.0, 0.0),
+    "strafe": (0.0, 0.5, 0.0),
+    "diagonal": (0.5 / math.sqrt(2), 0.5 / math.sqrt(2), 0.0),
+    "rotate": (0.0, 0.0, 2.0),
+    "combined": (0.3, 0.2, 0.8),
+}
+
+
+def _fidelity(iterations: int) -> float:
+    """Worst twist error (|achieved - commanded| / |commanded|, omega as rim speed) over the manoeuvres."""
+    sc = parse_scenario(
+        {
+            "name": "flat",
+            "leader": {"waypoints": [[1, 0]]},
+            "formation": {"shape": "custom", "followers": [{"radius": 0, "angle_deg": 0}]},
+        }
+    )
+    worst = 0.0
+    for cmd in MANOEUVRES.values():
+        b = PyBulletBackend(sc, starts=[Pose2D(0, 0, 0.3)], solver_iterations=iterations)
+        try:
+            r = b.robots[0]
+            r.command(Twist2D(*cmd))
+            tw = []
+            for k in range(150):
+                b.step(0.02)
+                if k >= 50:
+                    tw.append(r.read().twist.as_tuple())
+            w = np.array([1.0, 1.0, b.geometry.k])
+            c = np.asarray(cmd)
+            worst = max(worst, float(np.linalg.norm((np.mean(tw, axis=0) - c) * w) / np.linalg.norm(c * w)))
+        finally:
+            b.close()
+    return worst
+
+
+def sweep(iterations: tuple[int, ...] = (2, 3, 4, 5, 6, 8, 10, 15, 20)) -> list[dict]:
+    """Fidelity and 3-robot physics cost for each solver iteration count."""
+    rows = []
+    sc = corridor(3)
+    for it in iterations:
+        world = PyBulletBackend(sc, solver_iterations=it)
+        try:
+            for r in world.robots:
+                r.command(Twist2D(0.3, 0.1, 0.2))
+            best = math.inf
+            for _ in range(3):
+                t = time.perf_counter()
+                for _ in range(480):
+                    p.stepSimulation(physicsClientId=world._cid)
+                best = min(best, (time.perf_counter() - t) / 480)
+        finally:
+            world.close()
+        rows.append({"iterations": it, "worst_twist_error": _fidelity(it), "ms_per_step_3_robots": 1e3 * best})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sweep", action="store_true", help="solver iteration sweep instead of the benchmark")
+    args = ap.parse_args(argv)
+    if args.sweep:
+        for row in sweep():
+            print(
+                f"{row['iterations']:3d} iterations: worst twist error {100 * row['worst_twist_error']:.2f} %, "
+                f"physics {row['ms_per_step_3_robots']:.3f} ms/step for 3 robots"
+            )
+        return 0
+    print(json.dumps(run(), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
