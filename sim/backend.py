@@ -19,9 +19,11 @@ from sim.lidar import Lidar, LidarSpec
 from sim.robot import PyBulletRobot
 from sim.world import StartPoseError, build, check_starts
 
-# Solver iterations per physics step: the smallest count whose twist error stays flat on the
-# fidelity manoeuvres (tools/bench_sim.py --sweep; docs/sim.md has the table).
-SOLVER_ITERATIONS = 5
+# Solver iterations per physics step, from tools/bench_sim.py --sweep (docs/sim.md has the table):
+# the worst twist error falls from 6.1 % (2) to 3.9 % (5) and 3.2 % (8), then flattens (2.9 % at
+# 10, 2.4 % at 20), while the step cost is flat up to 10 (contact set-up, not iterations,
+# dominates it). 8 keeps a 1.8 point margin to the 5 % fidelity bound.
+SOLVER_ITERATIONS = 8
 SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
 
@@ -91,7 +93,9 @@ class PyBulletBackend:
             for r in self.robots:
                 r.reset_odometry()
             self.lidar = Lidar(cid, lidar or LidarSpec(), np.random.default_rng([seed, 4]))
-            self.contacts = ContactCounter(cid, [r.body for r in self.robots], [o.body for o in self.obstacles])
+            self.contacts = ContactCounter(
+                cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane
+            )
         except BaseException:
             p.disconnect(physicsClientId=cid)
             raise

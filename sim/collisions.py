@@ -17,8 +17,9 @@ class ContactCounter:
     distance counts once.
     """
 
-    def __init__(self, cid: int, robots: Iterable[int], obstacles: Iterable[int]) -> None:
+    def __init__(self, cid: int, robots: Iterable[int], obstacles: Iterable[int], ground: int) -> None:
         self._cid = cid
+        self.ground = ground
         self.robots = frozenset(robots)
         self.obstacles = frozenset(obstacles)
         self.touching: set[frozenset[int]] = set()
@@ -28,9 +29,12 @@ class ContactCounter:
     def update(self) -> int:
         """Check the current contact points (after a physics step); returns the new onsets."""
         near: dict[frozenset[int], float] = {}
+        robots, bodies = self.robots, self.robots | self.obstacles
         for c in p.getContactPoints(physicsClientId=self._cid):
             a, b = c[1], c[2]
-            if a == b or not ({a, b} & self.robots) or not ({a, b} <= self.robots | self.obstacles):
+            if a == self.ground or b == self.ground or a == b:  # most points: rollers on the ground
+                continue
+            if not (a in robots or b in robots) or a not in bodies or b not in bodies:
                 continue
             key = frozenset((a, b))
             near[key] = min(near.get(key, c[8]), c[8])

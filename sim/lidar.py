@@ -54,8 +54,8 @@ def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = N
     extra = {} if hit is None else {"reportHitNumber": hit}
     for k in range(0, len(origins), MAX_BATCH):
         res = p.rayTestBatch(
-            origins[k : k + MAX_BATCH].tolist(),
-            targets[k : k + MAX_BATCH].tolist(),
+            origins[k : k + MAX_BATCH],  # (n, 3) float arrays parse faster than lists of lists
+            targets[k : k + MAX_BATCH],
             numThreads=0,
             collisionFilterMask=LIDAR_SEES,
             physicsClientId=cid,
@@ -90,7 +90,8 @@ class Lidar:
         """One scan per robot from its lidar frame (origin, rotation); also the body id each beam hit."""
         s = self.spec
         n, b = len(frames), s.beams
-        dirs = np.concatenate([self._dirs @ rot.T for _, rot in frames])
+        rot = np.array([r for _, r in frames])
+        dirs = np.einsum("bj,nij->nbi", self._dirs, rot).reshape(n * b, 3)
         origin = np.repeat(np.array([o for o, _ in frames]), b, axis=0)
         start = origin + s.range_min * dirs
         end = origin + s.range_max * dirs

@@ -100,9 +100,8 @@ class PyBulletRobot:
             else:
                 p.setCollisionFilterGroupMask(body, j, BODY, MASKS[BODY], physicsClientId=cid)
 
-    def _hub_positions(self) -> np.ndarray:
-        states = p.getJointStates(self.body, self.hubs, physicsClientId=self._cid)
-        return np.array([s[0] for s in states])
+    def _hub_positions(self) -> list[float]:
+        return [s[0] for s in p.getJointStates(self.body, self.hubs, physicsClientId=self._cid)]
 
     def command(self, twist: Twist2D) -> None:
         """Body twist -> IK with the wheel-speed limit (direction kept) -> hub velocity targets."""
@@ -133,11 +132,12 @@ class PyBulletRobot:
     def update_odometry(self, dt: float) -> None:
         """Encoder odometry: mean hub speeds over the step (angle deltas / dt) plus seeded noise, FK, integrated."""
         angles = self._hub_positions()
-        wheels = (angles - self._hub_angles) / dt
+        wheels = [(a - b) / dt for a, b in zip(angles, self._hub_angles, strict=True)]
         self._hub_angles = angles
         if self.odometry_noise:
-            wheels = wheels + self._rng_odo.normal(0.0, self.odometry_noise / self.geometry.wheel_radius, 4)
-        v = self.geometry.forward(tuple(wheels.tolist()))
+            noise = self._rng_odo.normal(0.0, self.odometry_noise / self.geometry.wheel_radius, 4).tolist()
+            wheels = [w + e for w, e in zip(wheels, noise, strict=True)]
+        v = self.geometry.forward(tuple(wheels))
         self.odom = integrate_twist(*self.odom, v.vx, v.vy, v.omega, dt)
 
     def invalidate(self, stamp: float) -> None:
