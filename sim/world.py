@@ -12,7 +12,8 @@ from csmc.scenario import MapSpec
 from csmc.types import Pose2D
 from csmc.worldmap import WorldMap
 
-OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.115 m) and the robots
+OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.2 m) and the robots
+CYLINDER_SIDES = 48  # prism sides for a cylinder: 0.2 % of the radius off a true circle
 
 # Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
 # the LiDAR housing) touch each other and obstacles; hubs carry no shape. Bullet's ray tests
@@ -80,7 +81,25 @@ def check_starts(spec: MapSpec | None, names: Sequence[str], starts: Sequence[Po
                 )
 
 
-def _static(cid: int, shape: int, x: float, y: float, yaw: float) -> int:
+def prism(polygon: Sequence[tuple[float, float]], height: float) -> tuple[list[list[float]], list[int]]:
+    """Vertices and outward-wound triangles of a closed prism over a convex CCW polygon, z from -h/2 to h/2."""
+    n, h = len(polygon), height / 2
+    verts = [[x, y, -h] for x, y in polygon] + [[x, y, h] for x, y in polygon]
+    tris = []
+    for i in range(n):
+        k = (i + 1) % n
+        tris += [i, k, n + k, i, n + k, n + i]  # side
+    for i in range(1, n - 1):
+        tris += [0, i + 1, i, n, n + i, n + i + 1]  # bottom (facing down), top (facing up)
+    return verts, tris
+
+
+def _static(cid: int, polygon: Sequence[tuple[float, float]], x: float, y: float, yaw: float) -> int:
+    """A fixed obstacle as a static triangle mesh: rays test its BVH, twice as fast as a convex box."""
+    verts, tris = prism(polygon, OBSTACLE_HEIGHT)
+    shape = p.createCollisionShape(
+        p.GEOM_MESH, vertices=verts, indices=tris, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
+    )
     body = p.createMultiBody(
         baseMass=0,
         baseCollisionShapeIndex=shape,
@@ -92,6 +111,10 @@ def _static(cid: int, shape: int, x: float, y: float, yaw: float) -> int:
     return body
 
 
+def _rectangle(hx: float, hy: float) -> list[tuple[float, float]]:
+    return [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+
+
 def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
     """Create the ground plane and the map's obstacles; returns the plane's body and the obstacles."""
     plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid)
@@ -99,18 +122,18 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
     obstacles: list[Obstacle] = []
     if spec is None:
         return plane, obstacles
-    h = OBSTACLE_HEIGHT / 2
     for i, w in enumerate(spec.walls):
         (x0, y0), (x1, y1) = w.start, w.to
-        half = math.hypot(x1 - x0, y1 - y0) / 2
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(half, w.thickness / 2, h), physicsClientId=cid)
-        yaw = math.atan2(y1 - y0, x1 - x0)
-        obstacles.append(Obstacle(_static(cid, shape, (x0 + x1) / 2, (y0 + y1) / 2, yaw), f"map.walls[{i}]"))
+        poly = _rectangle(math.hypot(x1 - x0, y1 - y0) / 2, w.thickness / 2)
+        body = _static(cid, poly, (x0 + x1) / 2, (y0 + y1) / 2, math.atan2(y1 - y0, x1 - x0))
+        obstacles.append(Obstacle(body, f"map.walls[{i}]"))
     for i, b in enumerate(spec.boxes):
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(b.size[0] / 2, b.size[1] / 2, h), physicsClientId=cid)
-        body = _static(cid, shape, b.center[0], b.center[1], math.radians(b.yaw))
+        body = _static(cid, _rectangle(b.size[0] / 2, b.size[1] / 2), b.center[0], b.center[1], math.radians(b.yaw))
         obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
     for i, c in enumerate(spec.cylinders):
-        shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=c.radius, height=OBSTACLE_HEIGHT, physicsClientId=cid)
-        obstacles.append(Obstacle(_static(cid, shape, c.center[0], c.center[1], 0.0), f"map.cylinders[{i}]"))
+        a = [2 * math.pi * k / CYLINDER_SIDES for k in range(CYLINDER_SIDES)]
+        # circumscribed: the faces touch the true circle at their midpoints and never cut inside it
+        r = c.radius / math.cos(math.pi / CYLINDER_SIDES)
+        poly = [(r * math.cos(t), r * math.sin(t)) for t in a]
+        obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0), f"map.cylinders[{i}]"))
     return plane, obstacles
