@@ -14,6 +14,9 @@ from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
 from sim.world import BODY, MASKS, ROLLER
 
 HUB_JOINTS = tuple(f"wheel_{w}_joint" for w in WHEELS)
+# Polyurethane rollers; Bullet multiplies the two bodies' coefficients, and the ground has 1.0,
+# so 0.8 is the tyre-floor friction of a PU roller on sealed concrete.
+ROLLER_FRICTION = 0.8
 LIDAR_LINK = "lidar_link"
 
 
@@ -94,7 +97,9 @@ class PyBulletRobot:
             if j in self.rollers:
                 p.setCollisionFilterGroupMask(body, j, ROLLER, MASKS[ROLLER], physicsClientId=cid)
                 # speculative manifold points (up to the 2 cm breaking threshold) make no solver rows
-                p.changeDynamics(body, j, contactProcessingThreshold=0.0, physicsClientId=cid)
+                p.changeDynamics(
+                    body, j, contactProcessingThreshold=0.0, lateralFriction=ROLLER_FRICTION, physicsClientId=cid
+                )
             elif j in self.hubs:
                 p.setCollisionFilterGroupMask(body, j, 0, 0, physicsClientId=cid)
             else:

@@ -119,6 +119,7 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
     """Create the ground plane and the map's obstacles; returns the plane's body and the obstacles."""
     plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid)
     p.setCollisionFilterGroupMask(plane, -1, GROUND, MASKS[GROUND], physicsClientId=cid)
+    p.changeDynamics(plane, -1, lateralFriction=1.0, physicsClientId=cid)  # the rollers set the pair's value
     obstacles: list[Obstacle] = []
     if spec is None:
         return plane, obstacles
