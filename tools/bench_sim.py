@@ -188,11 +188,11 @@ def sweep(iterations: tuple[int, ...] = (2, 3, 4, 5, 6, 8, 10, 15, 20)) -> list[
             for r in world.robots:
                 r.command(Twist2D(0.3, 0.1, 0.2))
             best = math.inf
-            for _ in range(3):
-                t = time.perf_counter()
-                for _ in range(480):
+            for _ in range(6):  # CPU time, best of 6: the least disturbed by other work on the machine
+                t = time.process_time()
+                for _ in range(240):
                     p.stepSimulation(physicsClientId=world._cid)
-                best = min(best, (time.perf_counter() - t) / 480)
+                best = min(best, (time.process_time() - t) / 240)
         finally:
             world.close()
         rows.append({"iterations": it, "worst_twist_error": _fidelity(it), "ms_per_step_3_robots": 1e3 * best})
