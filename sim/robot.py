@@ -53,6 +53,9 @@ class PyBulletRobot:
             str(urdf),
             (start.x, start.y, spawn_height),
             p.getQuaternionFromEuler((0.0, 0.0, start.theta)),
+            # the URDF's inertias; by default pybullet recomputes them from the collision shapes,
+            # which gives the shapeless hubs 5e-8 kg m^2 instead of 1.2e-5
+            flags=p.URDF_USE_INERTIA_FROM_FILE,
             physicsClientId=cid,
         )
         info = [

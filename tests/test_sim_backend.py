@@ -63,6 +63,27 @@ def test_engine_settings_of_the_issue():
         b.close()
 
 
+def test_pybullet_uses_the_urdf_masses_and_inertias():
+    import yourdfpy
+
+    from csmc.robot_description import default_urdf_path
+
+    links = {
+        link.name: link.inertial
+        for link in yourdfpy.URDF.load(str(default_urdf_path()), build_scene_graph=False, load_meshes=False).robot.links
+    }
+    b = PyBulletBackend(scenario())
+    try:
+        body, cid = b.robots[0].body, b._cid
+        for j in range(-1, p.getNumJoints(body, physicsClientId=cid)):
+            name = "base_link" if j < 0 else p.getJointInfo(body, j, physicsClientId=cid)[12].decode()
+            mass, _, diag = p.getDynamicsInfo(body, j, physicsClientId=cid)[:3]
+            assert mass == pytest.approx(links[name].mass, rel=1e-6), name
+            assert diag == pytest.approx(np.diag(links[name].inertia), rel=1e-6), name
+    finally:
+        b.close()
+
+
 def test_physics_clock_runs_apart_from_control_and_never_drifts():
     b = PyBulletBackend(scenario())
     try:
