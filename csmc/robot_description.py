@@ -116,6 +116,17 @@ def _load(urdf_path: str | Path | None):
     return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False).robot
 
 
+def hull_peak(urdf_path: str | Path | None = None) -> float:
+    """Largest roller-hull radius of any wheel (m): the axle height at which the robot just touches the ground."""
+    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
+    return _hull_peak(str(path.resolve()), path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _hull_peak(path: str, _mtime_ns: int) -> float:
+    return max(float(h.radius.max()) for h in _hulls(_load(path)).values())
+
+
 def load_geometry(urdf_path: str | Path | None = None) -> MecanumGeometry:
     """Wheel radius (effective rolling radius of the roller hull), lx and ly from the URDF's hub joints."""
     path = Path(urdf_path) if urdf_path is not None else default_urdf_path()

@@ -10,7 +10,7 @@ import numpy as np
 import pybullet as p
 
 from csmc.kinematics import MecanumGeometry
-from csmc.robot_description import default_urdf_path, load_geometry, wheel_hulls
+from csmc.robot_description import default_urdf_path, hull_peak, load_geometry
 from csmc.scenario import Scenario
 from csmc.types import Pose2D
 from sim.capsules import pybullet_urdf
@@ -20,9 +20,9 @@ from sim.robot import PyBulletRobot
 from sim.world import StartPoseError, build, check_starts
 
 # Solver iterations per physics step, from tools/bench_sim.py --sweep (docs/sim.md has the table):
-# the worst twist error falls from 6.1 % (2) to 3.9 % (5) and 3.2 % (8), then flattens (2.9 % at
-# 10, 2.4 % at 20), while the step cost is flat up to 10 (contact set-up, not iterations,
-# dominates it). 8 keeps a 1.8 point margin to the 5 % fidelity bound.
+# the worst twist error falls from 7.0 % (2) to 4.2 % (5) and 3.2 % (8), then slowly (1.9 % at
+# 20), while the step cost is flat up to 8 (contact set-up, not iterations, dominates it) and
+# rises beyond 10. 8 keeps a 1.8 point margin to the 5 % fidelity bound.
 SOLVER_ITERATIONS = 8
 SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
@@ -35,6 +35,10 @@ class PyBulletBackend:
     bring the physics clock nearest to the accumulated control time (5, 5, 4, 5, 5 for 50 Hz
     control at 240 Hz), so the clocks never drift apart. LiDAR scans refresh at
     scenario.rates.lidar, at the physics step where each scan falls due. Same seed, same run.
+
+    Options: gui opens a window (p.GUI) and paces the run to real time unless realtime=False;
+    starts replaces the formation's start poses; urdf another robot description; lidar the
+    beams, range and noise; solver_iterations the engine's count.
     """
 
     def __init__(
@@ -80,7 +84,7 @@ class PyBulletBackend:
                 p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)
             self.plane, self.obstacles = build(cid, scenario.map)
             model, _ = pybullet_urdf(urdf_path)
-            spawn = max(float(h.radius.max()) for h in wheel_hulls(urdf_path).values()) + SPAWN_CLEARANCE
+            spawn = hull_peak(urdf_path) + SPAWN_CLEARANCE
             rng_act = np.random.default_rng([seed, 2])
             rng_odo = np.random.default_rng([seed, 3])
             self.robots = [
