@@ -67,49 +67,56 @@ class Timers:
             setattr(p, name, real)
 
 
-def full_pipeline(sc: Scenario) -> tuple[float, int, dict[str, float]]:
-    """Wall time of csmc.runner.run (LiDAR, control, logging, metrics) on an already built world."""
+def full_pipeline(sc: Scenario) -> tuple[float, float, int, dict[str, float]]:
+    """Wall and CPU time of csmc.runner.run (LiDAR, control, logging, metrics) on an already built world."""
     world = PyBulletBackend(sc, seed=sc.seed)
     with Timers(("stepSimulation", "rayTestBatch", "getContactPoints")) as timers:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         result = run_pipeline(sc, world)
-        wall = time.perf_counter() - t
-    ticks = len(result.log.t)
-    return wall, ticks, dict(timers.total)
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+    return wall, cpu, len(result.log.t), dict(timers.total)
 
 
-def bare_physics(sc: Scenario, steps: int) -> float:
-    """Wall time of the same number of stepSimulation calls on the same world, robots driving forward."""
+def bare_physics(sc: Scenario, steps: int) -> tuple[float, float]:
+    """Wall and CPU time of as many stepSimulation calls on the same world, robots driving forward."""
     world = PyBulletBackend(sc, seed=sc.seed)
     try:
         for r in world.robots:
             r.command(Twist2D(sc.leader.max_speed, 0.0, 0.0))
         cid = world._cid
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(steps):
             p.stepSimulation(physicsClientId=cid)
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.process_time() - c
     finally:
         world.close()
 
 
-def measure(n: int, repeats: int = 2) -> dict[str, float]:
-    """Best of `repeats` for each of the two timings (the machine is shared; the best is the least disturbed)."""
+def measure(n: int, repeats: int = 3) -> dict[str, float]:
+    """Best of `repeats` for each timing: the machine is shared, and the best run is the least disturbed.
+
+    Wall time gives the real-time factor; CPU time (this process, all its threads) is reported
+    beside it because it hardly depends on what else the machine runs.
+    """
     sc = corridor(n)
-    best_full, best_bare, shares = math.inf, math.inf, {}
+    full = {"wall": math.inf, "cpu": math.inf}
+    bare = {"wall": math.inf, "cpu": math.inf}
+    shares: dict[str, float] = {}
     for _ in range(repeats):
-        wall, ticks, timers = full_pipeline(sc)
+        wall, cpu, ticks, timers = full_pipeline(sc)
         sim_time = ticks / sc.rates.control
-        steps = round(sim_time * sc.rates.physics)
-        bare = bare_physics(sc, steps)
-        if wall < best_full:
-            best_full, shares = wall, {k: v / wall for k, v in timers.items()}
-        best_bare = min(best_bare, bare)
+        b_wall, b_cpu = bare_physics(sc, round(sim_time * sc.rates.physics))
+        if wall < full["wall"]:
+            shares = {k: v / wall for k, v in timers.items()}
+        full = {"wall": min(full["wall"], wall), "cpu": min(full["cpu"], cpu)}
+        bare = {"wall": min(bare["wall"], b_wall), "cpu": min(bare["cpu"], b_cpu)}
     return {
         "sim_time": sim_time,
-        "rtf": sim_time / best_full,
-        "ratio": best_full / best_bare,
-        "bare_rtf": sim_time / best_bare,
+        "rtf": sim_time / full["wall"],
+        "rtf_cpu": sim_time / full["cpu"],
+        "ratio": full["wall"] / bare["wall"],
+        "ratio_cpu": full["cpu"] / bare["cpu"],
+        "bare_rtf": sim_time / bare["wall"],
         "physics_share": shares.get("stepSimulation", 0.0),
         "lidar_share": shares.get("rayTestBatch", 0.0),
         "contacts_share": shares.get("getContactPoints", 0.0),
@@ -132,11 +139,21 @@ def run() -> dict[str, dict]:
             "target": TARGETS.get(n, ""),
             "note": note,
         }
+        figures[f"rtf_{n}_robots_cpu"] = {
+            "value": m["rtf_cpu"],
+            "unit": "x CPU time",
+            "note": "simulated time over this process's CPU time (all threads)",
+        }
         figures[f"pipeline_over_bare_{n}_robots"] = {
             "value": m["ratio"],
             "unit": "wall time ratio",
             "target": RATIO_TARGET,
             "note": f"bare stepSimulation alone runs at {m['bare_rtf']:.1f}x real time",
+        }
+        figures[f"pipeline_over_bare_{n}_robots_cpu"] = {
+            "value": m["ratio_cpu"],
+            "unit": "CPU time ratio",
+            "target": RATIO_TARGET,
         }
     return figures
 
