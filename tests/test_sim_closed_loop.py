@@ -46,3 +46,20 @@ def test_csmc_run_writes_the_run_files_headless_under_pybullet(tmp_path, name, c
     assert m["backend"] == "pybullet" and isinstance(m["collisions"], int)
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * 200  # header, 3 robots x 4 s x 50 Hz
+
+
+@pytest.mark.parametrize("n", [5, 10])
+def test_benchmark_corridor_variants_start_clear_and_run(n):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "bench_sim.py"
+    spec = importlib.util.spec_from_file_location("bench_sim", path)
+    bench = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = bench
+    spec.loader.exec_module(bench)
+    sc = bench.corridor(n).model_copy(update={"duration": 1.0})
+    result = run(sc, "pybullet")
+    assert len(result.log.poses[0]) == n
+    assert result.metrics.collisions == 0
