@@ -9,12 +9,11 @@ instead of a cylinder edge and a sphere fighting (docs/sim.md has the measuremen
 from __future__ import annotations
 
 import hashlib
-import math
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-_TOL = 1e-9
+_TOL = 1e-8  # m and rad: the generator writes numbers to 1e-9
 
 
 def _xyz(el: ET.Element | None) -> tuple[float, float, float]:
@@ -45,13 +44,13 @@ def _fuse_link(link: ET.Element) -> bool:
     if any(abs(v) > _TOL for v in _rpy(origin)):
         return False
     cx, cy, cz = _xyz(origin)
-    ends = sorted(_xyz(s.find("origin"))[2] for s in sph)
-    for s, z in zip(sorted(sph, key=lambda s: _xyz(s.find("origin"))[2]), ends, strict=True):
-        x, y, _ = _xyz(s.find("origin"))
-        if abs(float(s.find("geometry/sphere").get("radius")) - r) > _TOL or abs(x - cx) > _TOL or abs(y - cy) > _TOL:
+    for sphere in sph:
+        x, y, _ = _xyz(sphere.find("origin"))
+        same_radius = abs(float(sphere.find("geometry/sphere").get("radius")) - r) <= _TOL
+        upright = all(abs(v) <= _TOL for v in _rpy(sphere.find("origin")))
+        if not (same_radius and upright and abs(x - cx) <= _TOL and abs(y - cy) <= _TOL):
             return False
-        if any(abs(v) > _TOL for v in _rpy(s.find("origin"))) or not math.isfinite(z):
-            return False
+    ends = sorted(_xyz(sphere.find("origin"))[2] for sphere in sph)
     if abs(ends[0] - (cz - length / 2)) > _TOL or abs(ends[1] - (cz + length / 2)) > _TOL:
         return False
     for c in sph:

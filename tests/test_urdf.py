@@ -167,3 +167,27 @@ def test_loads_in_pybullet_raw_and_with_fused_capsules():
             assert shapes == [p.GEOM_CAPSULE] if want == 1 else shapes.count(p.GEOM_SPHERE) == 2
     finally:
         p.disconnect(physicsClientId=cid)
+
+
+def _link(cyl_len: float, sphere_z: tuple[float, float], sphere_r: float) -> str:
+    cols = f'<collision><geometry><cylinder radius="0.01" length="{cyl_len}"/></geometry></collision>'
+    for z in sphere_z:
+        cols += f'<collision><origin xyz="0 0 {z}"/><geometry><sphere radius="{sphere_r}"/></geometry></collision>'
+    inertia = '<inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>'
+    return f'<link name="l">{inertia}{cols}</link>'
+
+
+@pytest.mark.parametrize(
+    ("link", "fused"),
+    [
+        (_link(0.02, (0.01, -0.01), 0.01), 1),
+        (_link(0.02, (0.01, -0.01), 0.012), 0),  # caps of another radius: not a capsule
+        (_link(0.02, (0.02, -0.01), 0.01), 0),  # a cap off the cylinder's end
+    ],
+)
+def test_only_exact_capsule_decompositions_are_fused(tmp_path, link, fused):
+    path = tmp_path / "r.urdf"
+    path.write_text(f'<?xml version="1.0"?><robot name="r">{link}</robot>')
+    out, count = pybullet_urdf(path)
+    assert count == fused
+    assert ("<capsule" in out.read_text()) == bool(fused)
