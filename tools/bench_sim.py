@@ -142,6 +142,7 @@ def run() -> dict[str, dict]:
         figures[f"rtf_{n}_robots_cpu"] = {
             "value": m["rtf_cpu"],
             "unit": "x CPU time",
+            "target": "",
             "note": "simulated time over this process's CPU time (all threads)",
         }
         figures[f"pipeline_over_bare_{n}_robots"] = {
@@ -154,6 +155,7 @@ def run() -> dict[str, dict]:
             "value": m["ratio_cpu"],
             "unit": "CPU time ratio",
             "target": RATIO_TARGET,
+            "note": "the same ratio in CPU time, less disturbed by other work on the machine",
         }
     return figures
 
