@@ -1,0 +1,133 @@
+"""A planar 2D LiDAR for every robot at once: one rayTestBatch per tick, REP-117 ranges, seeded noise."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from csmc.types import LaserScan
+from sim.world import LIDAR_SEES
+
+MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
+OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """Beam count, range limits (m) and Gaussian range noise std dev (m); the scan covers 360 degrees."""
+
+    beams: int = 360
+    range_min: float = 0.12
+    range_max: float = 8.0
+    noise: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.beams < 1:
+            raise ValueError(f"lidar beams: expected at least 1, got {self.beams}")
+        if not (0 < self.range_min < self.range_max and math.isfinite(self.range_max)):
+            raise ValueError(
+                f"lidar range: expected 0 < range_min < range_max < inf, got {self.range_min}, {self.range_max}"
+            )
+        if not (self.noise >= 0 and math.isfinite(self.noise)):
+            raise ValueError(f"lidar noise: expected a std dev >= 0 in m, got {self.noise}")
+
+    @property
+    def angle_min(self) -> float:
+        return -math.pi
+
+    @property
+    def angle_increment(self) -> float:
+        return 2.0 * math.pi / self.beams
+
+
+def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """rayTestBatch in chunks of at most MAX_BATCH rays on all threads: (hit body ids, hit fractions).
+
+    hit=None gives each ray's nearest hit; hit=k gives its k-th hit in Bullet's (unsorted) order.
+    """
+    uids = np.empty(len(origins), dtype=int)
+    frac = np.empty(len(origins))
+    extra = {} if hit is None else {"reportHitNumber": hit}
+    for k in range(0, len(origins), MAX_BATCH):
+        res = p.rayTestBatch(
+            origins[k : k + MAX_BATCH],  # (n, 3) float arrays parse faster than lists of lists
+            targets[k : k + MAX_BATCH],
+            numThreads=0,
+            collisionFilterMask=LIDAR_SEES,
+            physicsClientId=cid,
+            **extra,
+        )
+        uids[k : k + len(res)] = [r[0] for r in res]
+        frac[k : k + len(res)] = [r[2] for r in res]
+    return uids, frac
+
+
+class Lidar:
+    """Scans of all robots in one batch. Rays start range_min out from the lidar_link origin.
+
+    A real LiDAR reports nothing nearer than range_min, so starting there loses nothing, and the
+    ray can never start inside the robot's own housing (radius 0.035 m < 0.12 m). The scan plane
+    lies 0.03 m above the robot's own body, so on flat ground no beam can reach it. For a tilted
+    robot, beams whose nearest hit is its own body are re-cast listing every hit along the beam,
+    and the nearest hit on anything else is kept.
+    """
+
+    def __init__(self, cid: int, spec: LidarSpec, rng: np.random.Generator) -> None:
+        self._cid = cid
+        self.spec = spec
+        self._rng = rng
+        a = spec.angle_min + spec.angle_increment * np.arange(spec.beams)
+        self._dirs = np.column_stack((np.cos(a), np.sin(a), np.zeros_like(a)))
+        self.batches = 0  # rayTestBatch calls of the first pass, one per tick (tests check it)
+
+    def scan(
+        self, stamp: float, frames: Sequence[tuple[np.ndarray, np.ndarray]], bodies: Sequence[int], names: Sequence[str]
+    ) -> tuple[list[LaserScan], list[np.ndarray]]:
+        """One scan per robot from its lidar frame (origin, rotation); also the body id each beam hit."""
+        s = self.spec
+        n, b = len(frames), s.beams
+        rot = np.array([r for _, r in frames])
+        dirs = np.einsum("bj,nij->nbi", self._dirs, rot).reshape(n * b, 3)
+        origin = np.repeat(np.array([o for o, _ in frames]), b, axis=0)
+        start = origin + s.range_min * dirs
+        end = origin + s.range_max * dirs
+        uids, frac = cast(self._cid, start, end)
+        self.batches += 1
+        own = np.repeat(np.asarray(bodies), b)
+        idx = np.flatnonzero(uids == own)
+        if len(idx):
+            uids[idx], frac[idx] = self._others(start[idx], end[idx], own[idx])
+        dist = s.range_min + frac * (s.range_max - s.range_min)
+        ranges = np.where(uids >= 0, dist, np.inf)
+        if s.noise:
+            noise = self._rng.normal(0.0, s.noise, n * b)
+            ranges = np.where(np.isfinite(ranges), np.clip(ranges + noise, s.range_min, s.range_max), ranges)
+        scans = [
+            LaserScan(
+                stamp,
+                f"{names[i]}/lidar_link",
+                s.angle_min,
+                s.angle_increment,
+                s.range_min,
+                s.range_max,
+                ranges[i * b : (i + 1) * b].copy(),
+            )
+            for i in range(n)
+        ]
+        return scans, [uids[i * b : (i + 1) * b].copy() for i in range(n)]
+
+    def _others(self, start: np.ndarray, end: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hit on any body but `own` along each beam, from its first OWN_HIT_DEPTH hits."""
+        uid = np.full(len(start), -1)
+        frac = np.ones(len(start))
+        for k in range(OWN_HIT_DEPTH):
+            u, f = cast(self._cid, start, end, hit=k)
+            better = (u >= 0) & (u != own) & (f < frac)
+            uid[better], frac[better] = u[better], f[better]
+            if np.all(u < 0):
+                break
+        return uid, frac

@@ -1,0 +1,140 @@
+"""The scenario's map in PyBullet: a ground plane, walls, boxes and cylinders; start poses checked against it."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import pybullet as p
+
+from csmc.scenario import MapSpec
+from csmc.types import Pose2D
+from csmc.worldmap import WorldMap
+
+OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.2 m) and the robots
+CYLINDER_SIDES = 48  # prism sides for a cylinder: 0.2 % of the radius off a true circle
+
+# Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
+# the LiDAR housing) touch each other and obstacles; hubs carry no shape. Bullet's ray tests
+# belong to group 1 (DefaultFilter), so RAY in a mask makes a body visible to the LiDAR.
+RAY, GROUND, ROLLER, BODY, OBSTACLE = 1, 2, 4, 8, 16
+MASKS = {GROUND: ROLLER | RAY, ROLLER: GROUND, BODY: BODY | OBSTACLE | RAY, OBSTACLE: BODY | RAY}
+LIDAR_SEES = GROUND | BODY | OBSTACLE
+
+
+class StartPoseError(ValueError):
+    """A start pose that overlaps an obstacle or another robot; names both and the clearance."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle of the map: its PyBullet body and the scenario key it came from."""
+
+    body: int
+    key: str
+
+
+def _describe(spec: MapSpec) -> list[tuple[str, MapSpec]]:
+    """Each obstacle as (key and description, a MapSpec holding only it) for per-obstacle distances."""
+    out = []
+    for i, w in enumerate(spec.walls):
+        out.append(
+            (
+                f"map.walls[{i}] (from {list(w.start)} to {list(w.to)})",
+                MapSpec(bounds=spec.bounds, walls=[w]),
+            )
+        )
+    for i, b in enumerate(spec.boxes):
+        out.append(
+            (f"map.boxes[{i}] (center {list(b.center)}, size {list(b.size)})", MapSpec(bounds=spec.bounds, boxes=[b]))
+        )
+    for i, c in enumerate(spec.cylinders):
+        out.append(
+            (
+                f"map.cylinders[{i}] (center {list(c.center)}, radius {c.radius})",
+                MapSpec(bounds=spec.bounds, cylinders=[c]),
+            )
+        )
+    return out
+
+
+def check_starts(spec: MapSpec | None, names: Sequence[str], starts: Sequence[Pose2D], radius: float) -> None:
+    """Refuse start poses whose footprint disc (radius m) overlaps an obstacle or another robot's."""
+    pts = [(s.x, s.y) for s in starts]
+    if spec is not None:
+        for key, single in _describe(spec):
+            d = WorldMap(single).distance(pts) - radius
+            for name, (x, y), c in zip(names, pts, d.tolist(), strict=True):
+                if c < 0:
+                    raise StartPoseError(
+                        f"{name} starts at ({x:.3f}, {y:.3f}) inside {key}: footprint clearance {c:.3f} m with "
+                        f"footprint radius {radius} m; expected >= 0 (move leader.start, the formation or the obstacle)"
+                    )
+    for i in range(len(pts)):
+        for k in range(i + 1, len(pts)):
+            gap = math.dist(pts[i], pts[k]) - 2 * radius
+            if gap < 0:
+                raise StartPoseError(
+                    f"{names[i]} and {names[k]} start {math.dist(pts[i], pts[k]):.3f} m apart, closer than two "
+                    f"footprint radii ({2 * radius} m); expected a larger formation radius or smaller start noise"
+                )
+
+
+def prism(polygon: Sequence[tuple[float, float]], height: float) -> tuple[list[list[float]], list[int]]:
+    """Vertices and outward-wound triangles of a closed prism over a convex CCW polygon, z from -h/2 to h/2."""
+    n, h = len(polygon), height / 2
+    verts = [[x, y, -h] for x, y in polygon] + [[x, y, h] for x, y in polygon]
+    tris = []
+    for i in range(n):
+        k = (i + 1) % n
+        tris += [i, k, n + k, i, n + k, n + i]  # side
+    for i in range(1, n - 1):
+        tris += [0, i + 1, i, n, n + i, n + i + 1]  # bottom (facing down), top (facing up)
+    return verts, tris
+
+
+def _static(cid: int, polygon: Sequence[tuple[float, float]], x: float, y: float, yaw: float) -> int:
+    """A fixed obstacle as a static triangle mesh: rays test its BVH, twice as fast as a convex box."""
+    verts, tris = prism(polygon, OBSTACLE_HEIGHT)
+    shape = p.createCollisionShape(
+        p.GEOM_MESH, vertices=verts, indices=tris, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
+    )
+    body = p.createMultiBody(
+        baseMass=0,
+        baseCollisionShapeIndex=shape,
+        basePosition=(x, y, OBSTACLE_HEIGHT / 2),
+        baseOrientation=p.getQuaternionFromEuler((0, 0, yaw)),
+        physicsClientId=cid,
+    )
+    p.setCollisionFilterGroupMask(body, -1, OBSTACLE, MASKS[OBSTACLE], physicsClientId=cid)
+    return body
+
+
+def _rectangle(hx: float, hy: float) -> list[tuple[float, float]]:
+    return [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+
+
+def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
+    """Create the ground plane and the map's obstacles; returns the plane's body and the obstacles."""
+    plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid)
+    p.setCollisionFilterGroupMask(plane, -1, GROUND, MASKS[GROUND], physicsClientId=cid)
+    p.changeDynamics(plane, -1, lateralFriction=1.0, physicsClientId=cid)  # the rollers set the pair's value
+    obstacles: list[Obstacle] = []
+    if spec is None:
+        return plane, obstacles
+    for i, w in enumerate(spec.walls):
+        (x0, y0), (x1, y1) = w.start, w.to
+        poly = _rectangle(math.hypot(x1 - x0, y1 - y0) / 2, w.thickness / 2)
+        body = _static(cid, poly, (x0 + x1) / 2, (y0 + y1) / 2, math.atan2(y1 - y0, x1 - x0))
+        obstacles.append(Obstacle(body, f"map.walls[{i}]"))
+    for i, b in enumerate(spec.boxes):
+        body = _static(cid, _rectangle(b.size[0] / 2, b.size[1] / 2), b.center[0], b.center[1], math.radians(b.yaw))
+        obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
+    for i, c in enumerate(spec.cylinders):
+        a = [2 * math.pi * k / CYLINDER_SIDES for k in range(CYLINDER_SIDES)]
+        # circumscribed: the faces touch the true circle at their midpoints and never cut inside it
+        r = c.radius / math.cos(math.pi / CYLINDER_SIDES)
+        poly = [(r * math.cos(t), r * math.sin(t)) for t in a]
+        obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0), f"map.cylinders[{i}]"))
+    return plane, obstacles
