@@ -10,7 +10,7 @@ from pathlib import Path
 from csmc.controllers import CONTROLLERS
 from csmc.robot import UnknownBackendError, available_backends
 
-DEFAULT_BACKEND = "kinematic"
+DEFAULT_BACKEND = "pybullet"
 
 
 def _positive(text: str) -> float:
