@@ -96,14 +96,17 @@ def _run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario, controller=args.controller, seed=args.seed, duration=args.duration)
     out = args.out or Path("runs") / f"{scenario.name}-{scenario.controller}-{args.backend}-s{scenario.seed}"
+    options = {"robots": args.robots} if args.robots is not None else {}
+    if args.gui:
+        options["gui"] = True
     if args.quiet:
-        result = run(scenario, args.backend, out)
+        result = run(scenario, args.backend, out, backend_options=options)
     else:
+        label = f"{scenario.name} ({scenario.controller}, {args.backend})"
         with Progress(transient=True) as progress:
-            task = progress.add_task(
-                f"{scenario.name} ({scenario.controller}, {args.backend})", total=scenario.duration
-            )
-            result = run(scenario, args.backend, out, on_tick=lambda t, _: progress.update(task, completed=t))
+            task = progress.add_task(label, total=scenario.duration)
+            tick = lambda t, _: progress.update(task, completed=t)  # noqa: E731
+            result = run(scenario, args.backend, out, on_tick=tick, backend_options=options)
     _summary(result)
     return 0
 

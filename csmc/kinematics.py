@@ -59,15 +59,20 @@ class MecanumGeometry:
         return Twist2D(twist.vx * f, twist.vy * f, twist.omega * f), tuple(w * f for w in wheels)
 
 
+def _sinc(x: float) -> float:
+    return 1.0 if x == 0.0 else math.sin(x) / x
+
+
 def integrate_twist(
     x: float, y: float, theta: float, vx: float, vy: float, omega: float, dt: float
 ) -> tuple[float, float, float]:
-    """Exact SE(2) motion under a constant body twist for dt (the exponential map)."""
+    """Exact SE(2) motion under a constant body twist for dt (the exponential map).
+
+    Written with sinc terms, so it stays accurate as omega -> 0, where (1 - cos) / omega cancels.
+    """
     dth = omega * dt
-    if abs(dth) < 1e-9:
-        bx, by = vx * dt, vy * dt
-    else:
-        s, c1 = math.sin(dth), 1.0 - math.cos(dth)
-        bx, by = (vx * s - vy * c1) / omega, (vx * c1 + vy * s) / omega
+    half = math.sin(dth / 2) * _sinc(dth / 2)  # (1 - cos dth) / dth
+    full = _sinc(dth)
+    bx, by = dt * (vx * full - vy * half), dt * (vx * half + vy * full)
     c, s = math.cos(theta), math.sin(theta)
     return x + c * bx - s * by, y + s * bx + c * by, theta + dth

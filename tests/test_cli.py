@@ -90,3 +90,21 @@ def test_bad_scenario_and_backend_exit_2(tmp_path, capsys):
 def test_console_script_is_installed():
     out = subprocess.run([sys.executable, "-m", "csmc.cli", "scenarios"], capture_output=True, text=True, check=True)
     assert "open-field" in out.stdout
+
+
+def test_backend_options_reach_the_backend(tmp_path):
+    from csmc.kinematic_backend import KinematicBackend
+    from csmc.robot import register_backend
+
+    seen = {}
+
+    def factory(scenario, seed, **options):
+        seen.update(options)
+        return KinematicBackend(scenario, seed)
+
+    register_backend("spy", factory)
+    robots = tmp_path / "robots.yaml"
+    robots.write_text("robots: []\n")
+    argv = ["run", "open-field", "--backend", "spy", "--duration", "0.1", "--out", str(tmp_path), "--quiet"]
+    assert main([*argv, "--robots", str(robots), "--gui"]) == 0
+    assert seen == {"robots": robots, "gui": True}

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmc.formation import Formation, FormationError, make_shape
+from csmc.kinematics import integrate_twist
 from csmc.types import LeaderState, Pose2D, Twist2D
 
 finite = st.floats(-3, 3, allow_nan=False)
@@ -15,14 +16,7 @@ finite = st.floats(-3, 3, allow_nan=False)
 
 def _leader_at(t, x0, y0, th0, vx, vy, w, s0, ds):
     """A leader moving with constant body twist, its scale changing linearly: exact pose at t."""
-    if abs(w) < 1e-12:
-        c, s = math.cos(th0), math.sin(th0)
-        x, y = x0 + (c * vx - s * vy) * t, y0 + (s * vx + c * vy) * t
-    else:
-        th = th0 + w * t
-        x = x0 + (vx * (math.sin(th) - math.sin(th0)) + vy * (math.cos(th) - math.cos(th0))) / w
-        y = y0 + (-vx * (math.cos(th) - math.cos(th0)) + vy * (math.sin(th) - math.sin(th0))) / w
-    return LeaderState(t, Pose2D(x, y, th0 + w * t), Twist2D(vx, vy, w), s0 + ds * t, ds)
+    return LeaderState(t, Pose2D(*integrate_twist(x0, y0, th0, vx, vy, w, t)), Twist2D(vx, vy, w), s0 + ds * t, ds)
 
 
 @settings(max_examples=60, deadline=None)

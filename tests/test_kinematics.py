@@ -48,3 +48,14 @@ def test_bad_geometry():
 def test_integrate_twist_arc():
     x, y, th = integrate_twist(0, 0, 0, 1.0, 0.0, math.pi / 2, 1.0)  # quarter circle of radius 2/pi
     assert (x, y, th) == pytest.approx((2 / math.pi, 2 / math.pi, math.pi / 2))
+
+
+@given(speed, speed, st.floats(-1e-6, 1e-6), st.floats(0.01, 2.0))
+def test_integrate_twist_is_accurate_for_tiny_yaw_rates(vx, vy, w, dt):
+    """Against an independent fine Euler integration: no cancellation as omega -> 0."""
+    x = y = th = 0.0
+    n = 2000
+    for _ in range(n):
+        c, s = math.cos(th + w * dt / n / 2), math.sin(th + w * dt / n / 2)
+        x, y, th = x + (c * vx - s * vy) * dt / n, y + (s * vx + c * vy) * dt / n, th + w * dt / n
+    assert integrate_twist(0, 0, 0, vx, vy, w, dt) == pytest.approx((x, y, th), abs=1e-9)
