@@ -1,0 +1,1 @@
+"""A Python model of the STM32 wheel controller: firmware, motors, IMU, ROM bootloader, flash."""

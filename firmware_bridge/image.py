@@ -1,0 +1,100 @@
+"""Firmware images: the descriptor block the host and the emulator read, and a builder for test images."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from firmware_bridge.protocol import PROTO_MAJOR, PROTO_MINOR, PROTOCOL_HASH
+
+FLASH_BASE = 0x08000000
+DESCRIPTOR_OFFSET = 0x200
+DESCRIPTOR_MAGIC = b"CSMC"
+DESCRIPTOR_SIZE = 16
+
+
+class ImageError(ValueError):
+    """A firmware file that cannot be flashed; the message says what was expected."""
+
+
+@dataclass(frozen=True, slots=True)
+class Descriptor:
+    """What a firmware image says about itself."""
+
+    proto_major: int
+    proto_minor: int
+    fw_version: tuple[int, int, int]
+    proto_hash: int
+
+    def pack(self) -> bytes:
+        body = DESCRIPTOR_MAGIC + bytes([self.proto_major, self.proto_minor, *self.fw_version])
+        body += self.proto_hash.to_bytes(3, "little")
+        return body + struct.pack("<I", zlib.crc32(body))
+
+
+def read_descriptor(image: bytes) -> Descriptor | None:
+    """The descriptor at DESCRIPTOR_OFFSET, or None when the image has none (or a corrupt one)."""
+    block = image[DESCRIPTOR_OFFSET : DESCRIPTOR_OFFSET + DESCRIPTOR_SIZE]
+    if len(block) < DESCRIPTOR_SIZE or block[:4] != DESCRIPTOR_MAGIC:
+        return None
+    if zlib.crc32(block[:12]) != struct.unpack("<I", block[12:16])[0]:
+        return None
+    return Descriptor(block[4], block[5], (block[6], block[7], block[8]), int.from_bytes(block[9:12], "little"))
+
+
+def build_image(fw_version: tuple[int, int, int], size: int = 4096, proto_hash: int = PROTOCOL_HASH) -> bytes:
+    """A test image: a vector table stub, the descriptor, and a deterministic body of `size` bytes."""
+    if size < DESCRIPTOR_OFFSET + DESCRIPTOR_SIZE:
+        raise ImageError(f"size {size}: expected at least {DESCRIPTOR_OFFSET + DESCRIPTOR_SIZE} bytes")
+    body = bytearray((i * 7 + 3) & 0xFF for i in range(size))
+    body[0:8] = struct.pack("<II", 0x20005000, FLASH_BASE + DESCRIPTOR_OFFSET + DESCRIPTOR_SIZE + 1)
+    desc = Descriptor(PROTO_MAJOR, PROTO_MINOR, fw_version, proto_hash)
+    body[DESCRIPTOR_OFFSET : DESCRIPTOR_OFFSET + DESCRIPTOR_SIZE] = desc.pack()
+    return bytes(body)
+
+
+def load_image(path: Path) -> tuple[int, bytes]:
+    """(start address, bytes) of a .bin (at FLASH_BASE) or an Intel .hex file."""
+    if not path.is_file():
+        raise ImageError(f"{path}: no such firmware file; expected a .bin or .hex image")
+    if path.suffix.lower() == ".hex":
+        return _load_hex(path)
+    if path.suffix.lower() != ".bin":
+        raise ImageError(f"{path}: expected a .bin or .hex firmware file, got {path.suffix or 'no suffix'}")
+    data = path.read_bytes()
+    if not data:
+        raise ImageError(f"{path}: empty firmware file")
+    return FLASH_BASE, data
+
+
+def _load_hex(path: Path) -> tuple[int, bytes]:
+    mem: dict[int, int] = {}
+    upper = 0
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line:
+            continue
+        if not line.startswith(":"):
+            raise ImageError(f"{path}:{n}: expected an Intel HEX record starting with ':'")
+        try:
+            rec = bytes.fromhex(line[1:])
+        except ValueError:
+            raise ImageError(f"{path}:{n}: expected hexadecimal digits") from None
+        if len(rec) < 5 or len(rec) != rec[0] + 5 or sum(rec) & 0xFF:
+            raise ImageError(f"{path}:{n}: bad record length or checksum")
+        count, addr, kind, payload = rec[0], int.from_bytes(rec[1:3], "big"), rec[3], rec[4 : 4 + rec[0]]
+        if kind == 0:
+            for i in range(count):
+                mem[upper + addr + i] = payload[i]
+        elif kind == 1:
+            break
+        elif kind == 4:
+            upper = int.from_bytes(payload, "big") << 16
+        elif kind == 2:
+            upper = int.from_bytes(payload, "big") << 4
+    if not mem:
+        raise ImageError(f"{path}: no data records")
+    start, end = min(mem), max(mem) + 1
+    return start, bytes(mem.get(a, 0xFF) for a in range(start, end))
