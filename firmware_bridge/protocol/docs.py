@@ -48,8 +48,10 @@ Protocol version **{major}.{minor}**, protocol hash **0x{hash:06X}**.
 Standard 11-bit identifiers: `id = (priority_code << 4) | node`. The priority code (7 bits) comes
 first, so on CAN arbitration a lower code always wins whatever the node; the node (4 bits) is 1-15,
 and 0 addresses every node (broadcast, host to nodes only). A node accepts host messages whose node
-field is its own number or 0, and sends with its own number. Frames with an unknown priority code or
-a data length that differs from the table are ignored (no reply); they are never acted on.
+field is its own number or 0, and sends with its own number. Frames with an unknown priority code,
+or sent by nodes, are ignored. A host message whose data length differs from the table is answered
+with ERROR BAD_LENGTH (Detail = the received length) and never acted on. Broadcast (node 0) is
+honoured for ESTOP and HEARTBEAT only.
 
 CAN: 1 Mbit/s classic CAN 2.0A, standard identifiers only. The same identifiers and payloads travel
 over the UART (see *UART framing*).
@@ -82,7 +84,8 @@ STATE_MACHINE = """\
   +-MAX_WHEEL_SPEED, the others are applied unchanged, the command is accepted (it feeds the
   watchdog), the CLAMPED fault bit is set in the next STATUS, and ERROR OUT_OF_RANGE is sent with
   Detail = mask of the clamped wheels (bit 0 FL, bit 1 FR, bit 2 RL, bit 3 RR).
-- **Watchdog.** In ARMED, when no command has been accepted for WATCHDOG_MS (default {wd:.0f} ms), the
+- **Watchdog.** In ARMED, when no command has been accepted for WATCHDOG_MS (default {wd:.0f} ms,
+  counted from ARM until the first command), the
   firmware latches TIMEOUT, enters FAULT and ramps every wheel setpoint linearly to zero at
   MAX_WHEEL_SPEED per RAMP_MS (default {ramp:.0f} ms), so the wheels are stopped well within 250 ms of
   the last command. Clear with CONTROL CLEAR_FAULTS.

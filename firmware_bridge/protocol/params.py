@@ -32,8 +32,8 @@ class ParamSpec:
 PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("WATCHDOG_MS", "ms", 200.0, 20.0, 2000.0, "time without an accepted WHEEL_CMD before TIMEOUT latches"),
     ParamSpec("MAX_WHEEL_SPEED", "rad/s", 25.0, 1.0, 80.0, "setpoints beyond this are clamped and answered with ERROR"),
-    ParamSpec("PID_KP", "V/(rad/s)", 0.8, 0.0, 100.0, "proportional gain of the wheel speed loop"),
-    ParamSpec("PID_KI", "V/rad", 8.0, 0.0, 1000.0, "integral gain of the wheel speed loop"),
+    ParamSpec("PID_KP", "V/(rad/s)", 1.5, 0.0, 100.0, "proportional gain of the wheel speed loop"),
+    ParamSpec("PID_KI", "V/rad", 4.0, 0.0, 1000.0, "integral gain of the wheel speed loop"),
     ParamSpec("PID_KD", "V s/rad", 0.0, 0.0, 10.0, "derivative gain of the wheel speed loop"),
     ParamSpec("RAMP_MS", "ms", 30.0, 1.0, 1000.0, "time to ramp from MAX_WHEEL_SPEED to zero after TIMEOUT or DISARM"),
 )

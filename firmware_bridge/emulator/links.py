@@ -1,0 +1,173 @@
+"""Emulator threads that put Devices on a wire: a python-can bus, a UART pty, or an SLCAN adapter on a pty."""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+import tty
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+from firmware_bridge.emulator.device import Device
+from firmware_bridge.emulator.firmware import PHYSICS_DT
+from firmware_bridge.emulator.slcan import SlcanDevice
+from firmware_bridge.protocol import Frame
+from firmware_bridge.transport import Transport, TransportError, open_transport
+
+
+class EmulatorLink(ABC, threading.Thread):
+    """Runs devices in real time: wait for input up to the next control tick, then advance every device."""
+
+    def __init__(self, devices: Sequence[Device], name: str) -> None:
+        threading.Thread.__init__(self, name=name, daemon=True)
+        self.devices = list(devices)
+        self._halt = threading.Event()
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            next_tick = time.monotonic()
+            while not self._halt.is_set():
+                self._wait_input(max(0.0, next_tick - time.monotonic()))
+                now = time.monotonic()
+                if now >= next_tick:
+                    next_tick = max(next_tick + PHYSICS_DT, now - 0.05)
+                    for d in self.devices:
+                        self._send(d.poll(now))
+        except BaseException as exc:  # noqa: BLE001 - reported to whoever owns the thread
+            self.error = exc
+        finally:
+            self._close()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._halt.set()
+        if self.is_alive():
+            self.join(timeout)
+
+    @abstractmethod
+    def _wait_input(self, timeout: float) -> None: ...
+
+    @abstractmethod
+    def _send(self, frames: list[Frame]) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+
+class CanEmulator(EmulatorLink):
+    """Devices on a python-can bus (`virtual` in-process, or any interface the URL names)."""
+
+    def __init__(self, devices: Sequence[Device], url: str) -> None:
+        super().__init__(devices, f"emulator {url}")
+        self.url = url
+        self.transport: Transport = open_transport(url)
+
+    def _wait_input(self, timeout: float) -> None:
+        try:
+            frame = self.transport.recv(timeout)
+        except TransportError:
+            return
+        while frame is not None:
+            now = time.monotonic()
+            for d in self.devices:
+                self._send(d.on_frame(frame, now))
+            frame = self.transport.recv(0)
+
+    def _send(self, frames: list[Frame]) -> None:
+        for f in frames:
+            self.transport.send(f)
+
+    def _close(self) -> None:
+        self.transport.close()
+
+
+class _Pty:
+    """A pty pair in raw mode; the slave stays open here so a client may come and go without EIO."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+
+    def read(self, timeout: float) -> bytes:
+        ready, _, _ = select.select([self.master], [], [], timeout)
+        if not ready:
+            return b""
+        try:
+            return os.read(self.master, 4096)
+        except (BlockingIOError, OSError):
+            return b""
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master, view)
+            except BlockingIOError:
+                select.select([], [self.master], [], 0.05)
+                continue
+            view = view[n:]
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class UartPtyEmulator(EmulatorLink):
+    """One device behind a pty that speaks the framed UART protocol, or AN3155 while in the bootloader."""
+
+    def __init__(self, device: Device) -> None:
+        super().__init__([device], "emulator uart pty")
+        self.pty = _Pty()
+        self.path = self.pty.path
+
+    def _wait_input(self, timeout: float) -> None:
+        data = self.pty.read(timeout)
+        if data:
+            out = self.devices[0].on_bytes(data, time.monotonic())
+            if out:
+                self.pty.write(out)
+
+    def _send(self, frames: list[Frame]) -> None:
+        from firmware_bridge.framing import encode_frame
+
+        if frames:
+            self.pty.write(b"".join(encode_frame(f) for f in frames))
+
+    def _close(self) -> None:
+        self.pty.close()
+
+
+class SlcanPtyEmulator(EmulatorLink):
+    """Devices on a CAN bus behind an emulated Lawicel SLCAN adapter on a pty (python-can's slcan talks to it)."""
+
+    def __init__(self, devices: Sequence[Device]) -> None:
+        super().__init__(devices, "emulator slcan pty")
+        self.pty = _Pty()
+        self.path = self.pty.path
+        self.adapter = SlcanDevice()
+
+    def _wait_input(self, timeout: float) -> None:
+        data = self.pty.read(timeout)
+        if not data:
+            return
+        reply, frames = self.adapter.feed(data)
+        if reply:
+            self.pty.write(reply)
+        now = time.monotonic()
+        for f in frames:
+            for d in self.devices:
+                self._send(d.on_frame(f, now))
+
+    def _send(self, frames: list[Frame]) -> None:
+        if frames and self.adapter.open:
+            self.pty.write(b"".join(self.adapter.encode(f) for f in frames))
+
+    def _close(self) -> None:
+        self.pty.close()

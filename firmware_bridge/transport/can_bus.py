@@ -1,0 +1,74 @@
+"""CAN through any python-can interface; bus errors become TransportError so the host can stop and reconnect."""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+from firmware_bridge.protocol import Frame
+from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
+
+DEFAULT_BITRATE = 1_000_000
+_NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "serial", "canalystii", "nican"}
+
+
+class CanTransport(Transport):
+    """Standard 11-bit data frames on a python-can Bus; error frames and BusState.ERROR raise TransportError."""
+
+    def __init__(self, url: TransportUrl, bus: can.BusABC | None = None) -> None:
+        self.url = url
+        self._error_frames = 0
+        if bus is not None:
+            self.bus = bus
+            return
+        kwargs = dict(url.options)
+        if url.interface in _NEEDS_BITRATE:
+            kwargs.setdefault("bitrate", DEFAULT_BITRATE)
+        try:
+            self.bus = can.Bus(interface=url.interface, channel=url.channel, **kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise TransportError(f"{url.text}: cannot open CAN interface {url.interface!r}: {exc}") from exc
+
+    def send(self, frame: Frame) -> None:
+        msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False)
+        try:
+            self.bus.send(msg, timeout=0.05)
+        except (can.CanError, OSError) as exc:
+            raise TransportError(f"{self.url.text}: send failed: {exc}") from exc
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._check_state()
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                msg = self.bus.recv(left)
+            except (can.CanError, OSError) as exc:
+                raise TransportError(f"{self.url.text}: receive failed: {exc}") from exc
+            if msg is None:
+                return None
+            if msg.is_error_frame:
+                self._error_frames += 1
+                raise TransportError(f"{self.url.text}: CAN error frame received")
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+                self._error_frames += 1
+                continue
+            return Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp)
+
+    def _check_state(self) -> None:
+        try:
+            state = self.bus.state
+        except NotImplementedError:
+            return
+        if state is can.BusState.ERROR:
+            raise TransportError(f"{self.url.text}: bus state ERROR (bus-off or no acknowledgement)")
+
+    def bad_frames(self) -> int:
+        return self._error_frames
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        except (can.CanError, OSError):
+            pass

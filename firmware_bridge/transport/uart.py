@@ -1,0 +1,63 @@
+"""The wheel protocol over a UART with pyserial: COBS frames with CRC16 (see firmware_bridge.framing)."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import serial
+
+from firmware_bridge.framing import FrameDecoder, encode_frame
+from firmware_bridge.protocol import Frame
+from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
+
+DEFAULT_BAUDRATE = 115200
+
+
+class UartTransport(Transport):
+    """Framed frames over any pyserial URL (a device path, a pty, loop://, socket://)."""
+
+    def __init__(self, url: TransportUrl, port: serial.SerialBase | None = None) -> None:
+        self.url = url
+        self.decoder = FrameDecoder()
+        self._pending: deque[Frame] = deque()
+        if port is not None:
+            self.port = port
+            return
+        try:
+            self.port = serial.serial_for_url(
+                url.channel, baudrate=int(url.options.get("baudrate", DEFAULT_BAUDRATE)), timeout=0
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise TransportError(f"{url.text}: cannot open serial port {url.channel!r}: {exc}") from exc
+
+    def send(self, frame: Frame) -> None:
+        try:
+            self.port.write(encode_frame(frame))
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"{self.url.text}: write failed: {exc}") from exc
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._pending:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                return None
+            try:
+                self.port.timeout = 0.005 if left is None else min(left, 0.005)
+                first = self.port.read(1)
+                data = first + self.port.read(self.port.in_waiting) if first else b""
+            except (serial.SerialException, OSError, TypeError) as exc:
+                raise TransportError(f"{self.url.text}: read failed: {exc}") from exc
+            if data:
+                self._pending.extend(self.decoder.feed(data, time.time()))
+        return self._pending.popleft()
+
+    def bad_frames(self) -> int:
+        return self.decoder.stats.bad
+
+    def close(self) -> None:
+        try:
+            self.port.close()
+        except (serial.SerialException, OSError):
+            pass

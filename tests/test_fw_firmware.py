@@ -1,0 +1,198 @@
+"""The emulated firmware on a fake clock: state machine, watchdog, e-stop, clamping, sequence numbers, params."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from firmware_bridge.emulator.firmware import Fault, Firmware, State
+from firmware_bridge.protocol import choice, decode, encode
+from firmware_bridge.protocol.params import BOOTLOADER_MAGIC, COUNTS_PER_TURN
+
+
+def cmd(seq: int, fl: float = 5.0, fr: float = 5.0, rl: float = 5.0, rr: float = 5.0, node: int = 1):
+    return encode("WHEEL_CMD", node, WheelFL=fl, WheelFR=fr, WheelRL=rl, WheelRR=rr, Seq=seq)
+
+
+def control(action: str, node: int = 1):
+    return encode("CONTROL", node, Action=choice("CONTROL", "Action", action))
+
+
+def errors(frames) -> list[str]:
+    from firmware_bridge.protocol import label
+
+    return [label("ERROR", "Code", decode(f).signals["Code"]) for f in frames if decode(f).name == "ERROR"]
+
+
+def resp(frames):
+    return next(decode(f) for f in frames if decode(f).name == "PARAM_RESP")
+
+
+def armed(t: float = 0.0) -> Firmware:
+    fw = Firmware(1, t)
+    fw.advance(t)
+    assert errors(fw.handle(control("ARM"), t)) == []
+    assert fw.state is State.ARMED
+    return fw
+
+
+def test_boot_sends_version_then_periodic_feedback() -> None:
+    fw = Firmware(3, 0.0)
+    names = [decode(f).name for f in fw.advance(0.0)]
+    assert names == ["FW_VERSION"]
+    fw.advance(0.05)
+    names = [decode(f).name for f in fw.advance(1.05)]
+    assert names.count("STATUS") == 100 and names.count("IMU") == 100 and names.count("FW_VERSION") == 1
+    assert all(decode(f).node == 3 for f in fw.advance(0.2))
+
+
+def test_commands_refused_unless_armed() -> None:
+    fw = Firmware(1, 0.0)
+    assert errors(fw.handle(cmd(1), 0.0)) == ["NOT_ARMED"]
+    fw.handle(control("ARM"), 0.0)
+    assert errors(fw.handle(cmd(1), 0.01)) == []
+    fw.advance(0.15)
+    assert fw.wheel_speeds == pytest.approx((5.0,) * 4, abs=0.1)
+
+
+def test_watchdog_ramps_to_zero_and_latches_timeout() -> None:
+    fw = armed()
+    t = 0.0
+    for seq in range(1, 50):  # 0.49 s of commands at 100 Hz
+        t += 0.01
+        fw.handle(cmd(seq, 10, 10, 10, 10), t)
+    fw.advance(t)
+    assert fw.state is State.ARMED and min(fw.wheel_speeds) > 9.5
+    fw.advance(t + 0.19)
+    assert fw.state is State.ARMED, "no timeout before WATCHDOG_MS"
+    fw.advance(t + 0.205)
+    assert fw.state is State.FAULT and fw.faults & Fault.TIMEOUT
+    fw.advance(t + 0.25)
+    assert max(abs(w) for w in fw.wheel_speeds) < 0.5, "stopped within 250 ms of the last command"
+    assert errors(fw.handle(cmd(50), t + 0.3)) == ["FAULT_LATCHED"]
+    assert errors(fw.handle(control("ARM"), t + 0.3)) == ["FAULT_LATCHED"]
+    fw.handle(control("CLEAR_FAULTS"), t + 0.31)
+    assert fw.state is State.IDLE and not fw.faults & Fault.TIMEOUT
+    fw.handle(control("ARM"), t + 0.32)
+    assert fw.state is State.ARMED
+
+
+def test_heartbeat_does_not_feed_the_watchdog() -> None:
+    fw = armed()
+    fw.handle(cmd(1), 0.0)
+    for k in range(30):
+        fw.handle(encode("HEARTBEAT", 0, Counter=k, ProtoMajor=1), 0.01 * k)
+    fw.advance(0.3)
+    assert fw.state is State.FAULT
+    status = [decode(f) for f in fw.advance(0.31) if decode(f).name == "STATUS"][-1]
+    assert status.signals["HostSeen"] == 1
+
+
+def test_estop_latches_until_cleared_and_stops_at_once() -> None:
+    fw = armed()
+    for seq in range(1, 30):
+        fw.handle(cmd(seq, 10, 10, 10, 10), seq * 0.01)
+    fw.handle(encode("ESTOP", 0, Reason=0), 0.30)
+    assert fw.state is State.ESTOP and fw.faults & Fault.ESTOP
+    fw.advance(0.40)
+    assert max(abs(w) for w in fw.wheel_speeds) < 0.05
+    assert errors(fw.handle(cmd(31), 0.41)) == ["FAULT_LATCHED"]
+    assert errors(fw.handle(control("ARM"), 0.42)) == ["FAULT_LATCHED"]
+    fw.advance(2.0)
+    assert fw.state is State.ESTOP, "e-stop stays latched however long"
+    fw.handle(control("CLEAR_FAULTS"), 2.0)
+    assert fw.state is State.IDLE
+
+
+def test_estop_addressed_to_another_node_is_ignored() -> None:
+    fw = armed()
+    fw.handle(encode("ESTOP", 2, Reason=0), 0.0)
+    assert fw.state is State.ARMED
+
+
+def test_out_of_range_is_clamped_flagged_and_nacked() -> None:
+    fw = armed()
+    out = fw.handle(cmd(1, 40.0, -5.0, -60.0, 5.0), 0.0)
+    err = next(decode(f) for f in out if decode(f).name == "ERROR").signals
+    assert errors(out) == ["OUT_OF_RANGE"] and err["Detail"] == 0b0101 and err["Seq"] == 1
+    assert err["OffendingId"] == cmd(1).arbitration_id
+    frames = fw.advance(0.15)
+    status = [decode(f).signals for f in frames if decode(f).name == "STATUS"]
+    assert status[0]["Faults"] & int(Fault.CLAMPED) and not status[-1]["Faults"] & int(Fault.CLAMPED)
+    limit = fw.params["MAX_WHEEL_SPEED"]
+    assert fw.wheel_speeds[0] == pytest.approx(limit, rel=0.05)
+    assert fw.wheel_speeds[2] == pytest.approx(-limit, rel=0.05)
+    assert fw.wheel_speeds[1] == pytest.approx(-5.0, rel=0.05)
+
+
+def test_sequence_duplicates_reorders_and_wraparound() -> None:
+    fw = armed()
+    assert errors(fw.handle(cmd(250), 0.0)) == []  # first after ARM: any Seq
+    assert errors(fw.handle(cmd(250), 0.01)) == ["STALE_SEQ"]  # duplicate
+    assert errors(fw.handle(cmd(252), 0.02)) == []  # a gap (lost frame) is fine
+    assert errors(fw.handle(cmd(251), 0.03)) == ["STALE_SEQ"]  # reordered
+    for s in (253, 254, 255, 0, 1):  # wrap-around
+        assert errors(fw.handle(cmd(s), 0.04)) == [], s
+    assert fw.last_seq == 1
+    assert errors(fw.handle(cmd(200), 0.05)) == ["STALE_SEQ"]  # more than half the ring behind
+
+
+def test_stale_sequence_does_not_feed_the_watchdog() -> None:
+    fw = armed()
+    fw.handle(cmd(5), 0.0)
+    for k in range(1, 30):
+        fw.handle(cmd(5), 0.01 * k)
+    fw.advance(0.3)
+    assert fw.state is State.FAULT
+
+
+def test_params_read_write_and_range() -> None:
+    fw = Firmware(1, 0.0)
+    wid = choice("PARAM_REQ", "ParamId", "WATCHDOG_MS")
+    r = resp(fw.handle(encode("PARAM_REQ", 1, Op=1, ParamId=wid, Value=500.0), 0.0)).signals
+    assert r["Result"] == 0 and r["Value"] == 500.0 and fw.params["WATCHDOG_MS"] == 500.0
+    r = resp(fw.handle(encode("PARAM_REQ", 1, Op=1, ParamId=wid, Value=5.0), 0.0)).signals
+    assert r["Result"] == choice("PARAM_RESP", "Result", "OUT_OF_RANGE") and r["Value"] == 500.0
+    r = resp(fw.handle(encode("PARAM_REQ", 1, Op=0, ParamId=6, Value=0.0), 0.0)).signals
+    assert r["Result"] == 0 and r["Value"] == pytest.approx(30.0)
+    fw.handle(control("ARM"), 0.0)
+    fw.handle(cmd(1), 0.0)
+    fw.advance(0.4)
+    assert fw.state is State.ARMED, "a 500 ms watchdog does not fire at 400 ms"
+
+
+def test_bootloader_needs_magic_and_idle() -> None:
+    fw = armed()
+    assert errors(fw.handle(encode("ENTER_BOOTLOADER", 1, Magic=BOOTLOADER_MAGIC), 0.0)) == ["NOT_IDLE"]
+    fw.handle(control("DISARM"), 0.0)
+    assert errors(fw.handle(encode("ENTER_BOOTLOADER", 1, Magic=1234), 0.0)) == ["BAD_MAGIC"]
+    assert not fw.bootloader_requested
+    assert errors(fw.handle(encode("ENTER_BOOTLOADER", 1, Magic=BOOTLOADER_MAGIC), 0.0)) == []
+    assert fw.bootloader_requested
+
+
+def test_wrong_length_is_nacked_and_not_acted_on() -> None:
+    from firmware_bridge.protocol import Frame
+
+    fw = armed()
+    out = fw.handle(Frame(cmd(1).arbitration_id, b"\x01\x02"), 0.0)
+    assert errors(out) == ["BAD_LENGTH"] and fw.last_seq == 0
+
+
+def test_encoders_count_1320_per_turn_and_imu_sees_rotation() -> None:
+    fw = armed()
+    w = 2 * math.pi  # one turn per second
+    t = 0.0
+    for seq in range(1, 201):
+        t = seq * 0.01
+        fw.handle(cmd(seq % 256, w, w, w, w), t)
+        fw.advance(t)
+    ticks = [w.ticks for w in fw.plant.wheels]
+    # two seconds at 1 turn/s less the ~20 ms spin-up
+    assert all(2 * COUNTS_PER_TURN * 0.95 < k < 2 * COUNTS_PER_TURN for k in ticks)
+    spin = armed()
+    for seq in range(1, 101):  # rotate in place counter-clockwise: FL, RL backwards
+        frames = spin.handle(cmd(seq, -5, 5, -5, 5), seq * 0.01)
+    gyro = [decode(f).signals["GyroZ"] for f in frames if decode(f).name == "IMU"][-1]
+    assert gyro > 0.5 and spin.plant.pose[2] > 0.5
