@@ -6,7 +6,7 @@ import math
 from enum import IntEnum, IntFlag
 
 from csmc.kinematics import MecanumGeometry
-from firmware_bridge.emulator.motor import Plant, wrap_i16
+from firmware_bridge.emulator.motor import Plant
 from firmware_bridge.protocol import (
     PROTO_MAJOR,
     PROTO_MINOR,
@@ -18,6 +18,7 @@ from firmware_bridge.protocol import (
     database,
     decode,
     encode,
+    wrap_i16,
 )
 from firmware_bridge.protocol.params import (
     BOOTLOADER_MAGIC,

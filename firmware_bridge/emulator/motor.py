@@ -17,11 +17,6 @@ GRAVITY = 9.80665
 INTEGRATE_BELOW = 1.0  # rad/s: conditional integration, the anti-windup of the speed loop
 
 
-def wrap_i16(value: int) -> int:
-    """A free-running 16-bit counter as the firmware's timer register holds it."""
-    return ((value + 0x8000) & 0xFFFF) - 0x8000
-
-
 @dataclass
 class Wheel:
     """One first-order motor (dw/dt = (K u - w) / tau), its speed loop state and its encoder angle."""

@@ -74,6 +74,11 @@ def frame_id(name: str, node: int) -> int:
     return message(name).frame_id | node
 
 
+def wrap_i16(value: int) -> int:
+    """A value as a free-running signed 16-bit counter holds it (encoder counts, and their differences)."""
+    return ((value + 0x8000) & 0xFFFF) - 0x8000
+
+
 def split_id(arbitration_id: int) -> tuple[int, int]:
     """(priority code, node) of an identifier."""
     return arbitration_id >> NODE_BITS, arbitration_id & NODE_MASK

@@ -1,0 +1,121 @@
+"""The `bridge` backend: real or emulated STM32 Mecanum robots behind the csmc Backend interface."""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from csmc.kinematics import MecanumGeometry
+from csmc.scenario import Scenario
+from firmware_bridge.bridge_robot import BridgeRobot
+from firmware_bridge.emulator.device import Device
+from firmware_bridge.emulator.links import CanEmulator, EmulatorLink, UartPtyEmulator
+from firmware_bridge.host import HostLink
+from firmware_bridge.robots_file import RobotsFile, RobotSpec, load_robots
+
+log = logging.getLogger(__name__)
+
+
+def default_geometry() -> MecanumGeometry:
+    """The wheel geometry from the URDF when csmc.robot_description exists, else MecanumGeometry defaults."""
+    try:
+        from csmc.robot_description import load_geometry  # type: ignore[import-not-found]
+    except ImportError:
+        return MecanumGeometry()
+    return load_geometry()
+
+
+class BridgeBackend:
+    """Robots on CAN buses or UARTs; the clock is the wall clock and step() waits for the next deadline."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        robots: RobotsFile | Sequence[RobotSpec],
+        geometry: MecanumGeometry | None = None,
+        emulate: bool | None = None,
+        connect_timeout: float = 2.0,
+    ) -> None:
+        spec = robots if isinstance(robots, RobotsFile) else RobotsFile(tuple(robots))
+        self.geometry = geometry or default_geometry()
+        self.emulators: list[EmulatorLink] = []
+        self.links: dict[str, HostLink] = {}
+        self._t0 = time.monotonic()
+        self._deadline = self._t0
+        self._closed = False
+        specs = list(spec.robots)
+        if spec.emulate if emulate is None else emulate:
+            specs = self._start_emulators(specs)
+        starts = scenario.follower_starts()
+        self.robots: list[BridgeRobot] = []
+        try:
+            for i, r in enumerate(specs):
+                link = self.links.get(r.transport) or self.links.setdefault(r.transport, HostLink(r.transport))
+                start = r.start or (starts[i] if i < len(starts) else starts[-1])
+                robot = BridgeRobot(
+                    r.name, link, r.node, self.geometry, start, scenario.robot.max_wheel_speed, self.now
+                )
+                robot.connect(connect_timeout)
+                self.robots.append(robot)
+        except BaseException:
+            self.close()
+            raise
+        atexit.register(self.close)
+
+    def _start_emulators(self, specs: list[RobotSpec]) -> list[RobotSpec]:
+        now = time.monotonic()
+        by_bus: dict[str, list[Device]] = {}
+        out = []
+        for r in specs:
+            if r.transport == "uart:pty":
+                emu = UartPtyEmulator(Device(r.node, "uart", now, geometry=self.geometry))
+                self.emulators.append(emu)
+                out.append(RobotSpec(r.name, f"uart:{emu.path}", r.node, r.start))
+            else:
+                by_bus.setdefault(r.transport, []).append(Device(r.node, "can", now, geometry=self.geometry))
+                out.append(r)
+        for url, devices in by_bus.items():
+            self.emulators.append(CanEmulator(devices, url))
+        for e in self.emulators:
+            e.start()
+        return out
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def step(self, dt: float) -> None:
+        """Hardware time: sleep until the next control deadline (a late tick restarts the schedule)."""
+        self._deadline += dt
+        delay = self._deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -dt:
+            self._deadline = time.monotonic()
+
+    def close(self) -> None:
+        """Stop every robot (zero setpoints, DISARM), then close links and emulators; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        for r in getattr(self, "robots", []):
+            r.stop()
+        time.sleep(0.02)
+        for link in self.links.values():
+            link.close()
+        for e in self.emulators:
+            e.stop()
+
+
+def create(scenario: Scenario, seed: int = 0, robots: str | Path | RobotsFile | None = None, **options: Any):
+    """Backend factory for the csmc.backends entry point; `robots` is the robots file (csmc run --robots)."""
+    if robots is None:
+        raise ValueError(
+            "backend 'bridge' needs a robots file: csmc run SCENARIO --backend bridge --robots ROBOTS.yaml"
+        )
+    spec = robots if isinstance(robots, RobotsFile) else load_robots(robots)
+    options.pop("gui", None)
+    return BridgeBackend(scenario, spec, **options)

@@ -1,0 +1,140 @@
+"""BridgeRobot: csmc.robot.Robot on a real (or emulated) STM32 wheel controller through a HostLink."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+from csmc.kinematics import MecanumGeometry
+from csmc.types import Pose2D, RobotState, Twist2D
+from firmware_bridge.host import HostLink, NodeView
+from firmware_bridge.odometry import Odometry
+from firmware_bridge.protocol import choice, label
+
+ACTION = {a: choice("CONTROL", "Action", a) for a in ("CLEAR_FAULTS", "ARM", "DISARM")}
+STATE_ARMED = choice("STATUS", "State", "ARMED")
+FAULT_NAMES = ((1, "TIMEOUT"), (2, "ESTOP"))
+
+
+def fault_names(bits: int) -> list[str]:
+    return [n for b, n in FAULT_NAMES if bits & b]
+
+
+class BridgeRobot:
+    """Twist -> IK -> one WHEEL_CMD per command (never retried); encoder + gyro odometry -> read()."""
+
+    def __init__(
+        self,
+        name: str,
+        link: HostLink,
+        node: int,
+        geometry: MecanumGeometry,
+        start: Pose2D,
+        max_wheel_speed: float,
+        clock=time.monotonic,
+    ) -> None:
+        self.name = name
+        self.link = link
+        self.node = node
+        self.geometry = geometry
+        self.max_wheel_speed = max_wheel_speed
+        self.odometry = Odometry(geometry, start)
+        self.version: dict | None = None
+        self.fault: str | None = None
+        self.commands_sent = 0
+        self.commands_dropped = 0
+        self._clock = clock
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._stamp = 0.0
+        self._view: NodeView = link.view(node)
+        self._view.listeners.append(self._on_feedback)
+
+    # ---- life cycle ----------------------------------------------------------------------------
+
+    def connect(self, timeout: float = 2.0) -> None:
+        """Handshake (refusing a protocol mismatch), clear a stale TIMEOUT, arm; an e-stop is never cleared here."""
+        self.version = self.link.handshake(self.node, timeout)
+        if not self.link.wait_for(self.node, lambda v: v.status is not None, timeout):
+            raise TimeoutError(f"{self.name}: node {self.node} sends no STATUS")
+        faults = int(self._view.status["Faults"])
+        if faults & 2:
+            raise RuntimeError(
+                f"{self.name}: node {self.node} has its e-stop latched; check the robot, then clear it with"
+                f" `fwbridge drive --transport {self.link.url} --node {self.node} --clear-faults`"
+            )
+        if faults & 1:
+            self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])
+        self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
+        if not self.link.wait_for(self.node, lambda v: v.status and v.status["State"] == STATE_ARMED, timeout):
+            state = label("STATUS", "State", self._view.status["State"])
+            raise RuntimeError(f"{self.name}: node {self.node} did not arm (state {state}); see `fwbridge monitor`")
+        self.fault = None
+
+    def clear_fault(self) -> None:
+        """Operator acknowledgement after a link fault: clear firmware faults and arm again."""
+        self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])
+        self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
+        self.fault = None
+
+    # ---- Robot protocol ------------------------------------------------------------------------
+
+    def read(self) -> RobotState:
+        fault = self._fault()
+        with self._lock:
+            return RobotState(
+                self.name,
+                self._stamp,
+                self.odometry.fused,
+                self.odometry.twist,
+                odometry=self.odometry.encoders,
+                fault=fault,
+            )
+
+    def command(self, twist: Twist2D) -> None:
+        if not twist.is_finite():
+            raise ValueError(f"{self.name}: expected a finite twist, got {twist}")
+        if self._fault() is not None:
+            self.commands_dropped += 1
+            return
+        _, wheels = self.geometry.limit(twist, self.max_wheel_speed)
+        self._send_wheels(wheels)
+
+    def stop(self) -> None:
+        """Zero setpoints then DISARM, each sent once; the firmware watchdog covers a dead link."""
+        self._send_wheels((0.0, 0.0, 0.0, 0.0))
+        self.link.send("CONTROL", self.node, Action=ACTION["DISARM"])
+
+    # ---- internals -----------------------------------------------------------------------------
+
+    def _send_wheels(self, wheels: tuple[float, ...]) -> None:
+        self._seq = (self._seq + 1) & 0xFF
+        fl, fr, rl, rr = (round(w, 2) for w in wheels)
+        if self.link.send("WHEEL_CMD", self.node, WheelFL=fl, WheelFR=fr, WheelRL=rl, WheelRR=rr, Seq=self._seq):
+            self.commands_sent += 1
+        else:
+            self.commands_dropped += 1
+
+    def _fault(self) -> str | None:
+        if self.link.fault is not None:
+            self.fault = self.link.fault
+        if self.fault is not None:
+            return self.fault
+        v = self._view
+        if not self.link.link_up(self.node):
+            age = time.monotonic() - v.status_time if v.status_time >= 0 else math.inf
+            return f"link stale: no STATUS from node {self.node} for {age * 1000:.0f} ms"
+        names = fault_names(int(v.status["Faults"]))
+        if names:
+            return "firmware fault " + "+".join(names)
+        if v.status["State"] != STATE_ARMED:
+            return f"node {self.node} not armed (state {label('STATUS', 'State', v.status['State'])})"
+        return None
+
+    def _on_feedback(self, v: NodeView) -> None:
+        if v.ticks is None or v.status is None or v.imu is None:
+            return
+        with self._lock:
+            if self.odometry.update(v.ticks, int(v.status["Uptime"]), float(v.imu["GyroZ"])):
+                self._stamp = self._clock()

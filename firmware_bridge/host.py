@@ -1,0 +1,265 @@
+"""The host end of one bus or serial link: a reader thread, per-node views, heartbeat, and fail-safe reconnects."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from firmware_bridge.protocol import (
+    PROTO_MAJOR,
+    PROTOCOL_HASH,
+    Decoded,
+    Frame,
+    ProtocolError,
+    choice,
+    decode,
+    encode,
+    label,
+)
+from firmware_bridge.protocol.params import param
+from firmware_bridge.transport import Transport, TransportError, open_transport
+
+log = logging.getLogger(__name__)
+
+HEARTBEAT_PERIOD_S = 0.1
+STALE_AFTER_S = 0.1
+RECONNECT_PERIOD_S = 0.2
+
+FeedbackListener = Callable[["NodeView"], None]
+
+
+class HandshakeError(RuntimeError):
+    """The node is absent or speaks another protocol; the host refuses to drive it."""
+
+
+@dataclass
+class NodeView:
+    """What the host last heard from one node; times are host monotonic seconds."""
+
+    node: int
+    status: dict[str, Any] | None = None
+    status_time: float = -1.0
+    version: dict[str, Any] | None = None
+    ticks: tuple[int, int, int, int] | None = None
+    wheel_vel: tuple[float, float, float, float] | None = None
+    imu: dict[str, Any] | None = None
+    errors: deque[dict[str, Any]] = field(default_factory=lambda: deque(maxlen=64))
+    error_count: int = 0
+    params: dict[int, dict[str, Any]] = field(default_factory=dict)
+    frames: int = 0
+    listeners: list[FeedbackListener] = field(default_factory=list)
+    changed: threading.Condition = field(default_factory=threading.Condition)
+
+    def on(self, d: Decoded, now: float) -> None:
+        s = d.signals
+        with self.changed:
+            self.frames += 1
+            if d.name == "STATUS":
+                self.status, self.status_time = s, now
+            elif d.name == "WHEEL_TICKS":
+                self.ticks = (s["TicksFL"], s["TicksFR"], s["TicksRL"], s["TicksRR"])
+            elif d.name == "WHEEL_VEL":
+                self.wheel_vel = (s["VelFL"], s["VelFR"], s["VelRL"], s["VelRR"])
+            elif d.name == "IMU":
+                self.imu = s
+            elif d.name == "FW_VERSION":
+                self.version = s
+            elif d.name == "ERROR":
+                self.errors.append(s)
+                self.error_count += 1
+            elif d.name == "PARAM_RESP":
+                self.params[int(s["ParamId"])] = s
+            self.changed.notify_all()
+        if d.name == "IMU":
+            for fn in list(self.listeners):
+                fn(self)
+
+
+class HostLink:
+    """Owns one transport. Never retries a frame; on a link error it reports a fault, reopens, and sends stop."""
+
+    def __init__(
+        self,
+        url: str,
+        opener: Callable[[str], Transport] = open_transport,
+        heartbeat: bool = True,
+        stale_after: float = STALE_AFTER_S,
+    ) -> None:
+        self.url = url
+        self._opener = opener
+        self.stale_after = stale_after
+        self.nodes: dict[int, NodeView] = {}
+        self.fault: str | None = None
+        self.bus_errors = 0
+        self.reconnects = 0
+        self.decode_errors = 0
+        self._lock = threading.Lock()
+        self._halt = threading.Event()
+        self._transport: Transport | None = opener(url)
+        self._reader = threading.Thread(target=self._read_loop, name=f"hostlink {url}", daemon=True)
+        self._heart = threading.Thread(target=self._heartbeat_loop, name=f"heartbeat {url}", daemon=True)
+        self._reader.start()
+        if heartbeat:
+            self._heart.start()
+
+    def view(self, node: int) -> NodeView:
+        with self._lock:
+            return self.nodes.setdefault(node, NodeView(node))
+
+    # ---- sending --------------------------------------------------------------------------------
+
+    def send(self, name: str, node: int, **signals: Any) -> bool:
+        """Encode and send once; False (and a reported fault) when the link is down. Never retried."""
+        frame = encode(name, node, **signals)
+        return self.send_frame(frame)
+
+    def send_frame(self, frame: Frame) -> bool:
+        with self._lock:
+            transport = self._transport
+        if transport is None:
+            return False
+        try:
+            transport.send(frame)
+            return True
+        except TransportError as exc:
+            self._link_failed(exc)
+            return False
+
+    # ---- queries --------------------------------------------------------------------------------
+
+    def link_up(self, node: int) -> bool:
+        """Up only while STATUS frames arrive and the transport has no fault."""
+        v = self.view(node)
+        return self.fault is None and v.status_time >= 0 and time.monotonic() - v.status_time <= self.stale_after
+
+    def wait_for(self, node: int, predicate: Callable[[NodeView], bool], timeout: float) -> bool:
+        v = self.view(node)
+        deadline = time.monotonic() + timeout
+        with v.changed:
+            while not predicate(v):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                v.changed.wait(left)
+        return True
+
+    def handshake(self, node: int, timeout: float = 1.0) -> dict[str, Any]:
+        """Ask for FW_VERSION; refuse (HandshakeError) on silence or a protocol major/hash mismatch."""
+        v = self.view(node)
+        with v.changed:
+            v.version = None
+        self.send("FW_VERSION_REQ", node)
+        if not self.wait_for(node, lambda n: n.version is not None, timeout):
+            raise HandshakeError(
+                f"{self.url} node {node}: no FW_VERSION within {timeout:.1f} s; check the transport, the node"
+                " number and power (or flash firmware with `fwbridge flash`)"
+            )
+        ver = dict(v.version or {})
+        check_version(ver, f"{self.url} node {node}")
+        return ver
+
+    def read_param(self, node: int, name: str, timeout: float = 0.5) -> float:
+        return self._param(node, name, None, timeout)
+
+    def write_param(self, node: int, name: str, value: float, timeout: float = 0.5) -> float:
+        return self._param(node, name, value, timeout)
+
+    def _param(self, node: int, name: str, value: float | None, timeout: float) -> float:
+        spec = param(name)
+        v = self.view(node)
+        with v.changed:
+            v.params.pop(spec.id, None)
+        op = choice("PARAM_REQ", "Op", "READ" if value is None else "WRITE")
+        self.send("PARAM_REQ", node, Op=op, ParamId=spec.id, Value=0.0 if value is None else float(value))
+        if not self.wait_for(node, lambda n: spec.id in n.params, timeout):
+            raise TimeoutError(f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s")
+        resp = v.params[spec.id]
+        if resp["Result"] != 0:
+            raise ValueError(
+                f"node {node} refused {name}={value}: {label('PARAM_RESP', 'Result', resp['Result'])}"
+                f" (expected {spec.minimum:g}..{spec.maximum:g} {spec.unit})"
+            )
+        return float(resp["Value"])
+
+    # ---- threads --------------------------------------------------------------------------------
+
+    def _read_loop(self) -> None:
+        while not self._halt.is_set():
+            with self._lock:
+                transport = self._transport
+            if transport is None:
+                self._reconnect()
+                continue
+            try:
+                frame = transport.recv(0.05)
+            except TransportError as exc:
+                self._link_failed(exc)
+                continue
+            if frame is None:
+                continue
+            try:
+                d = decode(frame)
+            except ProtocolError:
+                self.decode_errors += 1
+                continue
+            if d.node:
+                self.view(d.node).on(d, time.monotonic())
+
+    def _heartbeat_loop(self) -> None:
+        counter = 0
+        while not self._halt.wait(HEARTBEAT_PERIOD_S):
+            self.send("HEARTBEAT", 0, Counter=counter, ProtoMajor=PROTO_MAJOR)
+            counter = (counter + 1) & 0xFF
+
+    def _link_failed(self, exc: BaseException) -> None:
+        with self._lock:
+            transport, self._transport = self._transport, None
+            if transport is None:
+                return
+            self.bus_errors += 1
+            self.fault = f"link error on {self.url}: {exc}"
+        log.warning("%s", self.fault)
+        transport.close()
+
+    def _reconnect(self) -> None:
+        if self._halt.wait(RECONNECT_PERIOD_S):
+            return
+        try:
+            transport = self._opener(self.url)
+        except TransportError as exc:
+            log.warning("reconnect to %s failed: %s", self.url, exc)
+            return
+        with self._lock:
+            self._transport = transport
+            self.reconnects += 1
+        for node in list(self.nodes):
+            self.send("CONTROL", node, Action=choice("CONTROL", "Action", "DISARM"))
+        with self._lock:
+            if self._transport is transport:
+                self.fault = None
+
+    def close(self) -> None:
+        self._halt.set()
+        for t in (self._reader, self._heart):
+            if t.is_alive():
+                t.join(1.0)
+        with self._lock:
+            transport, self._transport = self._transport, None
+        if transport is not None:
+            transport.close()
+
+
+def check_version(ver: dict[str, Any], who: str) -> None:
+    """Refuse a node whose protocol major version or hash differs from the host's."""
+    major, phash = int(ver["ProtoMajor"]), int(ver["ProtoHash"])
+    if major != PROTO_MAJOR or phash != PROTOCOL_HASH:
+        raise HandshakeError(
+            f"{who}: firmware speaks protocol {major}.{int(ver['ProtoMinor'])} hash 0x{phash:06X}, the host"
+            f" {PROTO_MAJOR}.x hash 0x{PROTOCOL_HASH:06X}; refusing to drive. Flash firmware built from this"
+            " wheel.dbc (fwbridge flash) or install the host version that matches the firmware"
+        )
