@@ -1,0 +1,52 @@
+"""Shared helpers of the firmware_bridge tests: emulated nodes on a private virtual bus, and a bus spy."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from contextlib import contextmanager
+
+import can
+
+from firmware_bridge.emulator.device import Device
+from firmware_bridge.emulator.links import CanEmulator
+from firmware_bridge.protocol import decode
+
+_ids = itertools.count()
+
+
+def bus_name(tag: str) -> str:
+    return f"fwtest-{tag}-{next(_ids)}-{time.monotonic_ns()}"
+
+
+@contextmanager
+def emulated_bus(nodes=(1,), tag: str = "bus", **device_kw):
+    """A unique virtual CAN channel with emulated nodes on it; yields (url, emulator)."""
+    url = f"can:virtual:{bus_name(tag)}"
+    emu = CanEmulator([Device(n, "can", time.monotonic(), **device_kw) for n in nodes], url)
+    emu.start()
+    try:
+        yield url, emu
+    finally:
+        emu.stop()
+
+
+class Spy:
+    """Everything sent on a virtual channel, decoded."""
+
+    def __init__(self, url: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=url.split(":", 2)[2])
+
+    def drain(self) -> list:
+        out = []
+        while (m := self.bus.recv(0)) is not None:
+            from firmware_bridge.protocol import Frame
+
+            try:
+                out.append(decode(Frame(m.arbitration_id, bytes(m.data))))
+            except ValueError:
+                pass
+        return out
+
+    def close(self) -> None:
+        self.bus.shutdown()

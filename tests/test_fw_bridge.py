@@ -1,0 +1,301 @@
+"""Host side: odometry, BridgeRobot over an emulated node, safety behaviour, bus errors, the bridge backend."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import can
+import pytest
+from fw_helpers import Spy, emulated_bus
+
+from csmc.kinematics import MecanumGeometry
+from csmc.types import Pose2D, Twist2D
+from firmware_bridge.bridge_robot import BridgeRobot
+from firmware_bridge.host import HandshakeError, HostLink
+from firmware_bridge.odometry import Odometry
+from firmware_bridge.protocol import choice
+from firmware_bridge.protocol.params import COUNTS_PER_TURN
+from firmware_bridge.robots_file import RobotsFileError, parse_robots
+from firmware_bridge.transport import parse_url
+from firmware_bridge.transport.can_bus import CanTransport
+
+GEOM = MecanumGeometry()
+
+
+def robot(url: str, node: int = 1, link: HostLink | None = None) -> BridgeRobot:
+    link = link or HostLink(url)
+    return BridgeRobot(f"r{node}", link, node, GEOM, Pose2D(), 20.0)
+
+
+def drive(r: BridgeRobot, twist: Twist2D, seconds: float, rate: float = 50.0) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        r.command(twist)
+        time.sleep(1.0 / rate)
+
+
+# ---- odometry ------------------------------------------------------------------------------------
+
+
+def test_odometry_straight_line_and_tick_wraparound() -> None:
+    odo = Odometry(GEOM, Pose2D(1.0, 2.0, math.pi / 2))
+    ticks = 32000  # near the 16-bit wrap
+    odo.update((ticks,) * 4, 0, 0.0)
+    for k in range(1, 101):  # 1 wheel turn in 1 s on every wheel, crossing 32767 -> -32768
+        t = ticks + k * COUNTS_PER_TURN // 100
+        wrapped = ((t + 0x8000) & 0xFFFF) - 0x8000
+        assert odo.update((wrapped,) * 4, k * 10, 0.0)
+    dist = 2 * math.pi * GEOM.wheel_radius
+    assert odo.fused.x == pytest.approx(1.0, abs=1e-6)
+    assert odo.fused.y == pytest.approx(2.0 + dist, rel=1e-3)
+    assert odo.twist.vx == pytest.approx(dist, abs=0.02)  # last 10 ms: 13 or 14 counts
+    assert not odo.update((wrapped,) * 4, 1000, 0.0), "a repeated uptime is not a new sample"
+
+
+def test_odometry_trusts_the_gyro_for_yaw() -> None:
+    odo = Odometry(GEOM, Pose2D(), gyro_weight=0.98)
+    odo.update((0, 0, 0, 0), 0, 0.0)
+    for k in range(1, 101):  # wheels say 0 rotation (slipping), gyro says 1 rad/s
+        odo.update((0, 0, 0, 0), k * 10, 1.0)
+    assert odo.fused.theta == pytest.approx(0.98, rel=1e-3)
+    assert odo.encoders.theta == pytest.approx(0.0)
+
+
+# ---- robot over an emulated node -------------------------------------------------------------------
+
+
+def test_robot_drives_forward_and_reports_odometry() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        r = robot(url)
+        r.connect()
+        assert r.version["FwMajor"] == 1 and r.read().fault is None
+        drive(r, Twist2D(0.3, 0.0, 0.0), 1.0)
+        s = r.read()
+        r.stop()
+        r.link.close()
+        truth = emu.devices[0].firmware.plant.pose
+    assert 0.2 < s.pose.x < 0.35 and abs(s.pose.y) < 0.01
+    assert s.pose.x == pytest.approx(truth[0], abs=0.02)
+    assert s.twist.vx == pytest.approx(0.3, abs=0.03)
+    assert s.odometry is not None and s.odometry.x == pytest.approx(s.pose.x, abs=0.01)
+
+
+def test_link_counts_as_up_only_while_status_arrives() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        r = robot(url)
+        r.connect()
+        assert r.read().fault is None
+        emu.stop()
+        time.sleep(0.3)
+        fault = r.read().fault
+        r.command(Twist2D(0.1, 0, 0))
+        r.link.close()
+    assert fault is not None and fault.startswith("link stale") and "node 1" in fault
+    assert r.commands_dropped == 1, "no setpoint goes out on a stale link"
+
+
+def test_handshake_refuses_a_protocol_mismatch() -> None:
+    from firmware_bridge.image import FLASH_BASE, build_image
+
+    with emulated_bus((1,)) as (url, emu):
+        dev = emu.devices[0]
+        dev.flash.program_image(FLASH_BASE, build_image((9, 9, 9), proto_hash=0x00BEEF))
+        dev.reset(time.monotonic())
+        r = robot(url)
+        with pytest.raises(HandshakeError, match=r"hash 0x00BEEF.*refusing to drive"):
+            r.connect()
+        time.sleep(0.05)
+        state = dev.firmware.state
+        r.link.close()
+    assert state == choice("STATUS", "State", "IDLE"), "a refused node is never armed"
+
+
+def test_handshake_times_out_on_a_silent_node() -> None:
+    with emulated_bus((1,)) as (url, _):
+        link = HostLink(url)
+        with pytest.raises(HandshakeError, match="node 7: no FW_VERSION"):
+            link.handshake(7, timeout=0.2)
+        link.close()
+
+
+def test_setpoints_are_never_retried_and_stop_goes_out_on_exit() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        spy = Spy(url)
+        r = robot(url)
+        r.connect()
+        spy.drain()
+        for _ in range(25):
+            r.command(Twist2D(0.1, 0, 0))
+            time.sleep(0.01)
+        r.stop()
+        time.sleep(0.05)
+        sent = [d for d in spy.drain() if d.node == 1]
+        state = emu.devices[0].firmware.state
+        r.link.close()
+        spy.close()
+    cmds = [d for d in sent if d.name == "WHEEL_CMD"]
+    assert len(cmds) == 26 and len({c.signals["Seq"] for c in cmds}) == 26
+    assert cmds[-1].signals["WheelFL"] == 0 and cmds[-1].signals["WheelRR"] == 0
+    assert any(d.name == "CONTROL" and d.signals["Action"] == choice("CONTROL", "Action", "DISARM") for d in sent)
+    assert state == choice("STATUS", "State", "IDLE")
+
+
+class FlakyBus(can.BusABC):
+    """A virtual bus that reports BusState.ERROR or raises CanOperationError when told to."""
+
+    def __init__(self, channel: str, mode: str) -> None:
+        self._inner = can.Bus(interface="virtual", channel=channel)
+        self.mode = mode
+        self.fail_in = 0.15
+        self._t0 = time.monotonic()
+        super().__init__(channel)
+
+    def _failing(self) -> bool:
+        return self.mode != "" and time.monotonic() - self._t0 > self.fail_in
+
+    @property
+    def state(self) -> can.BusState:
+        return can.BusState.ERROR if self.mode == "state" and self._failing() else can.BusState.ACTIVE
+
+    def _recv_internal(self, timeout):
+        if self.mode == "raise" and self._failing():
+            raise can.CanOperationError("bus-off (injected)")
+        return self._inner.recv(timeout), False
+
+    def send(self, msg, timeout=None) -> None:
+        self._inner.send(msg, timeout)
+
+    def shutdown(self) -> None:
+        self._inner.shutdown()
+        super().shutdown()
+
+
+@pytest.mark.parametrize("mode", ["raise", "state"])
+def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
+    with emulated_bus((1,)) as (url, emu):
+        channel = url.split(":", 2)[2]
+        opened: list[FlakyBus] = []
+
+        def opener(u: str) -> CanTransport:
+            bus = FlakyBus(channel, mode if not opened else "")  # the reopened bus is healthy
+            opened.append(bus)
+            return CanTransport(parse_url(u), bus=bus)
+
+        spy = Spy(url)
+        link = HostLink(url, opener=opener)
+        r = robot(url, link=link)
+        r.connect()
+        drive(r, Twist2D(0.2, 0, 0), 0.5)
+        deadline = time.monotonic() + 2.0
+        while link.reconnects == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+        fault = r.read().fault
+        r.command(Twist2D(0.2, 0, 0))
+        state_after = emu.devices[0].firmware.state
+        disarms = [d for d in spy.drain() if d.name == "CONTROL" and d.signals["Action"] == 3]
+        wheels_after = emu.devices[0].firmware.wheel_speeds
+        r.clear_fault()
+        time.sleep(0.1)
+        drive(r, Twist2D(0.2, 0, 0), 0.3)
+        resumed = r.read()
+        r.stop()
+        link.close()
+        spy.close()
+    assert link.bus_errors >= 1 and link.reconnects == 1
+    assert fault is not None and "link error" in fault, fault
+    assert disarms, "after reconnecting the host sends DISARM (stop)"
+    assert state_after != choice("STATUS", "State", "ARMED")
+    assert max(abs(w) for w in wheels_after) < 0.5
+    assert resumed.fault is None and resumed.twist.vx > 0.1, "the robot drives again only after clear_fault()"
+
+
+# ---- robots file ---------------------------------------------------------------------------------
+
+
+def test_robots_file_validation_names_entry_and_key() -> None:
+    ok = parse_robots({"robots": [{"name": "a", "transport": "can:virtual:x", "node": 1, "start": [1, 2, 90]}]})
+    assert ok.robots[0].start == Pose2D(1.0, 2.0, math.pi / 2)
+
+    def one(**kw) -> dict:
+        return {"robots": [{"name": "a", "transport": "can:virtual:x", "node": 1, **kw}]}
+
+    twice = {"robots": one()["robots"] + [{"name": "b", "transport": "can:virtual:x", "node": 1}]}
+    cases = [
+        ({"robots": []}, "robots: expected a non-empty list"),
+        (one(node=16), r"robots\[0\].node: expected an integer 1-15"),
+        (one(transport="bogus"), r"robots\[0\].transport: .*expected can:INTERFACE"),
+        (one(start=[1, 2]), r"start: expected \[x, y, yaw_deg\]"),
+        (one(speed=1), r"unknown key\(s\) \['speed'\]"),
+        ({"emulate": True, **one(transport="can:socketcan:can0")}, "emulate: true needs"),
+        (twice, "appears twice"),
+    ]
+    for data, match in cases:
+        with pytest.raises(RobotsFileError, match=match):
+            parse_robots(data, "robots.yaml")
+
+
+# ---- the backend under the csmc runner -------------------------------------------------------------
+
+
+def _robots_yaml(tmp_path: Path) -> Path:
+    p = tmp_path / "robots.yaml"
+    bus = f"fwrun-{time.monotonic_ns()}"
+    p.write_text(
+        "emulate: true\nrobots:\n"
+        f"  - {{name: follower0, transport: 'can:virtual:{bus}', node: 1}}\n"
+        f"  - {{name: follower1, transport: 'can:virtual:{bus}', node: 2}}\n"
+        "  - {name: follower2, transport: 'uart:pty', node: 3}\n"
+    )
+    return p
+
+
+def test_runner_drives_a_formation_of_emulated_robots(tmp_path: Path) -> None:
+    from csmc.runner import run
+    from csmc.scenario import load_scenario
+
+    sc = load_scenario("open-field", duration=4)
+    res = run(sc, "bridge", tmp_path / "run", backend_options={"robots": _robots_yaml(tmp_path)})
+    poses = res.log.arrays()["poses"]
+    assert poses.shape[1] == 3 and poses.shape[0] >= 150
+    assert res.metrics.rmse_dist < 0.15
+    assert all(poses[-1, i, 0] > poses[0, i, 0] + 0.3 for i in range(3)), "every robot moved with the leader"
+    assert (tmp_path / "run" / "trajectory.csv").is_file()
+
+
+def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
+    from csmc.runner import run
+    from csmc.scenario import load_scenario
+    from firmware_bridge import backend as backend_mod
+
+    seen = {}
+    real_close = backend_mod.BridgeBackend.close
+
+    def spy_close(self) -> None:
+        real_close(self)
+        seen["sent"] = [r.commands_sent for r in self.robots]
+        seen["states"] = [d.firmware.state for e in self.emulators for d in e.devices]
+
+    def interrupt(t: float, _: float) -> None:
+        if t > 0.5:
+            raise KeyboardInterrupt
+
+    backend_mod.BridgeBackend.close = spy_close
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run(load_scenario("open-field", duration=5), "bridge", None, on_tick=interrupt,
+                backend_options={"robots": _robots_yaml(tmp_path)})  # fmt: skip
+    finally:
+        backend_mod.BridgeBackend.close = real_close
+    assert len(seen["sent"]) == 3 and all(sent > 20 for sent in seen["sent"])
+    assert seen["states"] == [choice("STATUS", "State", "IDLE")] * 3, "every node got the stop and disarmed"
+
+
+@pytest.mark.xfail(strict=True, reason="csmc.cli._run parses --robots but does not pass it to the backend yet")
+def test_csmc_cli_forwards_the_robots_file(tmp_path: Path) -> None:
+    from csmc.cli import main
+
+    assert main(["run", "open-field", "--backend", "bridge", "--robots", str(_robots_yaml(tmp_path)),
+                 "--duration", "2", "--quiet", "--out", str(tmp_path / "cli")]) == 0  # fmt: skip
