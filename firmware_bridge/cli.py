@@ -1,10 +1,319 @@
-"""`fwbridge`: the STM32 wheel-protocol tools (issue 5 fills in the subcommands)."""
+"""`fwbridge`: info, monitor, drive, record, replay, busload, emulate and flash for the STM32 wheel controllers."""
 
 from __future__ import annotations
 
+import argparse
 import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+TRANSPORT_HELP = "transport URL: can:INTERFACE:CHANNEL (can:socketcan:can0, can:slcan:/dev/ttyACM0) or uart:PORT"
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fwbridge", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    def link(sp: argparse.ArgumentParser, node: bool = True) -> None:
+        sp.add_argument("--transport", "-t", required=True, help=TRANSPORT_HELP)
+        if node:
+            sp.add_argument("--node", "-n", type=int, default=1, help="node 1-15 (default 1)")
+
+    s = sub.add_parser("info", help="firmware version, status and parameters of one node")
+    link(s)
+    s = sub.add_parser("monitor", help="live decoded view of every frame, with rates and errors")
+    link(s, node=False)
+    s.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    s = sub.add_parser("drive", help="drive a test pattern, or a twist from the keyboard")
+    link(s)
+    s.add_argument("--pattern", choices=["wheels", "square", "spin"], help="test pattern (default: keyboard)")
+    s.add_argument("--speed", type=float, default=0.2, help="m/s for patterns and keys (default 0.2)")
+    s.add_argument("--clear-faults", action="store_true", help="clear latched faults (TIMEOUT, ESTOP) first")
+    s = sub.add_parser("record", help="record frames: python-can log by suffix for CAN, .fwlog for UART")
+    link(s, node=False)
+    s.add_argument("out", type=Path)
+    s.add_argument("--duration", type=float)
+    s = sub.add_parser("replay", help="send the frames of a recording")
+    link(s, node=False)
+    s.add_argument("log", type=Path)
+    s.add_argument("--speed", type=float, default=1.0, help="time scale; 0 = as fast as possible")
+    s = sub.add_parser("busload", help="CAN bus load with worst-case bit stuffing")
+    s.add_argument("--robots", type=int, default=5)
+    s.add_argument("--command-rate", type=float, default=100.0, help="WHEEL_CMD Hz per robot")
+    s.add_argument("--feedback-rate", type=float, default=100.0, help="STATUS/TICKS/VEL/IMU Hz per robot")
+    s.add_argument("--bitrate", type=int, default=1_000_000)
+    s = sub.add_parser("emulate", help="run emulated wheel controllers (prints the pty paths)")
+    s.add_argument("--can", help="virtual:NAME (in-process bus) or slcan-pty (an SLCAN adapter on a pty)")
+    s.add_argument("--uart", choices=["pty"], help="a framed UART on a pty (AN3155 bootloader on the same pty)")
+    s.add_argument("--node", "-n", type=int, action="append", help="node 1-15, repeatable for CAN (default 1)")
+    s.add_argument("--firmware-version", default="1.0.0", help="version of the preloaded image (default 1.0.0)")
+    s.add_argument("--blank", action="store_true", help="start with erased flash (ROM bootloader only)")
+    s.add_argument("--duration", type=float, help="exit after this many seconds (default: until Ctrl-C)")
+    s = sub.add_parser("flash", help="flash a .bin/.hex through the ROM bootloader, verify, and check the version")
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--uart", help="serial port (a device, a pty)")
+    g.add_argument("--can", help="CAN bus URL (can:slcan:PORT, can:socketcan:can0; the can: prefix is optional)")
+    s.add_argument("firmware", type=Path)
+    s.add_argument("--node", "-n", type=int, default=1)
+    s.add_argument("--reset", choices=["dtr", "rts"], help="UART: line wired to NRST (default: none, a no-op)")
+    s.add_argument("--boot0", choices=["dtr", "rts"], help="UART: line wired to BOOT0 (default: none, a no-op)")
+    return p
+
+
+def _version(v: dict) -> str:
+    return (
+        f"firmware {v['FwMajor']}.{v['FwMinor']}.{v['FwPatch']}, protocol {v['ProtoMajor']}.{v['ProtoMinor']}"
+        f" hash 0x{v['ProtoHash']:06X}"
+    )
+
+
+def _info(a: argparse.Namespace) -> int:
+    from firmware_bridge.host import HostLink
+    from firmware_bridge.protocol import label
+    from firmware_bridge.protocol.params import PARAMS
+
+    link = HostLink(a.transport)
+    try:
+        ver = link.handshake(a.node)
+        print(f"node {a.node} on {a.transport}: {_version(ver)}")
+        link.wait_for(a.node, lambda v: v.status is not None, 1.0)
+        st = link.view(a.node).status
+        if st:
+            print(
+                f"state {label('STATUS', 'State', st['State'])}, faults 0x{st['Faults']:04X}, uptime {st['Uptime']} ms"
+            )
+        for spec in PARAMS:
+            print(f"  {spec.name:16s} {link.read_param(a.node, spec.name):10.4g} {spec.unit}")
+    finally:
+        link.close()
+    return 0
+
+
+def _monitor(a: argparse.Namespace) -> int:
+    from firmware_bridge.protocol import ProtocolError, decode, label
+    from firmware_bridge.transport import open_transport
+
+    counts: Counter[tuple[str, int]] = Counter()
+    bad = 0
+    end = None if a.duration is None else time.monotonic() + a.duration
+    t_report = time.monotonic() + 1.0
+    last: dict[tuple[str, int], dict] = {}
+    with open_transport(a.transport) as t:
+        try:
+            while end is None or time.monotonic() < end:
+                f = t.recv(0.05)
+                if f is not None:
+                    try:
+                        d = decode(f)
+                    except ProtocolError:
+                        bad += 1
+                        continue
+                    counts[(d.name, d.node)] += 1
+                    last[(d.name, d.node)] = d.signals
+                    if d.name == "ERROR":
+                        print(f"ERROR node {d.node}: {label('ERROR', 'Code', d.signals['Code'])} {d.signals}")
+                if time.monotonic() >= t_report:
+                    t_report += 1.0
+                    for (name, node), n in sorted(counts.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+                        print(f"node {node:2d} {name:16s} {n:5d} Hz  {last[(name, node)]}")
+                    print(f"-- undecodable {bad}, bad frames on the link {t.bad_frames()}", flush=True)
+                    counts.clear()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def _drive(a: argparse.Namespace) -> int:
+    from csmc.types import Pose2D, Twist2D
+    from firmware_bridge.backend import default_geometry
+    from firmware_bridge.bridge_robot import BridgeRobot
+    from firmware_bridge.host import HostLink
+    from firmware_bridge.protocol import choice
+
+    link = HostLink(a.transport)
+    robot = BridgeRobot(f"node{a.node}", link, a.node, default_geometry(), Pose2D(), 20.0)
+    try:
+        if a.clear_faults:
+            link.send("CONTROL", a.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))
+            time.sleep(0.05)
+        robot.connect()
+        v = a.speed
+        if a.pattern == "square":
+            steps = [Twist2D(v, 0, 0), Twist2D(0, v, 0), Twist2D(-v, 0, 0), Twist2D(0, -v, 0)]
+            plan = [(s, 1.0 / v) for s in steps]
+        elif a.pattern == "spin":
+            plan = [(Twist2D(0, 0, 2 * v), 3.0), (Twist2D(0, 0, -2 * v), 3.0)]
+        elif a.pattern == "wheels":
+            plan = []
+            for i in range(4):
+                wheels = [0.0] * 4
+                wheels[i] = v / robot.geometry.wheel_radius
+                plan.append((robot.geometry.forward(tuple(wheels)), 1.0))
+        else:
+            return _keyboard(robot, v)
+        for twist, seconds in plan:
+            print(f"{twist} for {seconds:.1f} s", flush=True)
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                robot.command(twist)
+                time.sleep(0.02)
+        robot.stop()
+        s = robot.read()
+        print(f"odometry x={s.pose.x:.3f} y={s.pose.y:.3f} theta={s.pose.theta:.3f} fault={s.fault}")
+    finally:
+        robot.stop()
+        link.close()
+    return 0
+
+
+def _keyboard(robot, v: float) -> int:
+    """w/s forward/back, a/d left/right, q/e turn, space stop, x quit; each key holds for 0.3 s."""
+    import select
+    import termios
+    import tty
+
+    from csmc.types import Twist2D
+
+    keys = {"w": (v, 0, 0), "s": (-v, 0, 0), "a": (0, v, 0), "d": (0, -v, 0), "q": (0, 0, 2 * v), "e": (0, 0, -2 * v)}
+    print(_keyboard.__doc__, flush=True)
+    fd = sys.stdin.fileno()
+    old = termios.tcgetattr(fd)
+    tty.setcbreak(fd)
+    twist, hold = Twist2D(), 0.0
+    try:
+        while True:
+            ready, _, _ = select.select([sys.stdin], [], [], 0.02)
+            if ready:
+                k = sys.stdin.read(1)
+                if k == "x":
+                    return 0
+                twist, hold = Twist2D(*keys.get(k, (0, 0, 0))), time.monotonic() + 0.3
+            if time.monotonic() > hold:
+                twist = Twist2D()
+            robot.command(twist)
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, old)
+
+
+def _record(a: argparse.Namespace) -> int:
+    from firmware_bridge.recording import is_fwlog, record
+    from firmware_bridge.transport import open_transport, parse_url
+
+    uart = parse_url(a.transport).scheme == "uart"
+    if uart and not is_fwlog(a.out):
+        raise ValueError(f"{a.out}: a UART recording is a framed log; expected a .fwlog file name")
+    with open_transport(a.transport) as t:
+        n = record(t, a.out, a.duration, uart)
+    print(f"recorded {n} frames to {a.out}")
+    return 0
+
+
+def _replay(a: argparse.Namespace) -> int:
+    from firmware_bridge.recording import replay
+    from firmware_bridge.transport import open_transport
+
+    with open_transport(a.transport) as t:
+        n = replay(t, a.log, a.speed)
+    print(f"replayed {n} frames from {a.log}")
+    return 0
+
+
+def _busload(a: argparse.Namespace) -> int:
+    from firmware_bridge.busload import bus_load
+
+    b = bus_load(a.robots, a.command_rate, a.feedback_rate, a.bitrate)
+    print(
+        f"{a.robots} robots, WHEEL_CMD {a.command_rate:g} Hz, feedback {a.feedback_rate:g} Hz at {a.bitrate} bit/s:"
+        f" {b.frames_per_second:.0f} frames/s, {b.bits_per_second:.0f} bit/s worst case = {b.load * 100:.1f}% load"
+    )
+    return 0
+
+
+def _emulate(a: argparse.Namespace) -> int:
+    from firmware_bridge.emulator.device import Device
+    from firmware_bridge.emulator.links import CanEmulator, SlcanPtyEmulator, UartPtyEmulator
+
+    if not a.can and not a.uart:
+        raise ValueError("emulate: expected --can virtual:NAME|slcan-pty and/or --uart pty")
+    nodes = a.node or [1]
+    try:
+        version = tuple(int(x) for x in a.firmware_version.split("."))
+        if len(version) != 3:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--firmware-version {a.firmware_version!r}: expected MAJOR.MINOR.PATCH") from None
+    fw = None if a.blank else version
+    now = time.monotonic()
+    links = []
+    if a.can == "slcan-pty":
+        links.append(SlcanPtyEmulator([Device(n, "can", now, fw) for n in nodes]))
+        print(f"slcan {links[-1].path}  (python-can: can:slcan:{links[-1].path}?sleep_after_open=0)", flush=True)
+    elif a.can:
+        if not a.can.startswith("virtual:"):
+            raise ValueError(f"--can {a.can!r}: expected virtual:NAME or slcan-pty")
+        links.append(CanEmulator([Device(n, "can", now, fw) for n in nodes], f"can:{a.can}"))
+        print(f"virtual bus {a.can} (in this process only; use slcan-pty to reach another process)", flush=True)
+    if a.uart:
+        if len(nodes) > 1 and not a.can:
+            raise ValueError("--uart pty emulates one node; give one --node")
+        links.append(UartPtyEmulator(Device(nodes[0], "uart", now, fw)))
+        print(f"uart {links[-1].path}", flush=True)
+    for link in links:
+        link.start()
+    end = None if a.duration is None else time.monotonic() + a.duration
+    try:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.1)
+            for link in links:
+                if link.error is not None:
+                    raise RuntimeError(f"{link.name} failed: {link.error}")
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for link in links:
+            link.stop()
+    return 0
+
+
+def _flash(a: argparse.Namespace) -> int:
+    from firmware_bridge.image import load_image
+
+    address, data = load_image(a.firmware)
+    if a.uart:
+        from firmware_bridge.flash.uart import flash_uart
+
+        result = flash_uart(a.uart, address, data, a.node, a.reset, a.boot0)
+    else:
+        from firmware_bridge.flash.can import flash_can
+
+        url = a.can if a.can.startswith("can:") else f"can:{a.can}"
+        result = flash_can(url, address, data, a.node)
+    print(
+        f"flashed {result.size} bytes at 0x{result.address:08X} ({len(result.pages)} pages), verified;"
+        f" node {a.node} runs {_version(result.version)}"
+    )
+    return 0
+
+
+HANDLERS = {
+    "info": _info, "monitor": _monitor, "drive": _drive, "record": _record, "replay": _replay,
+    "busload": _busload, "emulate": _emulate, "flash": _flash,
+}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("fwbridge: no subcommands yet; the firmware bridge is being built", file=sys.stderr)
-    return 2
+    from firmware_bridge.flash import FlashError
+    from firmware_bridge.host import HandshakeError
+    from firmware_bridge.transport import TransportError
+
+    args = _parser().parse_args(argv)
+    try:
+        return HANDLERS[args.cmd](args)
+    except (ValueError, FileNotFoundError, TransportError, HandshakeError, FlashError, TimeoutError, RuntimeError) as e:
+        print(f"fwbridge {args.cmd}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

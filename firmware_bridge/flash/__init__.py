@@ -1,0 +1,106 @@
+"""Flashing through the STM32 ROM bootloader: erase, write, verify by read-back, go, then check the version."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from firmware_bridge.image import Descriptor, ImageError, read_descriptor
+from firmware_bridge.protocol import PROTOCOL_HASH, Frame, ProtocolError, decode, encode
+from firmware_bridge.protocol.params import BOOTLOADER_MAGIC
+from firmware_bridge.transport import Transport
+
+PAGE_SIZE = 1024
+BLOCK = 256
+
+
+class FlashError(RuntimeError):
+    """Flashing failed; the message says what happened and what to do next."""
+
+
+@dataclass(frozen=True, slots=True)
+class FlashResult:
+    address: int
+    size: int
+    pages: tuple[int, ...]
+    version: dict
+
+
+def check_image(address: int, data: bytes) -> Descriptor:
+    """Refuse an image the host could not talk to after flashing (no descriptor, other protocol hash)."""
+    desc = read_descriptor(data)
+    if desc is None:
+        raise ImageError(
+            f"image at 0x{address:08X} ({len(data)} bytes) has no valid CSMC descriptor at offset 0x200;"
+            " expected firmware built for this protocol (see docs/protocol.md, Flashing)"
+        )
+    if desc.proto_hash != PROTOCOL_HASH:
+        raise ImageError(
+            f"image speaks protocol hash 0x{desc.proto_hash:06X}, this host 0x{PROTOCOL_HASH:06X};"
+            " build the firmware from this wheel.dbc or update the host"
+        )
+    return desc
+
+
+def pages_for(address: int, size: int, base: int = 0x08000000) -> tuple[int, ...]:
+    first = (address - base) // PAGE_SIZE
+    last = (address - base + size - 1) // PAGE_SIZE
+    return tuple(range(first, last + 1))
+
+
+def first_mismatch(read: bytes, expected: bytes) -> int | None:
+    if len(read) != len(expected):
+        return min(len(read), len(expected))
+    for i, (a, b) in enumerate(zip(read, expected, strict=True)):
+        if a != b:
+            return i
+    return None
+
+
+def verify_failed(address: int, offset: int, read: bytes, expected: bytes) -> FlashError:
+    got = f"0x{read[offset]:02X}" if offset < len(read) else "nothing"
+    return FlashError(
+        f"verify failed at 0x{address + offset:08X}: read {got}, expected 0x{expected[offset]:02X}."
+        " The flash was not written correctly; the robot must not be driven. Run the flash again; if it fails"
+        " at the same address the part may be write-protected (clear it with a write-unprotect) or worn."
+    )
+
+
+def request_bootloader(transport: Transport, node: int) -> None:
+    """Ask the application to reset into the ROM bootloader (harmless when it is already there)."""
+    transport.send(encode("ENTER_BOOTLOADER", node, Magic=BOOTLOADER_MAGIC))
+
+
+def wait_version(transport: Transport, node: int, desc: Descriptor, timeout: float = 3.0) -> dict:
+    """After Go: poll FW_VERSION until the application reports the image's version, or fail clearly."""
+    deadline = time.monotonic() + timeout
+    next_req = 0.0
+    last = None
+    while time.monotonic() < deadline:
+        if time.monotonic() >= next_req:
+            transport.send(encode("FW_VERSION_REQ", node))
+            next_req = time.monotonic() + 0.2
+        frame = transport.recv(0.05)
+        if frame is None:
+            continue
+        try:
+            d = decode(frame)
+        except ProtocolError:
+            continue
+        if d.name == "FW_VERSION" and d.node == node:
+            last = d.signals
+            got = (last["FwMajor"], last["FwMinor"], last["FwPatch"])
+            if got == desc.fw_version and last["ProtoHash"] == desc.proto_hash:
+                return dict(last)
+    if last is None:
+        raise FlashError(
+            f"node {node} sent no FW_VERSION within {timeout:.0f} s after Go; the image may not start."
+            " Power-cycle the robot and run `fwbridge info`; flash again if it stays silent"
+        )
+    raise FlashError(
+        f"node {node} reports firmware {last['FwMajor']}.{last['FwMinor']}.{last['FwPatch']}, expected"
+        f" {'.'.join(map(str, desc.fw_version))}; the old image is still running. Check the node number and flash again"
+    )
+
+
+__all__ = ["BLOCK", "FlashError", "FlashResult", "Frame", "check_image", "pages_for", "wait_version"]

@@ -1,0 +1,142 @@
+"""UART flashing with stm32loader's Stm32Bootloader as a library over pyserial (AN3155)."""
+
+from __future__ import annotations
+
+import logging
+import termios
+import time
+
+import serial
+from stm32loader.bootloader import CommandError, Stm32Bootloader
+
+from firmware_bridge.flash import (
+    FlashError,
+    FlashResult,
+    check_image,
+    first_mismatch,
+    pages_for,
+    request_bootloader,
+    verify_failed,
+    wait_version,
+)
+from firmware_bridge.transport import open_transport
+
+log = logging.getLogger(__name__)
+LINES = ("dtr", "rts")
+
+
+class BootloaderPort:
+    """What stm32loader needs from a connection: read, write, timeout, and flush_input_buffer."""
+
+    def __init__(self, port: serial.SerialBase) -> None:
+        self.port = port
+
+    @property
+    def timeout(self) -> float | None:
+        return self.port.timeout
+
+    @timeout.setter
+    def timeout(self, value: float | None) -> None:
+        self.port.timeout = value
+
+    def read(self, n: int = 1) -> bytes:
+        return self.port.read(n)
+
+    def write(self, data: bytes) -> int | None:
+        return self.port.write(data)
+
+    def flush_input_buffer(self) -> None:
+        self.port.reset_input_buffer()
+
+
+class ModemLinePort(BootloaderPort):
+    """Adds RESET and BOOT0 on DTR/RTS, as stm32loader's own SerialConnection wires them (both active low)."""
+
+    def __init__(self, port: serial.SerialBase, reset: str, boot0: str) -> None:
+        super().__init__(port)
+        self.reset_line, self.boot0_line = reset, boot0
+
+    def _set(self, line: str, level: bool) -> None:
+        setattr(self.port, line, level)
+
+    def enable_reset(self, enable: bool = True) -> None:
+        self._set(self.reset_line, enable)
+
+    def enable_boot0(self, enable: bool = True) -> None:
+        self._set(self.boot0_line, not enable)
+
+
+def has_modem_lines(port: serial.SerialBase) -> bool:
+    """False on a pty or a socket: the RTS/DTR ioctls fail there."""
+    try:
+        port.dtr = port.dtr
+        port.rts = port.rts
+    except (OSError, serial.SerialException, AttributeError, ValueError):
+        return False
+    return True
+
+
+def bootloader_port(port: serial.SerialBase, reset: str | None, boot0: str | None) -> BootloaderPort:
+    """Reset/BOOT0 on modem lines when asked and present; otherwise both are no-ops (a pty, a socket)."""
+    for name, line in (("reset", reset), ("boot0", boot0)):
+        if line is not None and line not in LINES:
+            raise ValueError(f"--{name} {line!r}: expected one of {', '.join(LINES)}")
+    if reset is None or boot0 is None:
+        return BootloaderPort(port)
+    if reset == boot0:
+        raise ValueError(f"--reset and --boot0 are both {reset!r}: expected two different lines")
+    if not has_modem_lines(port):
+        log.warning("%s has no modem-control lines; reset and boot0 are no-ops", port.port)
+        return BootloaderPort(port)
+    return ModemLinePort(port, reset, boot0)
+
+
+def open_bootloader_port(port_url: str, baudrate: int) -> serial.SerialBase:
+    """8E1 as AN3155 requires; a pty refuses parity settings (and ignores parity), so it gets 8N1."""
+    try:
+        return serial.serial_for_url(port_url, baudrate=baudrate, parity=serial.PARITY_EVEN, timeout=1.0)
+    except (serial.SerialException, OSError, termios.error) as exc:
+        log.warning("%s refuses even parity (%s); using 8N1 as on a pty", port_url, exc)
+    try:
+        return serial.serial_for_url(port_url, baudrate=baudrate, timeout=1.0)
+    except (serial.SerialException, OSError, termios.error) as exc:
+        raise FlashError(f"{port_url}: cannot open for the bootloader: {exc}") from exc
+
+
+def flash_uart(
+    port_url: str,
+    address: int,
+    data: bytes,
+    node: int,
+    reset: str | None = None,
+    boot0: str | None = None,
+    baudrate: int = 115200,
+) -> FlashResult:
+    """Enter the bootloader, erase, write, verify, go, then wait for the new version on the framed link."""
+    desc = check_image(address, data)
+    with open_transport(f"uart:{port_url}") as app:
+        request_bootloader(app, node)
+        time.sleep(0.1)
+    ser = open_bootloader_port(port_url, baudrate)
+    pages = pages_for(address, len(data))
+    try:
+        bl = Stm32Bootloader(bootloader_port(ser, reset, boot0), device_family="F1", verbosity=0)
+        bl.reset_from_system_memory()
+        bl.get()
+        bl.erase_memory(list(pages))
+        bl.write_memory_data(address, data)
+        read = bytes(bl.read_memory_data(address, len(data)))
+        bad = first_mismatch(read, data)
+        if bad is not None:
+            raise verify_failed(address, bad, read, data)
+        bl.go(address)
+    except CommandError as exc:
+        raise FlashError(
+            f"{port_url}: ROM bootloader did not answer as AN3155 says ({exc}). Check the wiring and baud rate;"
+            " on a board without RTS/DTR wiring, hold BOOT0 high and reset by hand, then run the flash again"
+        ) from exc
+    finally:
+        ser.close()
+    with open_transport(f"uart:{port_url}") as app:
+        version = wait_version(app, node, desc)
+    return FlashResult(address, len(data), pages, version)

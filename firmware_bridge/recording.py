@@ -1,0 +1,113 @@
+"""Record and replay: python-can log formats (by file suffix) for CAN, a framed log (.fwlog) for UART."""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+
+from firmware_bridge.framing import crc16
+from firmware_bridge.protocol import Frame
+from firmware_bridge.transport import Transport
+
+FWLOG_MAGIC = b"FWLOG1\n"
+
+
+def _fwlog_record(frame: Frame) -> bytes:
+    from cobs import cobs
+
+    raw = struct.pack(">d", frame.timestamp) + frame.arbitration_id.to_bytes(2, "big") + frame.data
+    return cobs.encode(raw + crc16(raw).to_bytes(2, "big")) + b"\x00"
+
+
+class FramedLogWriter:
+    """UART log: a magic line, then per frame COBS(timestamp f64 BE, id, data, CRC16) and 0x00."""
+
+    def __init__(self, path: Path) -> None:
+        self.f = path.open("wb")
+        self.f.write(FWLOG_MAGIC)
+
+    def __call__(self, frame: Frame) -> None:
+        self.f.write(_fwlog_record(frame))
+
+    def stop(self) -> None:
+        self.f.close()
+
+
+def read_fwlog(path: Path) -> Iterator[Frame]:
+    data = path.read_bytes()
+    if not data.startswith(FWLOG_MAGIC):
+        raise ValueError(f"{path}: not a framed UART log (expected it to start with {FWLOG_MAGIC!r})")
+    from cobs import cobs
+
+    for block in data[len(FWLOG_MAGIC) :].split(b"\x00")[:-1]:
+        raw = cobs.decode(block)
+        if crc16(raw[:-2]) != int.from_bytes(raw[-2:], "big"):
+            raise ValueError(f"{path}: corrupt record (CRC mismatch)")
+        (ts,) = struct.unpack(">d", raw[:8])
+        yield Frame(int.from_bytes(raw[8:10], "big"), raw[10:-2], ts)
+
+
+def is_fwlog(path: Path) -> bool:
+    return path.suffix == ".fwlog"
+
+
+class CanLogWriter:
+    """Any python-can log format chosen by suffix (.asc, .blf, .csv, .log, .trc, ...)."""
+
+    def __init__(self, path: Path) -> None:
+        self.logger = can.Logger(str(path))
+
+    def __call__(self, frame: Frame) -> None:
+        self.logger(can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id,
+                                data=frame.data, is_extended_id=False))  # fmt: skip
+
+    def stop(self) -> None:
+        self.logger.stop()
+
+
+def record(transport: Transport, path: Path, duration: float | None, uart: bool) -> int:
+    """Write every frame received for `duration` seconds (None: until Ctrl-C); returns the frame count."""
+    writer = FramedLogWriter(path) if uart else CanLogWriter(path)
+    n = 0
+    end = None if duration is None else time.monotonic() + duration
+    try:
+        while end is None or time.monotonic() < end:
+            f = transport.recv(0.05)
+            if f is not None:
+                writer(Frame(f.arbitration_id, f.data, f.timestamp or time.time()))
+                n += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        writer.stop()
+    return n
+
+
+def read_log(path: Path) -> Iterator[Frame]:
+    """Frames of a framed UART log or of any python-can log."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such log file")
+    if is_fwlog(path):
+        yield from read_fwlog(path)
+        return
+    for m in can.LogReader(str(path)):
+        if not m.is_error_frame and not m.is_extended_id:
+            yield Frame(m.arbitration_id, bytes(m.data), m.timestamp)
+
+
+def replay(transport: Transport, path: Path, speed: float = 1.0) -> int:
+    """Send a log's frames with their original spacing divided by `speed` (0 = as fast as possible)."""
+    n, first, t0 = 0, None, time.monotonic()
+    for f in read_log(path):
+        if speed > 0:
+            first = f.timestamp if first is None else first
+            delay = (f.timestamp - first) / speed - (time.monotonic() - t0)
+            if delay > 0:
+                time.sleep(delay)
+        transport.send(f)
+        n += 1
+    return n
