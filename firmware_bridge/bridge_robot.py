@@ -101,6 +101,15 @@ class BridgeRobot:
         _, wheels = self.geometry.limit(twist, self.max_wheel_speed)
         self._send_wheels(wheels)
 
+    def command_wheels(self, wheels: tuple[float, float, float, float]) -> None:
+        """Wheel speeds (rad/s, FL FR RL RR) as one WHEEL_CMD, for tests and `fwbridge drive --pattern wheels`."""
+        if len(wheels) != 4 or not all(math.isfinite(w) for w in wheels):
+            raise ValueError(f"{self.name}: expected 4 finite wheel speeds in rad/s, got {wheels}")
+        if self._fault() is not None:
+            self.commands_dropped += 1
+            return
+        self._send_wheels(tuple(max(-self.max_wheel_speed, min(self.max_wheel_speed, w)) for w in wheels))
+
     def stop(self) -> None:
         """Zero setpoints then DISARM, each sent once; the firmware watchdog covers a dead link."""
         self._send_wheels((0.0, 0.0, 0.0, 0.0))

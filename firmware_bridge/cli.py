@@ -149,14 +149,14 @@ def _drive(a: argparse.Namespace) -> int:
             for i in range(4):
                 wheels = [0.0] * 4
                 wheels[i] = v / robot.geometry.wheel_radius
-                plan.append((robot.geometry.forward(tuple(wheels)), 1.0))
+                plan.append((tuple(wheels), 1.0))
         else:
             return _keyboard(robot, v)
-        for twist, seconds in plan:
-            print(f"{twist} for {seconds:.1f} s", flush=True)
+        for target, seconds in plan:
+            print(f"{target} for {seconds:.1f} s", flush=True)
             end = time.monotonic() + seconds
             while time.monotonic() < end:
-                robot.command(twist)
+                robot.command(target) if isinstance(target, Twist2D) else robot.command_wheels(target)
                 time.sleep(0.02)
         robot.stop()
         s = robot.read()

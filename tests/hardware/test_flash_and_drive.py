@@ -1,0 +1,160 @@
+"""Flash-and-drive: the same checks on a real robot (--bridge URL --node N [--firmware FW]) and on the emulator.
+
+Square-closure tolerance: after a 1 m square driven on odometry, the robot is back within 5 cm and 3 deg
+of its start (docs/bridge.md). The emulator checks it against its ground truth; on hardware the suite checks
+that odometry and gyro agree to the same tolerance, and the operator checks the floor mark.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import pytest
+
+from csmc.types import Twist2D
+from firmware_bridge.bridge_robot import BridgeRobot
+from firmware_bridge.host import HostLink
+from firmware_bridge.image import build_image, load_image, read_descriptor
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, choice, label
+from firmware_bridge.protocol.params import COUNTS_PER_TURN
+
+CLOSURE_M = 0.05
+CLOSURE_RAD = math.radians(3.0)
+STOP_WITHIN_S = 0.25
+STOPPED = 0.5  # rad/s
+
+
+def _hold(robot: BridgeRobot, wheels=None, twist=None, seconds: float = 0.5) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        robot.command_wheels(wheels) if wheels is not None else robot.command(twist)
+        time.sleep(0.02)
+
+
+def test_flash_then_version_handshake(target, pytestconfig, tmp_path: Path) -> None:
+    firmware = pytestconfig.getoption("--firmware")
+    if firmware is None and target.emulator is None:
+        pytest.skip("no --firmware given: nothing to flash on this robot")
+    path = Path(firmware) if firmware else tmp_path / "fw-1.2.3.bin"
+    if firmware is None:
+        path.write_bytes(build_image((1, 2, 3), size=6000))
+    address, data = load_image(path)
+    if target.url.startswith("uart:"):
+        from firmware_bridge.flash.uart import flash_uart
+
+        result = flash_uart(target.url.removeprefix("uart:"), address, data, target.node)
+    else:
+        from firmware_bridge.flash.can import flash_can
+
+        result = flash_can(target.url, address, data, target.node)
+    expected = read_descriptor(data)
+    link = HostLink(target.url)
+    try:
+        ver = link.handshake(target.node)
+    finally:
+        link.close()
+    assert (ver["FwMajor"], ver["FwMinor"], ver["FwPatch"]) == expected.fw_version
+    assert result.version["FwMajor"] == expected.fw_version[0]
+    if target.device is not None:
+        assert target.device.flash.read(address, len(data)) == data
+
+
+def test_version_handshake_matches_the_host(robot: BridgeRobot) -> None:
+    assert robot.version["ProtoMajor"] == PROTO_MAJOR and robot.version["ProtoHash"] == PROTOCOL_HASH
+    assert robot.link.read_param(robot.node, "WATCHDOG_MS") == pytest.approx(200.0)
+
+
+@pytest.mark.parametrize("wheel", range(4), ids=["FL", "FR", "RL", "RR"])
+def test_each_wheel_turns_the_right_way(robot: BridgeRobot, wheel: int) -> None:
+    view = robot.link.view(robot.node)
+    time.sleep(0.05)
+    before = view.ticks
+    speed = 6.0
+    wheels = [0.0] * 4
+    wheels[wheel] = speed
+    _hold(robot, wheels=tuple(wheels), seconds=0.5)
+    vel = view.wheel_vel
+    after = view.ticks
+    _hold(robot, wheels=(0.0,) * 4, seconds=0.1)
+    delta = [((a - b + 0x8000) & 0xFFFF) - 0x8000 for a, b in zip(after, before, strict=True)]
+    expected = speed * 0.5 * COUNTS_PER_TURN / math.tau
+    assert 0.7 * expected < delta[wheel] < 1.15 * expected, f"encoder counts {delta}"
+    assert all(abs(d) < 0.03 * expected for i, d in enumerate(delta) if i != wheel), f"other wheels moved: {delta}"
+    assert vel[wheel] == pytest.approx(speed, abs=0.6)
+
+
+def test_watchdog_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
+    view = robot.link.view(robot.node)
+    _hold(robot, wheels=(10.0,) * 4, seconds=0.4)
+    assert min(view.wheel_vel) > 8.0
+    last_command = time.monotonic()
+    stopped_at = None
+    while time.monotonic() - last_command < 1.0:
+        with view.changed:
+            view.changed.wait(0.02)
+        if stopped_at is None and max(abs(v) for v in view.wheel_vel) < STOPPED:
+            stopped_at = time.monotonic()
+    assert stopped_at is not None, f"wheels still turning: {view.wheel_vel}"
+    assert stopped_at - last_command <= STOP_WITHIN_S, f"stopped {1000 * (stopped_at - last_command):.0f} ms after"
+    assert view.status["Faults"] & 1, "TIMEOUT latched"
+    assert label("STATUS", "State", view.status["State"]) == "FAULT"
+    robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))
+    assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] == 0, 0.5)
+
+
+def test_estop_latches_until_cleared(robot: BridgeRobot) -> None:
+    view = robot.link.view(robot.node)
+    _hold(robot, wheels=(8.0,) * 4, seconds=0.3)
+    robot.link.send("ESTOP", 0, Reason=choice("ESTOP", "Reason", "OPERATOR"))
+    errors_before = view.error_count
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:  # keep commanding: nothing may move
+        robot.link.send("WHEEL_CMD", robot.node, WheelFL=8, WheelFR=8, WheelRL=8, WheelRR=8, Seq=int(end * 100) & 0xFF)
+        time.sleep(0.02)
+    assert label("STATUS", "State", view.status["State"]) == "ESTOP" and view.status["Faults"] & 2
+    assert max(abs(v) for v in view.wheel_vel) < STOPPED
+    assert view.error_count - errors_before > 20
+    assert label("ERROR", "Code", view.errors[-1]["Code"]) == "FAULT_LATCHED"
+    robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "ARM"))
+    time.sleep(0.1)
+    assert label("STATUS", "State", view.status["State"]) == "ESTOP", "ARM does not clear an e-stop"
+    robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))
+    assert robot.link.wait_for(robot.node, lambda v: label("STATUS", "State", v.status["State"]) == "IDLE", 0.5)
+    robot.connect()
+    _hold(robot, wheels=(5.0,) * 4, seconds=0.3)
+    assert min(view.wheel_vel) > 4.0, "drives again after clear + arm"
+
+
+def _go_to(robot: BridgeRobot, x: float, y: float, timeout: float = 8.0) -> float:
+    """P-control on the fused odometry to (x, y) holding heading 0; returns the final position error."""
+    end = time.monotonic() + timeout
+    err = math.inf
+    while time.monotonic() < end:
+        p = robot.read().pose
+        ex, ey = x - p.x, y - p.y
+        err = math.hypot(ex, ey)
+        if err < 0.005:
+            break
+        gain = min(0.4 / max(err, 1e-9), 2.0)
+        c, s = math.cos(p.theta), math.sin(p.theta)
+        robot.command(Twist2D(gain * (c * ex + s * ey), gain * (-s * ex + c * ey), -2.0 * p.theta))
+        time.sleep(0.02)
+    return err
+
+
+def test_one_metre_square_closes_within_tolerance(robot: BridgeRobot, target) -> None:
+    truth0 = target.device.firmware.plant.pose if target.device else None
+    for corner in ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0), (0.0, 0.0)):
+        assert _go_to(robot, *corner) < 0.01, f"did not reach {corner} on odometry"
+    _hold(robot, twist=Twist2D(), seconds=0.2)
+    s = robot.read()
+    assert s.fault is None
+    assert math.hypot(s.pose.x - s.odometry.x, s.pose.y - s.odometry.y) < CLOSURE_M
+    assert abs(s.pose.theta - s.odometry.theta) < CLOSURE_RAD, "gyro and wheel odometry disagree"
+    if truth0 is not None:
+        x, y, th = target.device.firmware.plant.pose
+        x0, y0, th0 = truth0
+        assert math.hypot(x - x0, y - y0) < CLOSURE_M, f"closure error {math.hypot(x - x0, y - y0):.3f} m"
+        assert abs(math.remainder(th - th0, math.tau)) < CLOSURE_RAD
