@@ -1,0 +1,94 @@
+"""`fwbridge` end to end: busload figures, and info/drive/record/replay/flash against emulators on ptys."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from firmware_bridge.busload import bus_load, frame_bits
+from firmware_bridge.cli import main
+from firmware_bridge.emulator.device import Device
+from firmware_bridge.emulator.links import UartPtyEmulator
+from firmware_bridge.image import build_image
+from firmware_bridge.protocol import decode
+from firmware_bridge.recording import read_log
+
+
+def test_busload_counts_worst_case_stuffing(capsys: pytest.CaptureFixture[str]) -> None:
+    assert frame_bits(8) == 135 and frame_bits(0) == 55
+    b = bus_load(5, 100, 100)
+    # 5 x (WHEEL_CMD + STATUS + TICKS + VEL + IMU at 100 Hz, 8 bytes each) + version 1 Hz + heartbeat 10 Hz
+    assert b.bits_per_second == pytest.approx(5 * (5 * 100 * 135 + 135) + 10 * frame_bits(2))
+    assert b.load < 0.40
+    assert main(["busload", "--robots", "5"]) == 0
+    assert f"{b.load * 100:.1f}% load" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="expected robots >= 1"):
+        bus_load(0, 100, 100)
+
+
+@pytest.fixture(scope="module")
+def slcan_url():
+    """`fwbridge emulate --can slcan-pty` in another process, reached through python-can's slcan."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "firmware_bridge.cli", "emulate", "--can", "slcan-pty", "--node", "1", "--node", "2",
+         "--duration", "60"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    line = proc.stdout.readline()
+    assert line.startswith("slcan /dev/"), line
+    yield f"can:slcan:{line.split()[1]}?sleep_after_open=0"
+    proc.terminate()
+    proc.wait(5)
+
+
+def test_info_over_slcan_from_another_process(slcan_url: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["info", "-t", slcan_url, "-n", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "node 2" in out and "firmware 1.0.0, protocol 1.0" in out
+    assert "WATCHDOG_MS" in out and "200 ms" in out
+
+
+def test_drive_wheel_pattern(slcan_url: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["drive", "-t", slcan_url, "-n", "1", "--pattern", "wheels", "--speed", "0.05"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("for 1.0 s") == 4 and "fault=None" in out
+
+
+def test_record_and_replay_a_can_log(slcan_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "bus.asc"
+    assert main(["record", "-t", slcan_url, str(log), "--duration", "0.5"]) == 0
+    frames = list(read_log(log))
+    assert len(frames) > 150 and {decode(f).name for f in frames} >= {"STATUS", "IMU"}
+    assert main(["replay", "-t", slcan_url, str(log), "--speed", "0"]) == 0
+    assert f"replayed {len(frames)} frames" in capsys.readouterr().out
+
+
+def test_uart_record_is_a_framed_log_and_flash_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    try:
+        assert main(["record", "-t", f"uart:{emu.path}", str(tmp_path / "u.asc"), "--duration", "0.1"]) == 1
+        assert "expected a .fwlog" in capsys.readouterr().err
+        assert main(["record", "-t", f"uart:{emu.path}", str(tmp_path / "u.fwlog"), "--duration", "0.3"]) == 0
+        frames = list(read_log(tmp_path / "u.fwlog"))
+        assert len(frames) > 50 and all(decode(f).node == 1 for f in frames)
+        assert frames[-1].timestamp > frames[0].timestamp
+        fw = tmp_path / "fw.bin"
+        fw.write_bytes(build_image((3, 1, 4), size=2500))
+        assert main(["flash", "--uart", emu.path, str(fw)]) == 0
+        assert "verified; node 1 runs firmware 3.1.4" in capsys.readouterr().out
+    finally:
+        emu.stop()
+
+
+def test_bad_input_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["info", "-t", "bogus"]) == 1
+    assert "expected can:INTERFACE:CHANNEL" in capsys.readouterr().err
+    assert main(["flash", "--can", "virtual:x", str(tmp_path / "none.bin")]) == 1
+    assert "no such firmware file" in capsys.readouterr().err
+    assert main(["emulate", "--can", "virtual:x", "--firmware-version", "1.0", "--duration", "0"]) == 1
+    assert "expected MAJOR.MINOR.PATCH" in capsys.readouterr().err

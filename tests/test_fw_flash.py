@@ -1,0 +1,144 @@
+"""Flashing: stm32loader over a pty (also from another process), AN3154 on CAN, verify failures, images."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import serial
+from fw_helpers import emulated_bus
+from stm32loader.bootloader import Stm32Bootloader
+
+from firmware_bridge.emulator.an3155 import ACK, NACK, An3155
+from firmware_bridge.emulator.device import Device
+from firmware_bridge.emulator.flash import FlashMemory
+from firmware_bridge.emulator.links import UartPtyEmulator
+from firmware_bridge.flash import FlashError
+from firmware_bridge.flash.can import flash_can
+from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
+from firmware_bridge.image import FLASH_BASE, ImageError, build_image, load_image
+
+IMAGE = build_image((2, 5, 7), size=3000)
+
+
+def test_uart_flash_through_stm32loader_on_a_pty() -> None:
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    try:
+        result = flash_uart(emu.path, FLASH_BASE, IMAGE, 1)
+        dev = emu.devices[0]
+        assert dev.flash.read(FLASH_BASE, len(IMAGE)) == IMAGE
+        assert dev.flash.erased_pages >= {0, 1, 2}
+        assert dev.mode == "app" and dev.firmware.fw_version == (2, 5, 7)
+        assert (result.version["FwMajor"], result.version["FwMinor"], result.version["FwPatch"]) == (2, 5, 7)
+    finally:
+        emu.stop()
+
+
+def test_can_flash_with_the_an3154_host() -> None:
+    with emulated_bus((1, 2)) as (url, emu):
+        result = flash_can(url, FLASH_BASE, IMAGE, 2)
+        one, two = emu.devices
+        assert two.flash.read(FLASH_BASE, len(IMAGE)) == IMAGE and two.firmware.fw_version == (2, 5, 7)
+        assert one.firmware.fw_version == (1, 0, 0), "only the addressed node was flashed"
+        assert result.pages == (0, 1, 2)
+
+
+def test_failed_verify_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = FlashMemory.write
+
+    def worn(self, address: int, payload: bytes) -> None:
+        if address <= FLASH_BASE + 0x300 < address + len(payload):
+            payload = bytearray(payload)
+            payload[FLASH_BASE + 0x300 - address] ^= 0x10  # one stuck bit
+        real(self, address, bytes(payload))
+
+    monkeypatch.setattr(FlashMemory, "write", worn)
+    with emulated_bus((1,)) as (url, emu):
+        with pytest.raises(FlashError, match=r"verify failed at 0x08000300.*Run the flash again"):
+            flash_can(url, FLASH_BASE, IMAGE, 1)
+        assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
+
+
+def test_images_without_descriptor_or_of_another_protocol_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ImageError, match="no valid CSMC descriptor"):
+        flash_can("can:virtual:unused", FLASH_BASE, bytes(2048), 1)
+    with pytest.raises(ImageError, match="protocol hash 0x00ABCD"):
+        flash_can("can:virtual:unused", FLASH_BASE, build_image((1, 0, 0), proto_hash=0xABCD), 1)
+    with pytest.raises(ImageError, match="expected a .bin or .hex"):
+        (tmp_path / "fw.elf").write_bytes(b"x")
+        load_image(tmp_path / "fw.elf")
+
+
+def test_intel_hex_loads_like_the_bin(tmp_path: Path) -> None:
+    lines = [":020000040800F2"]
+    for off in range(0, len(IMAGE), 16):
+        chunk = IMAGE[off : off + 16]
+        rec = bytes([len(chunk)]) + off.to_bytes(2, "big") + b"\x00" + chunk
+        lines.append(":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper())
+    lines.append(":00000001FF")
+    (tmp_path / "fw.hex").write_text("\n".join(lines) + "\n")
+    assert load_image(tmp_path / "fw.hex") == (FLASH_BASE, IMAGE)
+    (tmp_path / "bad.hex").write_text(":0400000001020304FF\n")
+    with pytest.raises(ImageError, match="bad.hex:1: bad record length or checksum"):
+        load_image(tmp_path / "bad.hex")
+
+
+def test_pty_has_no_modem_lines_so_reset_and_boot0_are_no_ops() -> None:
+    master, slave = os.openpty()
+    try:
+        port = serial.Serial(os.ttyname(slave), timeout=0.1)
+        assert not has_modem_lines(port)
+        conn = bootloader_port(port, "dtr", "rts")
+        assert type(conn) is BootloaderPort and not hasattr(conn, "enable_reset")
+        with pytest.raises(ValueError, match="both 'dtr'"):
+            bootloader_port(port, "dtr", "dtr")
+        port.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_an3155_nacks_bad_checksums_and_unknown_commands() -> None:
+    bl = An3155(FlashMemory(), lambda a: None)
+    assert bl.feed(b"\x55") == b"" and bl.feed(b"\x7f") == bytes([ACK])
+    assert bl.feed(bytes([0x31, 0x00])) == bytes([NACK])  # complement wrong
+    assert bl.feed(bytes([0x99, 0x66])) == bytes([NACK])  # unknown command
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK])
+    assert bl.feed(bytes([0x08, 0, 0, 0, 0x00])) == bytes([NACK])  # address checksum wrong
+
+
+def test_another_process_flashes_the_emulator_pty_with_stm32loader(tmp_path: Path) -> None:
+    """The supported third-party path: stm32loader's Stm32Bootloader over pyserial, reset/boot0 no-ops."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "firmware_bridge.cli", "emulate", "--uart", "pty", "--node", "1", "--blank",
+         "--duration", "30"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("uart /dev/"), line
+        path = line.split()[1]
+        port = serial.Serial(path, timeout=1.0)
+        bl = Stm32Bootloader(BootloaderPort(port), device_family="F1", verbosity=0)
+        bl.reset_from_system_memory()
+        assert bl.get_id() == 0x410
+        bl.erase_memory([0, 1, 2])
+        bl.write_memory_data(FLASH_BASE, IMAGE)
+        assert bytes(bl.read_memory_data(FLASH_BASE, len(IMAGE))) == IMAGE
+        bl.go(FLASH_BASE)
+        port.close()
+        from firmware_bridge.flash import wait_version
+        from firmware_bridge.image import read_descriptor
+        from firmware_bridge.transport import open_transport
+
+        with open_transport(f"uart:{path}") as app:
+            ver = wait_version(app, 1, read_descriptor(IMAGE))
+        assert (ver["FwMajor"], ver["FwMinor"], ver["FwPatch"]) == (2, 5, 7)
+    finally:
+        proc.terminate()
+        proc.wait(5)
