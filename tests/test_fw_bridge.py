@@ -299,3 +299,19 @@ def test_csmc_cli_forwards_the_robots_file(tmp_path: Path) -> None:
 
     assert main(["run", "open-field", "--backend", "bridge", "--robots", str(_robots_yaml(tmp_path)),
                  "--duration", "2", "--quiet", "--out", str(tmp_path / "cli")]) == 0  # fmt: skip
+
+
+def test_sequence_wraps_end_to_end_without_stale_errors() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        r = robot(url)
+        r.connect()
+        for _ in range(300):  # past 255 -> 0
+            r.command(Twist2D(0.05, 0, 0))
+            time.sleep(0.002)
+        time.sleep(0.05)
+        codes = [e["Code"] for e in r.link.view(1).errors]
+        last = emu.devices[0].firmware.last_seq
+        r.stop()
+        r.link.close()
+    assert choice("ERROR", "Code", "STALE_SEQ") not in codes
+    assert last == 300 % 256

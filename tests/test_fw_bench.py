@@ -1,0 +1,16 @@
+"""The bridge benchmark figures meet their targets (generous sample sizes; the margins are large)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+
+import bench_bridge  # noqa: E402
+
+
+def test_uart_framing_rate_and_virtual_round_trip_meet_targets() -> None:
+    assert bench_bridge.uart_frames_per_second(20_000) >= 50_000
+    median, _ = bench_bridge.round_trip_ms(60)
+    assert median <= 2.0
