@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from csmc.kinematics import MecanumGeometry
 from firmware_bridge.emulator.an3154 import An3154
 from firmware_bridge.emulator.an3155 import An3155
@@ -12,8 +10,6 @@ from firmware_bridge.emulator.flash import FlashMemory
 from firmware_bridge.framing import FrameDecoder, encode_frame
 from firmware_bridge.image import FLASH_BASE, build_image, read_descriptor
 from firmware_bridge.protocol import Frame
-
-Clock = Callable[[], float]
 
 
 class Device:
@@ -78,7 +74,8 @@ class Device:
         if self.firmware is not None:
             replies = [r for f in self.decoder.feed(data) for r in self.on_frame(f, now)]
             return b"".join(encode_frame(r) for r in replies)
-        assert isinstance(self.bootloader, An3155)
+        if not isinstance(self.bootloader, An3155):
+            return b""
         out = self.bootloader.feed(data)
         self._after(now)
         return out

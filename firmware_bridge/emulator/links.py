@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.firmware import PHYSICS_DT
 from firmware_bridge.emulator.slcan import SlcanDevice
+from firmware_bridge.framing import encode_frame
 from firmware_bridge.protocol import Frame
 from firmware_bridge.transport import Transport, TransportError, open_transport
 
@@ -135,8 +136,6 @@ class UartPtyEmulator(EmulatorLink):
                 self.pty.write(out)
 
     def _send(self, frames: list[Frame]) -> None:
-        from firmware_bridge.framing import encode_frame
-
         if frames:
             self.pty.write(b"".join(encode_frame(f) for f in frames))
 

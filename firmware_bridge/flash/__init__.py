@@ -6,7 +6,7 @@ import time
 from dataclasses import dataclass
 
 from firmware_bridge.image import Descriptor, ImageError, read_descriptor
-from firmware_bridge.protocol import PROTOCOL_HASH, Frame, ProtocolError, decode, encode
+from firmware_bridge.protocol import PROTOCOL_HASH, ProtocolError, decode, encode
 from firmware_bridge.protocol.params import BOOTLOADER_MAGIC
 from firmware_bridge.transport import Transport
 
@@ -101,6 +101,3 @@ def wait_version(transport: Transport, node: int, desc: Descriptor, timeout: flo
         f"node {node} reports firmware {last['FwMajor']}.{last['FwMinor']}.{last['FwPatch']}, expected"
         f" {'.'.join(map(str, desc.fw_version))}; the old image is still running. Check the node number and flash again"
     )
-
-
-__all__ = ["BLOCK", "FlashError", "FlashResult", "Frame", "check_image", "pages_for", "wait_version"]

@@ -10,7 +10,7 @@ from firmware_bridge.protocol import Frame
 from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
 
 DEFAULT_BITRATE = 1_000_000
-_NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "serial", "canalystii", "nican"}
+_NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "canalystii", "nican"}
 
 
 class CanTransport(Transport):

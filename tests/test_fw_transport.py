@@ -1,0 +1,82 @@
+"""Transport URLs, the UART transport over pyserial's loop://, and CAN error handling through python-can."""
+
+from __future__ import annotations
+
+import can
+import pytest
+from fw_helpers import bus_name
+
+from firmware_bridge.framing import encode_frame
+from firmware_bridge.protocol import Frame, encode
+from firmware_bridge.transport import TransportError, open_transport, parse_url
+from firmware_bridge.transport.can_bus import CanTransport
+
+
+def test_url_forms_and_typed_options() -> None:
+    u = parse_url("can:slcan:/dev/ttyACM0@115200?bitrate=500000&sleep_after_open=0.5&fd=false")
+    assert (u.scheme, u.interface, u.channel) == ("can", "slcan", "/dev/ttyACM0@115200")
+    assert u.options == {"bitrate": 500000, "sleep_after_open": 0.5, "fd": False}
+    assert parse_url("can:socketcan:can0").channel == "can0"
+    assert parse_url("uart:loop://").channel == "loop://"
+    assert parse_url("uart:socket://localhost:7000").channel == "socket://localhost:7000"
+    for bad in ("can:socketcan", "can::x", "tcp:1.2.3.4", "uart:", "virtual:lab"):
+        with pytest.raises(ValueError, match="expected can:INTERFACE:CHANNEL"):
+            parse_url(bad)
+
+
+def test_unknown_interface_is_a_transport_error() -> None:
+    with pytest.raises(TransportError, match="cannot open CAN interface 'nosuchbus'"):
+        open_transport("can:nosuchbus:0")
+    with pytest.raises(TransportError, match="cannot open serial port"):
+        open_transport("uart:/dev/does-not-exist")
+
+
+def test_uart_loopback_counts_bad_frames_and_keeps_good_ones() -> None:
+    t = open_transport("uart:loop://")
+    good = encode("HEARTBEAT", 0, Counter=7, ProtoMajor=1)
+    bad = bytearray(encode_frame(good))
+    bad[-2] ^= 0xFF
+    t.port.write(bytes(bad) + encode_frame(good) + b"\x13\x37\x00")
+    got = t.recv(0.2)
+    assert got == good and t.recv(0.05) is None
+    assert t.bad_frames() == 2
+    t.close()
+
+
+def test_virtual_can_round_trip_and_standard_ids_only() -> None:
+    name = bus_name("t")
+    a, b = open_transport(f"can:virtual:{name}"), open_transport(f"can:virtual:{name}")
+    raw = can.Bus(interface="virtual", channel=name)
+    try:
+        a.send(Frame(0x123, b"\x01\x02"))
+        assert b.recv(0.2) == Frame(0x123, b"\x01\x02")
+        raw.send(can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\x00"))
+        assert b.recv(0.05) is None and b.bad_frames() == 1, "extended frames are not ours"
+        raw.send(can.Message(is_error_frame=True))
+        with pytest.raises(TransportError, match="error frame"):
+            b.recv(0.2)
+    finally:
+        for x in (a, b):
+            x.close()
+        raw.shutdown()
+
+
+def test_bus_state_error_raises() -> None:
+    class Broken(can.BusABC):
+        state = can.BusState.ERROR
+
+        def __init__(self) -> None:
+            super().__init__(channel="x")
+
+        def send(self, msg, timeout=None) -> None:
+            raise can.CanOperationError("no ACK")
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    t = CanTransport(parse_url("can:virtual:x"), bus=Broken())
+    with pytest.raises(TransportError, match="bus state ERROR"):
+        t.recv(0.01)
+    with pytest.raises(TransportError, match="send failed: no ACK"):
+        t.send(Frame(1, b""))
+    t.close()
