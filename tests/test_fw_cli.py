@@ -92,3 +92,57 @@ def test_bad_input_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path
     assert "no such firmware file" in capsys.readouterr().err
     assert main(["emulate", "--can", "virtual:x", "--firmware-version", "1.0", "--duration", "0"]) == 1
     assert "expected MAJOR.MINOR.PATCH" in capsys.readouterr().err
+
+
+def test_monitor_shows_rates_and_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    import threading
+
+    from fw_helpers import emulated_bus
+
+    from firmware_bridge.protocol import encode
+    from firmware_bridge.transport import open_transport
+
+    with emulated_bus((1,)) as (url, _):
+
+        def unarmed_command() -> None:
+            time.sleep(0.3)
+            with open_transport(url) as t:
+                t.send(encode("WHEEL_CMD", 1, WheelFL=1, WheelFR=1, WheelRL=1, WheelRR=1, Seq=1))
+
+        th = threading.Thread(target=unarmed_command)
+        th.start()
+        assert main(["monitor", "-t", url, "--duration", "1.3"]) == 0
+        th.join()
+    out = capsys.readouterr().out
+    assert "ERROR node 1: NOT_ARMED" in out
+    rates = [int(line.split()[3]) for line in out.splitlines() if line.startswith("node  1 STATUS")]
+    assert rates and 80 <= rates[0] <= 110
+
+
+def test_keyboard_drive_from_a_terminal() -> None:
+    import os
+
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    master, slave = os.openpty()
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "firmware_bridge.cli", "drive", "-t", f"uart:{emu.path}", "--speed", "0.2"],
+            stdin=slave, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert "w/s forward/back" in proc.stdout.readline()
+        for _ in range(10):
+            os.write(master, b"w")
+            time.sleep(0.1)
+        os.write(master, b"x")
+        assert proc.wait(10) == 0
+        x, y, _ = emu.devices[0].firmware.plant.pose
+        state = emu.devices[0].firmware.state
+    finally:
+        os.close(master)
+        os.close(slave)
+        emu.stop()
+    assert 0.1 < x < 0.35 and abs(y) < 0.02
+    from firmware_bridge.protocol import choice
+
+    assert state == choice("STATUS", "State", "IDLE"), "drive stops and disarms on exit"

@@ -149,8 +149,9 @@ class Firmware:
     def _on_wheel_cmd(self, frame: Frame, d: Decoded, now: float) -> list[Frame]:
         seq = int(d.signals["Seq"])
         if self.state is not State.ARMED:
-            code = "NOT_ARMED" if self.state is State.IDLE else "FAULT_LATCHED"
-            return [self._error(frame, code, seq=seq)]
+            if self.state is State.IDLE:
+                return [self._error(frame, "NOT_ARMED", seq=seq)]
+            return [self._error(frame, "FAULT_LATCHED", seq=seq, detail=int(self.faults & LATCHED))]
         if not self._first_cmd and not 1 <= (seq - self.last_seq) % 256 <= 127:
             return [self._error(frame, "STALE_SEQ", seq=seq)]
         limit = self.params["MAX_WHEEL_SPEED"]

@@ -98,6 +98,21 @@ STATE_MACHINE = """\
 - **Heartbeat.** HEARTBEAT never moves the wheels and never feeds the watchdog. STATUS.HostSeen is 1
   while a HEARTBEAT arrived within the last {host_seen:.0f} ms.
 
+## Error codes
+
+| Code | Name | Sent when | Detail |
+|---:|---|---|---|
+| 1 | OUT_OF_RANGE | a WHEEL_CMD wheel exceeded MAX_WHEEL_SPEED (command applied, clamped) | clamped-wheel mask |
+| 2 | NOT_ARMED | WHEEL_CMD in IDLE | 0 |
+| 3 | FAULT_LATCHED | WHEEL_CMD or ARM while TIMEOUT or ESTOP is latched | latched Faults bits |
+| 4 | STALE_SEQ | WHEEL_CMD with a duplicate, reordered or old Seq | 0 |
+| 5 | BAD_MAGIC | ENTER_BOOTLOADER with the wrong Magic | 0 |
+| 7 | BAD_LENGTH | a host message with the wrong data length | received length |
+| 8 | BAD_VALUE | CONTROL with an unknown Action | the Action |
+| 9 | NOT_IDLE | ENTER_BOOTLOADER while ARMED | 0 |
+
+Code 6 is reserved. ERROR.Seq carries the refused command's Seq for WHEEL_CMD errors, else 0.
+
 ## Periodic frames
 
 | Frame | Period | Notes |
