@@ -78,6 +78,11 @@ class BridgeRobot:
         self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
         self.fault = None
 
+    @property
+    def seq(self) -> int:
+        """Seq of the last WHEEL_CMD sent."""
+        return self._seq
+
     # ---- Robot protocol ------------------------------------------------------------------------
 
     def read(self) -> RobotState:

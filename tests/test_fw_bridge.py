@@ -260,7 +260,7 @@ def test_runner_drives_a_formation_of_emulated_robots(tmp_path: Path) -> None:
     res = run(sc, "bridge", tmp_path / "run", backend_options={"robots": _robots_yaml(tmp_path)})
     poses = res.log.arrays()["poses"]
     assert poses.shape[1] == 3 and poses.shape[0] >= 150
-    assert res.metrics.rmse_dist < 0.15
+    assert res.metrics.rmse_dist < 0.15, res.metrics.to_dict()
     assert all(poses[-1, i, 0] > poses[0, i, 0] + 0.3 for i in range(3)), "every robot moved with the leader"
     assert (tmp_path / "run" / "trajectory.csv").is_file()
 
@@ -308,10 +308,14 @@ def test_sequence_wraps_end_to_end_without_stale_errors() -> None:
         for _ in range(300):  # past 255 -> 0
             r.command(Twist2D(0.05, 0, 0))
             time.sleep(0.002)
-        time.sleep(0.05)
+        fw = emu.devices[0].firmware
+        deadline = time.monotonic() + 2.0
+        while fw.last_seq != r.commands_sent % 256 and time.monotonic() < deadline:
+            time.sleep(0.01)
         codes = [e["Code"] for e in r.link.view(1).errors]
-        last = emu.devices[0].firmware.last_seq
+        last, sent = fw.last_seq, r.commands_sent
         r.stop()
         r.link.close()
+    assert sent > 256, "the sequence number wrapped"
     assert choice("ERROR", "Code", "STALE_SEQ") not in codes
-    assert last == 300 % 256
+    assert last == sent % 256

@@ -86,19 +86,28 @@ def test_each_wheel_turns_the_right_way(robot: BridgeRobot, wheel: int) -> None:
 
 
 def test_watchdog_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
+    """Timed on the firmware's own clock (STATUS.Uptime), so host scheduling cannot blur it."""
     view = robot.link.view(robot.node)
-    _hold(robot, wheels=(10.0,) * 4, seconds=0.4)
-    assert min(view.wheel_vel) > 8.0
-    last_command = time.monotonic()
-    stopped_at = None
-    while time.monotonic() - last_command < 1.0:
-        with view.changed:
-            view.changed.wait(0.02)
-        if stopped_at is None and max(abs(v) for v in view.wheel_vel) < STOPPED:
-            stopped_at = time.monotonic()
-    assert stopped_at is not None, f"wheels still turning: {view.wheel_vel}"
-    assert stopped_at - last_command <= STOP_WITHIN_S, f"stopped {1000 * (stopped_at - last_command):.0f} ms after"
-    assert view.status["Faults"] & 1, "TIMEOUT latched"
+    groups: list[tuple[int, int, float]] = []  # (uptime ms, LastSeq, fastest wheel) per feedback group
+
+    def record(v) -> None:
+        groups.append((int(v.status["Uptime"]), int(v.status["LastSeq"]), max(abs(w) for w in v.wheel_vel)))
+
+    view.listeners.append(record)
+    try:
+        _hold(robot, wheels=(10.0,) * 4, seconds=0.4)
+        assert min(view.wheel_vel) > 8.0
+        last_seq = robot.seq
+        assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] & 1, 1.0), "TIMEOUT latched"
+        time.sleep(0.1)
+    finally:
+        view.listeners.remove(record)
+    first = next(i for i, g in enumerate(groups) if g[1] == last_seq)
+    received_after = groups[first - 1][0]  # the last command arrived after this STATUS
+    stop = next((g[0] for g in groups[first:] if g[2] < STOPPED), None)
+    assert stop is not None, f"wheels still turning: {groups[-1]}"
+    print(f"wheels below {STOPPED} rad/s at most {stop - received_after} ms after the last command")
+    assert stop - received_after <= STOP_WITHIN_S * 1000, f"stopped {stop - received_after} ms after the last command"
     assert label("STATUS", "State", view.status["State"]) == "FAULT"
     robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))
     assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] == 0, 0.5)
