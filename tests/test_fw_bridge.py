@@ -319,3 +319,24 @@ def test_sequence_wraps_end_to_end_without_stale_errors() -> None:
     assert sent > 256, "the sequence number wrapped"
     assert choice("ERROR", "Code", "STALE_SEQ") not in codes
     assert last == sent % 256
+
+
+def test_uart_link_loss_is_reported_and_nothing_is_sent() -> None:
+    from firmware_bridge.emulator.device import Device
+    from firmware_bridge.emulator.links import UartPtyEmulator
+
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    r = robot(f"uart:{emu.path}")
+    try:
+        r.connect()
+        drive(r, Twist2D(0.1, 0, 0), 0.2)
+        emu.stop()  # the adapter is unplugged: the pty goes away
+        time.sleep(0.5)
+        fault = r.read().fault
+        sent = r.commands_sent
+        r.command(Twist2D(0.1, 0, 0))
+    finally:
+        r.link.close()
+    assert fault is not None and "link error" in fault, fault
+    assert r.commands_sent == sent and r.link.reconnects == 0
