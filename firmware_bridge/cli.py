@@ -22,6 +22,7 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("info", help="firmware version, status and parameters of one node")
     link(s)
+    s.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="write a parameter first")
     s = sub.add_parser("monitor", help="live decoded view of every frame, with rates and errors")
     link(s, node=False)
     s.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
@@ -54,6 +55,10 @@ def _parser() -> argparse.ArgumentParser:
     g = s.add_mutually_exclusive_group(required=True)
     g.add_argument("--uart", help="serial port (a device, a pty)")
     g.add_argument("--can", help="CAN bus URL (can:slcan:PORT, can:socketcan:can0; the can: prefix is optional)")
+    s.add_argument(
+        "--bootloader-bus",
+        help="CAN: the bus URL at the ROM bootloader's bit rate (125 kbit/s on STM32), if it differs from --can",
+    )
     s.add_argument("firmware", type=Path)
     s.add_argument("--node", "-n", type=int, default=1)
     s.add_argument("--reset", choices=["dtr", "rts"], help="UART: line wired to NRST (default: none, a no-op)")
@@ -77,6 +82,18 @@ def _info(a: argparse.Namespace) -> int:
     try:
         ver = link.handshake(a.node)
         print(f"node {a.node} on {a.transport}: {_version(ver)}")
+        for item in a.set:
+            name, sep, value = item.partition("=")
+            try:
+                number = float(value)
+            except ValueError:
+                number = None
+            if not sep or number is None:
+                raise ValueError(f"--set {item!r}: expected NAME=NUMBER, e.g. WATCHDOG_MS=300")
+            try:
+                link.write_param(a.node, name, number)
+            except KeyError as exc:
+                raise ValueError(exc.args[0]) from None
         link.wait_for(a.node, lambda v: v.status is not None, 1.0)
         st = link.view(a.node).status
         if st:
@@ -288,7 +305,7 @@ def _flash(a: argparse.Namespace) -> int:
         from firmware_bridge.flash.can import flash_can
 
         url = a.can if a.can.startswith("can:") else f"can:{a.can}"
-        result = flash_can(url, address, data, a.node)
+        result = flash_can(url, address, data, a.node, a.bootloader_bus)
     print(
         f"flashed {result.size} bytes at 0x{result.address:08X} ({len(result.pages)} pages), verified;"
         f" node {a.node} runs {_version(result.version)}"

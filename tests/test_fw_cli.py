@@ -146,3 +146,15 @@ def test_keyboard_drive_from_a_terminal() -> None:
     from firmware_bridge.protocol import choice
 
     assert state == choice("STATUS", "State", "IDLE"), "drive stops and disarms on exit"
+
+
+def test_info_writes_parameters_and_refuses_bad_ones(slcan_url: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS=300"]) == 0
+    assert any(line.split()[:3] == ["WATCHDOG_MS", "300", "ms"] for line in capsys.readouterr().out.splitlines())
+    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS=5"]) == 1
+    assert "refused WATCHDOG_MS=5.0: OUT_OF_RANGE (expected 20..2000 ms)" in capsys.readouterr().err
+    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "NOPE=1"]) == 1
+    assert "unknown parameter 'NOPE'" in capsys.readouterr().err
+    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS"]) == 1
+    assert "expected NAME=NUMBER" in capsys.readouterr().err
+    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS=200"]) == 0

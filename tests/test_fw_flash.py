@@ -142,3 +142,9 @@ def test_another_process_flashes_the_emulator_pty_with_stm32loader(tmp_path: Pat
     finally:
         proc.terminate()
         proc.wait(5)
+
+
+def test_can_flash_reopens_a_separate_bootloader_bus() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        result = flash_can(url, FLASH_BASE, IMAGE, 1, bootloader_url=url)
+        assert emu.devices[0].firmware.fw_version == (2, 5, 7) and result.version["FwPatch"] == 7

@@ -89,27 +89,44 @@ class An3154Host:
         self._ack(GO, f"Go 0x{address:08X}")
 
 
-def flash_can(url: str, address: int, data: bytes, node: int) -> FlashResult:
-    """Enter the bootloader, erase, write in 256-byte blocks, read every block back, go, check the version."""
+def flash_can(url: str, address: int, data: bytes, node: int, bootloader_url: str | None = None) -> FlashResult:
+    """Enter the bootloader, erase, write in 256-byte blocks, read every block back, go, check the version.
+
+    `bootloader_url` names the bus at the ROM bootloader's bit rate when it differs from the application's.
+    """
     desc = check_image(address, data)
     pages = pages_for(address, len(data))
+    if bootloader_url is not None:
+        with open_transport(url) as app:
+            request_bootloader(app, node)
+        time.sleep(0.1)
+        with open_transport(bootloader_url) as bus:
+            _program(bus, address, data, pages)
+        with open_transport(url) as app:
+            version = wait_version(app, node, desc)
+        return FlashResult(address, len(data), pages, version)
     with open_transport(url) as bus:
         request_bootloader(bus, node)
         time.sleep(0.1)
-        while bus.recv(0) is not None:
-            pass
-        host = An3154Host(bus)
-        host.sync()
-        host.get()
-        host.erase(pages)
-        blocks = [(address + i, data[i : i + BLOCK]) for i in range(0, len(data), BLOCK)]
-        for a, block in blocks:
-            host.write(a, block)
-        for a, block in blocks:
-            read = host.read(a, len(block))
-            bad = first_mismatch(read, block)
-            if bad is not None:
-                raise verify_failed(a, bad, read, block)
-        host.go(address)
+        _program(bus, address, data, pages)
         version = wait_version(bus, node, desc)
     return FlashResult(address, len(data), pages, version)
+
+
+def _program(bus: Transport, address: int, data: bytes, pages: tuple[int, ...]) -> None:
+    """AN3154 session: sync, Get, erase, write, verify every block by read-back, Go."""
+    while bus.recv(0) is not None:
+        pass
+    host = An3154Host(bus)
+    host.sync()
+    host.get()
+    host.erase(pages)
+    blocks = [(address + i, data[i : i + BLOCK]) for i in range(0, len(data), BLOCK)]
+    for a, block in blocks:
+        host.write(a, block)
+    for a, block in blocks:
+        read = host.read(a, len(block))
+        bad = first_mismatch(read, block)
+        if bad is not None:
+            raise verify_failed(a, bad, read, block)
+    host.go(address)
