@@ -196,3 +196,22 @@ def test_encoders_count_1320_per_turn_and_imu_sees_rotation() -> None:
         frames = spin.handle(cmd(seq, -5, 5, -5, 5), seq * 0.01)
     gyro = [decode(f).signals["GyroZ"] for f in frames if decode(f).name == "IMU"][-1]
     assert gyro > 0.5 and spin.plant.pose[2] > 0.5
+
+
+def test_reboot_restarts_uptime_state_and_parameters() -> None:
+    from firmware_bridge.emulator.device import Device
+
+    dev = Device(1, "can", 0.0)
+    dev.poll(0.0)
+    wid = choice("PARAM_REQ", "ParamId", "WATCHDOG_MS")
+    dev.on_frame(encode("PARAM_REQ", 1, Op=1, ParamId=wid, Value=900.0), 0.5)
+    dev.on_frame(control("ARM"), 0.5)
+    assert dev.firmware.params["WATCHDOG_MS"] == 900.0 and dev.firmware.state is State.ARMED
+    resets = dev.resets
+    dev.on_frame(control("REBOOT"), 1.0)
+    assert dev.resets == resets + 1 and dev.mode == "app"
+    assert dev.firmware.state is State.IDLE and dev.firmware.params["WATCHDOG_MS"] == 200.0
+    frames = [decode(f) for f in dev.poll(1.05)]
+    assert frames[0].name == "FW_VERSION", "a rebooted node announces itself"
+    uptime = [d.signals["Uptime"] for d in frames if d.name == "STATUS"]
+    assert uptime and uptime[-1] <= 50
