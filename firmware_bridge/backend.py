@@ -48,14 +48,18 @@ class BridgeBackend:
         self._deadline = self._t0
         self._closed = False
         specs = list(spec.robots)
+        starts = scenario.follower_starts()
+        if len(specs) != len(starts):
+            raise ValueError(
+                f"the robots file lists {len(specs)} robots; scenario {scenario.name!r} has {len(starts)} followers"
+            )
         if spec.emulate if emulate is None else emulate:
             specs = self._start_emulators(specs)
-        starts = scenario.follower_starts()
         self.robots: list[BridgeRobot] = []
         try:
             for i, r in enumerate(specs):
                 link = self.links.get(r.transport) or self.links.setdefault(r.transport, HostLink(r.transport))
-                start = r.start or (starts[i] if i < len(starts) else starts[-1])
+                start = r.start or starts[i]
                 robot = BridgeRobot(
                     r.name, link, r.node, self.geometry, start, scenario.robot.max_wheel_speed, self.now
                 )

@@ -340,3 +340,15 @@ def test_uart_link_loss_is_reported_and_nothing_is_sent() -> None:
         r.link.close()
     assert fault is not None and "link error" in fault, fault
     assert r.commands_sent == sent and r.link.reconnects == 0
+
+
+def test_backend_refuses_a_robots_file_that_does_not_fit_the_formation(tmp_path: Path) -> None:
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    p = tmp_path / "two.yaml"
+    p.write_text("robots:\n  - {name: a, transport: 'can:virtual:nobody', node: 1}\n")
+    with pytest.raises(ValueError, match="lists 1 robots; scenario 'open-field' has 3 followers"):
+        create(load_scenario("open-field"), robots=p)
+    with pytest.raises(ValueError, match="needs a robots file"):
+        create(load_scenario("open-field"))

@@ -19,7 +19,7 @@ from firmware_bridge.transport import Transport, TransportError, open_transport
 
 
 class EmulatorLink(ABC, threading.Thread):
-    """Runs devices in real time: wait for input up to the next control tick, then advance every device."""
+    """Runs devices in real time: wait for input up to the next physics tick, then advance every device."""
 
     def __init__(self, devices: Sequence[Device], name: str) -> None:
         threading.Thread.__init__(self, name=name, daemon=True)
@@ -43,8 +43,11 @@ class EmulatorLink(ABC, threading.Thread):
             self._close()
 
     def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread and release the wire (also when the thread never started)."""
         self._halt.set()
-        if self.is_alive():
+        if self.ident is None:
+            self._close()
+        elif self.is_alive():
             self.join(timeout)
 
     @abstractmethod
@@ -69,6 +72,7 @@ class CanEmulator(EmulatorLink):
         try:
             frame = self.transport.recv(timeout)
         except TransportError:
+            self._halt.wait(timeout)  # an emulated node misses what a bus error hides; no busy loop
             return
         while frame is not None:
             now = time.monotonic()
