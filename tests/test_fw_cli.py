@@ -34,7 +34,7 @@ def test_busload_counts_worst_case_stuffing(capsys: pytest.CaptureFixture[str]) 
 def slcan_url():
     """`fwbridge emulate --can slcan-pty` in another process, reached through python-can's slcan."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "firmware_bridge.cli", "emulate", "--can", "slcan-pty", "--node", "1", "--node", "2",
+        [sys.executable, "-m", "firmware_bridge.cli", "emulate", "--can", "slcan-pty", "--node", "2",
          "--duration", "60"],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -53,7 +53,7 @@ def test_info_over_slcan_from_another_process(slcan_url: str, capsys: pytest.Cap
 
 
 def test_drive_wheel_pattern(slcan_url: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["drive", "-t", slcan_url, "-n", "1", "--pattern", "wheels", "--speed", "0.05"]) == 0
+    assert main(["drive", "-t", slcan_url, "-n", "2", "--pattern", "wheels", "--speed", "0.05"]) == 0
     out = capsys.readouterr().out
     assert out.count("for 1.0 s") == 4 and "fault=None" in out
 
@@ -149,12 +149,12 @@ def test_keyboard_drive_from_a_terminal() -> None:
 
 
 def test_info_writes_parameters_and_refuses_bad_ones(slcan_url: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS=300"]) == 0
+    assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS=300"]) == 0
     assert any(line.split()[:3] == ["WATCHDOG_MS", "300", "ms"] for line in capsys.readouterr().out.splitlines())
-    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS=5"]) == 1
+    assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS=5"]) == 1
     assert "refused WATCHDOG_MS=5.0: OUT_OF_RANGE (expected 20..2000 ms)" in capsys.readouterr().err
-    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "NOPE=1"]) == 1
+    assert main(["info", "-t", slcan_url, "-n", "2", "--set", "NOPE=1"]) == 1
     assert "unknown parameter 'NOPE'" in capsys.readouterr().err
-    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS"]) == 1
+    assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS"]) == 1
     assert "expected NAME=NUMBER" in capsys.readouterr().err
-    assert main(["info", "-t", slcan_url, "-n", "1", "--set", "WATCHDOG_MS=200"]) == 0
+    assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS=200"]) == 0

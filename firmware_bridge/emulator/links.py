@@ -96,6 +96,7 @@ class _Pty:
         tty.setraw(self.slave)
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self.slave)
+        self.overruns = 0
 
     def read(self, timeout: float) -> bytes:
         ready, _, _ = select.select([self.master], [], [], timeout)
@@ -106,15 +107,17 @@ class _Pty:
         except (BlockingIOError, OSError):
             return b""
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes, patience: float = 0.05) -> None:
+        """Write, waiting up to `patience` for a slow reader; then drop the rest, as an adapter overruns."""
         view = memoryview(data)
         while view:
             try:
-                n = os.write(self.master, view)
+                view = view[os.write(self.master, view) :]
             except BlockingIOError:
-                select.select([], [self.master], [], 0.05)
-                continue
-            view = view[n:]
+                _, ready, _ = select.select([], [self.master], [], patience)
+                if not ready:
+                    self.overruns += 1
+                    return
 
     def close(self) -> None:
         for fd in (self.master, self.slave):

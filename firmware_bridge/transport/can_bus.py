@@ -10,6 +10,7 @@ from firmware_bridge.protocol import Frame
 from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
 
 DEFAULT_BITRATE = 1_000_000
+SEND_TIMEOUT_S = 0.2
 _NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "canalystii", "nican"}
 
 
@@ -33,7 +34,7 @@ class CanTransport(Transport):
     def send(self, frame: Frame) -> None:
         msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False)
         try:
-            self.bus.send(msg, timeout=0.05)
+            self.bus.send(msg, timeout=SEND_TIMEOUT_S)
         except (can.CanError, OSError) as exc:
             raise TransportError(f"{self.url.text}: send failed: {exc}") from exc
 
@@ -46,6 +47,9 @@ class CanTransport(Transport):
                 msg = self.bus.recv(left)
             except (can.CanError, OSError) as exc:
                 raise TransportError(f"{self.url.text}: receive failed: {exc}") from exc
+            except ValueError:  # a garbled adapter line (python-can's slcan parses it unguarded)
+                self._error_frames += 1
+                continue
             if msg is None:
                 return None
             if msg.is_error_frame:
