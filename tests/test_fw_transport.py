@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from fw_helpers import bus_name
@@ -80,3 +82,36 @@ def test_bus_state_error_raises() -> None:
     with pytest.raises(TransportError, match="send failed: no ACK"):
         t.send(Frame(1, b""))
     t.close()
+
+
+def test_garbled_adapter_line_is_counted_not_fatal() -> None:
+    class Garbled(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="g")
+            self.calls = 0
+
+        def send(self, msg, timeout=None) -> None:
+            pass
+
+        def _recv_internal(self, timeout):
+            self.calls += 1
+            if self.calls == 1:
+                raise ValueError("invalid literal for int() with base 16: 'q1'")
+            return can.Message(arbitration_id=0x41, data=bytes(8), is_extended_id=False), False
+
+    t = CanTransport(parse_url("can:slcan:x"), bus=Garbled())
+    assert t.recv(0.1) == Frame(0x41, bytes(8))
+    assert t.bad_frames() == 1
+    t.close()
+
+
+def test_emulated_adapter_drops_output_when_nobody_reads() -> None:
+    from firmware_bridge.emulator.links import _Pty
+
+    pty = _Pty()
+    try:
+        start = time.monotonic()
+        pty.write(b"t0418" + b"00" * 8 + b"\r" * 1_000_000, patience=0.01)
+        assert pty.overruns == 1 and time.monotonic() - start < 1.0
+    finally:
+        pty.close()
