@@ -177,6 +177,21 @@ bytes, reads every block back to verify, and sends Go to 0x08000000. The applica
 sends FW_VERSION, which the host compares with the image's descriptor. Only one node may be in the
 ROM bootloader on a CAN bus at a time: its ids overlap the application's.
 
+## Bring-up checklist for the firmware
+
+1. Node number 1-15 from the board (jumpers or a flash constant); never 0.
+2. CAN filters: accept the base ids of the HOST messages (sender HOST in the table) with node 0 or
+   the node's own number; everything else may be filtered in hardware.
+3. Every 10 ms send, in this order and back to back, STATUS, WHEEL_TICKS, WHEEL_VEL, IMU, all
+   sampled in the same control cycle: the host integrates odometry when IMU arrives, using the
+   ticks of that group and the time step between consecutive STATUS.Uptime values.
+4. Sample the encoders at the instant STATUS.Uptime refers to; Uptime must not jump backwards
+   except at reset.
+5. Feed the watchdog only from an accepted WHEEL_CMD; run it in the control interrupt, not in the
+   CAN receive path, so a flood of frames cannot starve it.
+6. Embed the descriptor (*Flashing*) with this document's protocol hash, and check the whole
+   contract with `pytest tests/hardware --bridge can:socketcan:can0 --node N` (see docs/bridge.md).
+
 ## Protocol hash
 
 ProtoHash = CRC-32 (zlib) of the canonical message table below, UTF-8, masked to its low 24 bits.
