@@ -68,21 +68,32 @@ def test_version_handshake_matches_the_host(robot: BridgeRobot) -> None:
 
 @pytest.mark.parametrize("wheel", range(4), ids=["FL", "FR", "RL", "RR"])
 def test_each_wheel_turns_the_right_way(robot: BridgeRobot, wheel: int) -> None:
+    """Counts per second on the firmware's clock (STATUS.Uptime) while only this wheel is commanded."""
     view = robot.link.view(robot.node)
-    time.sleep(0.05)
-    before = view.ticks
+    groups: list[tuple[int, tuple[int, ...], tuple[float, ...]]] = []
+
+    def record(v) -> None:
+        groups.append((int(v.status["Uptime"]), v.ticks, v.wheel_vel))
+
     speed = 6.0
     wheels = [0.0] * 4
     wheels[wheel] = speed
-    _hold(robot, wheels=tuple(wheels), seconds=0.5)
-    vel = view.wheel_vel
-    after = view.ticks
+    view.listeners.append(record)
+    try:
+        _hold(robot, wheels=tuple(wheels), seconds=0.6)
+    finally:
+        view.listeners.remove(record)
     _hold(robot, wheels=(0.0,) * 4, seconds=0.1)
-    delta = [((a - b + 0x8000) & 0xFFFF) - 0x8000 for a, b in zip(after, before, strict=True)]
-    expected = speed * 0.5 * COUNTS_PER_TURN / math.tau
-    assert 0.7 * expected < delta[wheel] < 1.15 * expected, f"encoder counts {delta}"
-    assert all(abs(d) < 0.03 * expected for i, d in enumerate(delta) if i != wheel), f"other wheels moved: {delta}"
+    steady = [g for g in groups if g[2][wheel] > 0.9 * speed]
+    assert len(steady) >= 10, f"wheel {wheel} never reached {speed} rad/s: {groups[-1][2]}"
+    (t0, k0, _), (t1, k1, vel) = steady[0], steady[-1]
+    delta = [((a - b + 0x8000) & 0xFFFF) - 0x8000 for a, b in zip(k1, k0, strict=True)]
+    rate = delta[wheel] / ((t1 - t0) / 1000.0)
+    expected = speed * COUNTS_PER_TURN / math.tau
+    assert rate == pytest.approx(expected, rel=0.1), f"{rate:.0f} counts/s, expected {expected:.0f}"
+    assert all(abs(d) <= max(3, 0.03 * delta[wheel]) for i, d in enumerate(delta) if i != wheel), delta
     assert vel[wheel] == pytest.approx(speed, abs=0.6)
+    assert all(abs(v) < 0.3 for i, v in enumerate(vel) if i != wheel), vel
 
 
 def test_watchdog_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
