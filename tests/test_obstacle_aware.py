@@ -1,0 +1,73 @@
+"""The obstacle-aware layer in closed loop: scaling, APF and planning pass corridors without collisions."""
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from csmc.planning import PlanningError
+from csmc.robot import available_backends
+from csmc.runner import run
+from csmc.scenario import load_scenario, parse_scenario
+from csmc.worldmap import StartBlockedError
+
+TURN = Path(__file__).parent / "scenarios" / "corridor-turn.yaml"
+SCENARIOS = ["corridor", "sparse-dense", str(TURN)]
+BACKENDS = [b for b in ("kinematic", "pybullet") if b in available_backends()]
+
+
+@functools.cache
+def _run(scenario: str, backend: str):
+    return run(load_scenario(scenario), backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("scenario", SCENARIOS, ids=lambda s: Path(s).stem)
+def test_passes_without_collisions_and_reaches_the_goal(scenario, backend):
+    m = _run(scenario, backend).metrics
+    assert m.collisions == 0, m
+    assert m.success, m
+    assert m.min_clearance > 0, m
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_formation_shrinks_in_the_corridor_and_recovers(backend):
+    a = _run("corridor", backend).log.arrays()
+    leader_x = a["targets"][:, :, 0].mean(axis=1)
+    scale = a["scale"]
+    inside = (leader_x > 6) & (leader_x < 12)  # well inside the 1.4 m corridor (x from 4 to 14)
+    assert scale[inside].max() <= 0.7
+    assert scale[-1] == pytest.approx(1.0)
+    assert np.all(np.abs(np.diff(scale)) <= 0.3 * np.diff(a["t"]) + 1e-9)  # never faster than the rate limit
+
+
+def test_unreachable_goal_is_refused_before_the_run(tmp_path):
+    walls = [
+        {"from": [4, 2], "to": [6, 2]},
+        {"from": [4, -2], "to": [6, -2]},
+        {"from": [4, -2], "to": [4, 2]},
+        {"from": [6, -2], "to": [6, 2]},
+    ]
+    sc = parse_scenario(
+        {
+            "name": "boxed",
+            "map": {"bounds": [[-2, -4], [8, 4]], "walls": walls},
+            "leader": {"start": [0, 0, 0], "goal": [5, 0]},
+        }
+    )
+    with pytest.raises(PlanningError, match="goal"):
+        run(sc, "kinematic", tmp_path)
+    assert not (tmp_path / "trajectory.csv").exists()
+
+
+def test_blocked_start_is_refused_naming_robot_and_obstacle(tmp_path):
+    sc = parse_scenario(
+        {
+            "name": "blocked",
+            "map": {"bounds": [[-2, -4], [8, 4]], "cylinders": [{"center": [0.6, 0.0], "radius": 0.1}]},
+            "leader": {"start": [0, 0, 0], "waypoints": [[5, 0]]},
+        }
+    )
+    with pytest.raises(StartBlockedError, match=r"follower 0 starts at \(0.60, 0.00\).*map.cylinders\[0\]"):
+        run(sc, "kinematic", tmp_path)
