@@ -215,3 +215,21 @@ def test_reboot_restarts_uptime_state_and_parameters() -> None:
     assert frames[0].name == "FW_VERSION", "a rebooted node announces itself"
     uptime = [d.signals["Uptime"] for d in frames if d.name == "STATUS"]
     assert uptime and uptime[-1] <= 50
+
+
+def test_emulator_clock_does_not_count_a_frozen_process() -> None:
+    import time
+
+    from firmware_bridge.emulator.device import Device
+    from firmware_bridge.emulator.links import MAX_STALL_S, CanEmulator
+
+    link = CanEmulator([Device(1, "can", time.monotonic())], f"can:virtual:clock-{time.monotonic_ns()}")
+    try:
+        t0 = link.clock()
+        time.sleep(0.01)
+        assert link.clock() - t0 == pytest.approx(0.01, abs=0.008), "normal turns run on wall time"
+        time.sleep(0.3)  # the whole process stalls (as if throttled)
+        t1 = link.clock()
+        assert t1 - t0 < 0.01 + MAX_STALL_S + 0.02 and link.lost > 0.2
+    finally:
+        link.stop()

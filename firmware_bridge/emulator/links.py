@@ -17,6 +17,9 @@ from firmware_bridge.framing import encode_frame
 from firmware_bridge.protocol import Frame
 from firmware_bridge.transport import Transport, TransportError, open_transport
 
+MAX_STALL_S = 0.05
+"""Longest stretch of wall time one loop turn may cover; more means the whole process was frozen."""
+
 
 class EmulatorLink(ABC, threading.Thread):
     """Runs devices in real time: wait for input up to the next physics tick, then advance every device."""
@@ -26,13 +29,29 @@ class EmulatorLink(ABC, threading.Thread):
         self.devices = list(devices)
         self._halt = threading.Event()
         self.error: BaseException | None = None
+        self.lost = 0.0
+        self._last = time.monotonic()
+
+    def clock(self) -> float:
+        """Emulated time: wall time less stalls beyond MAX_STALL_S.
+
+        A host and an in-process emulator freeze together (GC, CPU throttling); a real MCU would not, so
+        without this the emulated watchdog would punish the host for the emulator's own lost time.
+        """
+        real = time.monotonic()
+        gap = real - self._last
+        if gap > MAX_STALL_S:
+            self.lost += gap - MAX_STALL_S
+        self._last = real
+        return real - self.lost
 
     def run(self) -> None:
+        self._last = time.monotonic()
         try:
-            next_tick = time.monotonic()
+            next_tick = self.clock()
             while not self._halt.is_set():
-                self._wait_input(max(0.0, next_tick - time.monotonic()))
-                now = time.monotonic()
+                self._wait_input(max(0.0, next_tick - self.clock()))
+                now = self.clock()
                 if now >= next_tick:
                     next_tick = max(next_tick + PHYSICS_DT, now - 0.05)
                     for d in self.devices:
@@ -75,7 +94,7 @@ class CanEmulator(EmulatorLink):
             self._halt.wait(timeout)  # an emulated node misses what a bus error hides; no busy loop
             return
         while frame is not None:
-            now = time.monotonic()
+            now = self.clock()
             for d in self.devices:
                 self._send(d.on_frame(frame, now))
             frame = self.transport.recv(0)
@@ -138,7 +157,7 @@ class UartPtyEmulator(EmulatorLink):
     def _wait_input(self, timeout: float) -> None:
         data = self.pty.read(timeout)
         if data:
-            out = self.devices[0].on_bytes(data, time.monotonic())
+            out = self.devices[0].on_bytes(data, self.clock())
             if out:
                 self.pty.write(out)
 
@@ -166,7 +185,7 @@ class SlcanPtyEmulator(EmulatorLink):
         reply, frames = self.adapter.feed(data)
         if reply:
             self.pty.write(reply)
-        now = time.monotonic()
+        now = self.clock()
         for f in frames:
             for d in self.devices:
                 self._send(d.on_frame(f, now))

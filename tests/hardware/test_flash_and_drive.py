@@ -167,7 +167,7 @@ def _go_to(robot: BridgeRobot, x: float, y: float, timeout: float = 8.0) -> floa
 def test_one_metre_square_closes_within_tolerance(robot: BridgeRobot, target) -> None:
     truth0 = target.device.firmware.plant.pose if target.device else None
     for corner in ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0), (0.0, 0.0)):
-        assert _go_to(robot, *corner) < 0.01, f"did not reach {corner} on odometry"
+        assert _go_to(robot, *corner) < 0.01, f"did not reach {corner} on odometry ({robot.read().fault})"
     _hold(robot, twist=Twist2D(), seconds=0.2)
     s = robot.read()
     assert s.fault is None
