@@ -1,4 +1,4 @@
-"""UART framing: the CAN identifier and payload, a CRC16-CCITT, COBS-encoded and ended by 0x00."""
+"""UART framing: DLC and CAN identifier, payload, a CRC16-CCITT, COBS-encoded and ended by 0x00."""
 
 from __future__ import annotations
 
@@ -21,13 +21,18 @@ def crc16(data: bytes) -> int:
     return binascii.crc_hqx(data, CRC_INIT)
 
 
+def header(arbitration_id: int, dlc: int) -> bytes:
+    """Two bytes, big-endian: DLC in bits 15-12, bit 11 zero, the 11-bit identifier in bits 10-0."""
+    return (dlc << 12 | arbitration_id).to_bytes(2, "big")
+
+
 def encode_frame(frame: Frame) -> bytes:
-    """Identifier (2 bytes, big-endian), data, CRC16 over both (big-endian), COBS, then the delimiter."""
+    """Header (DLC + identifier), data, CRC16 over both (big-endian), COBS, then the delimiter."""
     if not 0 <= frame.arbitration_id <= MAX_ID:
         raise ValueError(f"identifier 0x{frame.arbitration_id:x}: expected 0..0x7ff")
     if len(frame.data) > MAX_PAYLOAD:
         raise ValueError(f"payload of {len(frame.data)} bytes: expected at most {MAX_PAYLOAD}")
-    raw = frame.arbitration_id.to_bytes(2, "big") + frame.data
+    raw = header(frame.arbitration_id, len(frame.data)) + frame.data
     return cobs.encode(raw + crc16(raw).to_bytes(2, "big")) + DELIMITER
 
 
@@ -40,10 +45,11 @@ class FrameStats:
     bad_cobs: int = 0
     too_long: int = 0
     too_short: int = 0
+    bad_header: int = 0
 
     @property
     def bad(self) -> int:
-        return self.bad_crc + self.bad_cobs + self.too_long + self.too_short
+        return self.bad_crc + self.bad_cobs + self.too_long + self.too_short + self.bad_header
 
 
 class FrameDecoder:
@@ -92,9 +98,10 @@ class FrameDecoder:
         if crc16(body) != crc:
             self.stats.bad_crc += 1
             return None
-        ident = int.from_bytes(body[:2], "big")
-        if ident > MAX_ID:
-            self.stats.bad_cobs += 1
+        word = int.from_bytes(body[:2], "big")
+        if word & 0x0800 or word >> 12 != len(body) - 2:  # a truncated frame never matches its DLC
+            self.stats.bad_header += 1
             return None
+        ident = word & MAX_ID
         self.stats.frames += 1
         return Frame(ident, body[2:], timestamp)

@@ -225,11 +225,13 @@ def test_emulator_clock_does_not_count_a_frozen_process() -> None:
 
     link = CanEmulator([Device(1, "can", time.monotonic())], f"can:virtual:clock-{time.monotonic_ns()}")
     try:
-        t0 = link.clock()
-        time.sleep(0.01)
-        assert link.clock() - t0 == pytest.approx(0.01, abs=0.008), "normal turns run on wall time"
+        r0, t0 = time.monotonic(), link.clock()
+        time.sleep(0.005)
+        t1, r1 = link.clock(), time.monotonic()
+        if r1 - r0 < MAX_STALL_S:
+            assert t1 - t0 == pytest.approx(r1 - r0, abs=1e-3), "normal turns run on wall time"
         time.sleep(0.3)  # the whole process stalls (as if throttled)
-        t1 = link.clock()
-        assert t1 - t0 < 0.01 + MAX_STALL_S + 0.02 and link.lost > 0.2
+        t2, r2 = link.clock(), time.monotonic()
+        assert t2 - t1 <= MAX_STALL_S + 1e-3 and link.lost >= (r2 - r1) - MAX_STALL_S - 1e-3
     finally:
         link.stop()

@@ -78,9 +78,9 @@ def _oracle(stream: bytes) -> list[Frame]:
         raw = _cobs_decode(block)
         if raw is None or not 4 <= len(raw) <= 12 or _crc_bitwise(raw[:-2]) != int.from_bytes(raw[-2:], "big"):
             continue
-        ident = int.from_bytes(raw[:2], "big")
-        if ident <= 0x7FF:
-            out.append(Frame(ident, raw[2:-2]))
+        word = int.from_bytes(raw[:2], "big")
+        if not word & 0x800 and word >> 12 == len(raw) - 4:
+            out.append(Frame(word & 0x7FF, raw[2:-2]))
     return out
 
 

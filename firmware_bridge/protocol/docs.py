@@ -141,18 +141,23 @@ UART = """\
 ENTER_BOOTLOADER, uses its own AN3155 settings: 8E1). Each frame on the wire is:
 
 ```
-COBS( id_hi id_lo  data[0..DLC-1]  crc_hi crc_lo )  0x00
+COBS( hdr_hi hdr_lo  data[0..DLC-1]  crc_hi crc_lo )  0x00
 ```
 
-- `id` is the same 11-bit identifier as on CAN, big-endian in two bytes (top 5 bits zero).
+- The header is 16 bits, big-endian: DLC (0-8) in bits 15-12, bit 11 zero, and in bits 10-0 the
+  same 11-bit identifier as on CAN. `hdr = DLC << 12 | id`.
 - The CRC is CRC-16/CCITT-FALSE (polynomial 0x1021, init 0xFFFF, not reflected, no final xor;
-  check value 0x29B1 for ASCII "123456789") over the id bytes and the data, sent big-endian.
-- The DLC is implied by the frame length: decoded length - 4.
+  check value 0x29B1 for ASCII "123456789") over the header and the data, sent big-endian.
+- The DLC must equal the decoded length - 4; a frame cut short therefore never passes, even in the
+  1-in-65536 case where its shortened tail happens to look like a valid CRC.
 - COBS (Consistent Overhead Byte Stuffing) removes every 0x00, so 0x00 only ends frames.
   An encoded frame is at most {max_encoded} bytes before the delimiter.
 - Receivers resynchronise at every 0x00: a frame longer than {max_encoded} bytes, a COBS error, a CRC
-  mismatch, a frame shorter than 4 decoded bytes or an id above 0x7FF is counted as bad and dropped,
-  never acted on. Empty frames (two 0x00 in a row) are ignored.
+  mismatch, a frame shorter than 4 decoded bytes, or a header whose DLC disagrees with the length or
+  whose bit 11 is set is counted as bad and dropped, never acted on. Empty frames (two 0x00 in a
+  row) are ignored.
+
+Example: WHEEL_CMD of the first example above on the UART is {uart_example}.
 
 ## Flashing
 
@@ -265,7 +270,11 @@ def render() -> str:
         out.append(f"| {q.id} | {q.name} | {q.unit} | {q.default:g} | {q.minimum:g} | {q.maximum:g} | {q.doc} |\n")
     out.append(
         UART.format(
-            max_encoded=framing.MAX_ENCODED, magic=BOOTLOADER_MAGIC, hash=PROTOCOL_HASH, desc_offset=DESCRIPTOR_OFFSET
+            max_encoded=framing.MAX_ENCODED,
+            magic=BOOTLOADER_MAGIC,
+            hash=PROTOCOL_HASH,
+            desc_offset=DESCRIPTOR_OFFSET,
+            uart_example=f"`{framing.encode_frame(encode('WHEEL_CMD', 1, **EXAMPLES['WHEEL_CMD'])).hex(' ')}`",
         )
     )
     out.append(canonical_table())
