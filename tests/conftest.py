@@ -1,10 +1,23 @@
-"""Shared test helpers: small scenarios built in code."""
+"""Shared test helpers: small scenarios built in code; options of the flash-and-drive suite (tests/hardware)."""
 
 from __future__ import annotations
 
 import pytest
 
 from csmc.scenario import parse_scenario
+
+
+def pytest_addoption(parser) -> None:
+    """--bridge/--node/--firmware of tests/hardware; pytest accepts new options only from this top conftest."""
+    g = parser.getgroup("hardware", "flash-and-drive suite (tests/hardware)")
+    g.addoption(
+        "--bridge",
+        default="emulator:virtual",
+        help="transport URL of a real robot (can:socketcan:can0, uart:/dev/ttyUSB0), or emulator:virtual"
+        " (default), emulator:slcan, emulator:uart for the emulator behind a python-can bus or a pty",
+    )
+    g.addoption("--node", type=int, default=1, help="node 1-15 of the robot under test (default 1)")
+    g.addoption("--firmware", default=None, help="firmware .bin/.hex to flash before the checks")
 
 
 def make_scenario(**overrides):
