@@ -293,12 +293,17 @@ def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
     assert seen["states"] == [choice("STATUS", "State", "IDLE")] * 3, "every node got the stop and disarmed"
 
 
-@pytest.mark.xfail(strict=True, reason="csmc.cli._run parses --robots but does not pass it to the backend yet")
 def test_csmc_cli_forwards_the_robots_file(tmp_path: Path) -> None:
+    import json
+
     from csmc.cli import main
+    from csmc.runner import read_trajectory
 
     assert main(["run", "open-field", "--backend", "bridge", "--robots", str(_robots_yaml(tmp_path)),
                  "--duration", "2", "--quiet", "--out", str(tmp_path / "cli")]) == 0  # fmt: skip
+    assert json.loads((tmp_path / "cli" / "metrics.json").read_text())["backend"] == "bridge"
+    poses = read_trajectory(tmp_path / "cli" / "trajectory.csv")["poses"]
+    assert (abs(poses[-1, :, :2] - poses[0, :, :2]).max(axis=-1) > 0.02).all(), "every emulated robot moved"
 
 
 def test_sequence_wraps_end_to_end_without_stale_errors() -> None:
