@@ -38,7 +38,8 @@ class PyBulletBackend:
 
     Options: gui opens a window (p.GUI) and paces the run to real time unless realtime=False;
     starts replaces the formation's start poses; urdf another robot description; lidar the
-    beams, range and noise; solver_iterations the engine's count.
+    beams, range and noise (default: 360 beams, 0.12-8 m, robot.lidar_noise); solver_iterations
+    the engine's count. `lidar_offset` is the scan frame's planar pose on the base, for fusion.
     """
 
     def __init__(
@@ -96,7 +97,8 @@ class PyBulletBackend:
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
-            self.lidar = Lidar(cid, lidar or LidarSpec(), np.random.default_rng([seed, 4]))
+            self.lidar = Lidar(cid, lidar or LidarSpec(noise=spec.lidar_noise), np.random.default_rng([seed, 4]))
+            self.lidar_offset = self.robots[0].lidar_offset() if self.robots else Pose2D()
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane
             )

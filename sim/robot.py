@@ -168,6 +168,12 @@ class PyBulletRobot:
             self._state = RobotState(self.name, self.stamp, pose, twist, self.scan, Pose2D(ox, oy, wrap_angle(oth)))
         return self._state
 
+    def lidar_offset(self) -> Pose2D:
+        """Planar pose of the lidar_link frame on base_link, from the URDF's fixed joint."""
+        info = p.getJointInfo(self.body, self.lidar_link, physicsClientId=self._cid)
+        (x, y, _), orn = info[14], info[15]  # relative to the base's inertial frame, its link origin here
+        return Pose2D(x, y, yaw_of(orn))
+
     def lidar_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Origin and rotation matrix of the lidar_link frame (the URDF frame, not the link's COM)."""
         state = p.getLinkState(self.body, self.lidar_link, physicsClientId=self._cid)

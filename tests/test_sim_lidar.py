@@ -89,6 +89,17 @@ def test_noise_free_ranges_are_exact_and_rays_start_at_the_lidar_frame():
     assert np.abs(scan.ranges - want).max() < 1e-3
 
 
+def test_lidar_offset_and_noise_come_from_the_urdf_and_the_scenario():
+    sc = scenario(walls=False)
+    sc = sc.model_copy(update={"robot": sc.robot.model_copy(update={"lidar_noise": 0.03})})
+    b = PyBulletBackend(sc, starts=[Pose2D(0, 0, 0)])
+    try:
+        assert b.lidar_offset == Pose2D(0.0, 0.0, 0.0)  # the mast stands on the base's centre
+        assert b.lidar.spec.noise == 0.03
+    finally:
+        b.close()
+
+
 def test_no_return_is_positive_infinity():
     b = PyBulletBackend(scenario(walls=False), starts=[Pose2D(0, 0, 0)])
     try:
