@@ -66,7 +66,7 @@ def test_achieved_twist_within_5_percent_and_height_ripple_under_2_mm(cmd):
     assert ripple < 0.002
 
 
-@settings(max_examples=6, deadline=None, derandomize=True)
+@settings(max_examples=8, deadline=None, derandomize=True)
 @given(
     st.floats(0.05, 0.5),
     st.floats(-math.pi, math.pi),
@@ -75,7 +75,9 @@ def test_achieved_twist_within_5_percent_and_height_ripple_under_2_mm(cmd):
 def test_any_twist_up_to_half_a_metre_per_second(speed, direction, omega):
     cmd = (speed * math.cos(direction), speed * math.sin(direction), omega)
     achieved, ripple, geom = drive(cmd, settle=0.6, measure=1.0)
-    assert twist_error(achieved, cmd, geom.k) < 0.05, (cmd, achieved)
+    # a twist whose IK exceeds the wheel-speed limit is scaled down whole: that is the command run
+    limited = geom.limit(Twist2D(*cmd), SCENARIO.robot.max_wheel_speed)[0].as_tuple()
+    assert twist_error(achieved, limited, geom.k) < 0.05, (cmd, limited, achieved)
     assert ripple < 0.002
 
 
