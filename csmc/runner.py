@@ -17,7 +17,7 @@ from csmc.comm import Comm
 from csmc.controllers import CommandLimits, FollowerController, make_controllers
 from csmc.kinematics import MecanumGeometry
 from csmc.leader import VirtualLeader, leader_path
-from csmc.perception import RepulsionConfig, adjust_follower
+from csmc.perception import FollowerRepulsion, RepulsionConfig
 from csmc.robot import Backend, create_backend
 from csmc.scanlog import ScanFrame, ScanRecorder
 from csmc.scenario import Scenario
@@ -103,7 +103,8 @@ def run(
     lidar_offset = getattr(world, "lidar_offset", Pose2D())
     leader = VirtualLeader(scenario, formation, path, lidar_offset)
     scans = ScanRecorder(lidar_offset)
-    follower_apf = RepulsionConfig(body_radius=spec.footprint_radius, sensor_offset=lidar_offset)
+    apf_config = RepulsionConfig(body_radius=spec.footprint_radius, sensor_offset=lidar_offset)
+    follower_apf = [FollowerRepulsion(apf_config) for _ in range(formation.n)]
     robots = list(world.robots)
     if len(robots) != formation.n:
         raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -125,8 +126,8 @@ def run(
             inboxes = comm.exchange(msgs)
             cmds = [c.command(inboxes[i]) for i, c in enumerate(controllers)]
             cmds = [
-                u if s.scan is None else adjust_follower(u, s.scan, lead.scale, limits, follower_apf)
-                for u, s in zip(cmds, seen, strict=True)
+                u if s.scan is None else apf(u, s.scan, lead.scale, limits)
+                for u, s, apf in zip(cmds, seen, follower_apf, strict=True)
             ]  # follower APF (IV-C.3), last stage before Robot.command()
             for r, u in zip(robots, cmds, strict=True):
                 r.command(u)

@@ -2,6 +2,7 @@
 
 from csmc.perception.apf import (
     LEADER_APF,
+    FollowerRepulsion,
     RepulsionConfig,
     adjust_follower,
     corrected_navigation,
@@ -14,6 +15,7 @@ from csmc.perception.scaling import AdaptiveScaling, ScaleFilter, ScalingConfig,
 __all__ = [
     "LEADER_APF",
     "AdaptiveScaling",
+    "FollowerRepulsion",
     "FusedScan",
     "FusionConfig",
     "RepulsionConfig",

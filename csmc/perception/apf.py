@@ -86,11 +86,30 @@ def adjust_follower(
 
     A non-finite command becomes a stop: this is the last stage before Robot.command().
     """
+    return push(command, repulsion(scan, config), s, limits)
+
+
+def push(command: Twist2D, force: tuple[float, float], s: float, limits: CommandLimits | float) -> Twist2D:
+    """command + s f_r within the limits; a non-finite command becomes a stop."""
     _check_scale(s)
     if not command.is_finite():
         return Twist2D()
-    fx, fy = repulsion(scan, config)
+    fx, fy = force
     return _clamp_speed(command.vx + s * fx, command.vy + s * fy, command.omega, limits)
+
+
+class FollowerRepulsion:
+    """adjust_follower for one follower, with f_r kept per scan: scans change at the LiDAR rate, commands at 50 Hz."""
+
+    def __init__(self, config: RepulsionConfig) -> None:
+        self.config = config
+        self._scan: LaserScan | None = None
+        self._force = (0.0, 0.0)
+
+    def __call__(self, command: Twist2D, scan: LaserScan | None, s: float, limits: CommandLimits | float) -> Twist2D:
+        if scan is not self._scan:
+            self._scan, self._force = scan, repulsion(scan, self.config)
+        return push(command, self._force, s, limits)
 
 
 def leader_correction(fused: LaserScan | None, s: float, config: RepulsionConfig = LEADER_APF) -> Twist2D:
