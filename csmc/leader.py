@@ -10,13 +10,15 @@ import numpy as np
 from csmc.formation import Formation
 from csmc.kinematics import integrate_twist
 from csmc.perception import (
+    LEADER_APF,
     AdaptiveScaling,
     FusedScan,
     FusionConfig,
+    RepulsionCache,
     ScalingConfig,
     corrected_navigation,
     fuse_scans,
-    leader_correction,
+    scaled_correction,
 )
 from csmc.planning import plan_for_scenario
 from csmc.scenario import Scenario
@@ -150,6 +152,7 @@ class VirtualLeader:
             footprint_radius=scenario.robot.footprint_radius, sensor_offset=sensor_offset or Pose2D()
         )
         self.fused: FusedScan | None = None
+        self._apf = RepulsionCache(LEADER_APF)
         self.fresh = False
         self.velocity = self.nav.velocity
         self._stamps: tuple[float, ...] = ()
@@ -174,7 +177,7 @@ class VirtualLeader:
             self.velocity = self.nav.velocity
         else:
             self.velocity = corrected_navigation(
-                self.nav.velocity, leader_correction(self.fused.scan, s), self.max_speed
+                self.nav.velocity, scaled_correction(self._apf.force(self.fused.scan), s), self.max_speed
             )
         return LeaderState(t, self.nav.pose, self.velocity, s, s_dot)
 

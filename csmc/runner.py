@@ -17,7 +17,7 @@ from csmc.comm import Comm
 from csmc.controllers import CommandLimits, FollowerController, make_controllers
 from csmc.kinematics import MecanumGeometry
 from csmc.leader import VirtualLeader, leader_path
-from csmc.perception import FollowerRepulsion, RepulsionConfig
+from csmc.perception import RepulsionCache, RepulsionConfig, push
 from csmc.robot import Backend, create_backend
 from csmc.scanlog import ScanFrame, ScanRecorder
 from csmc.scenario import Scenario
@@ -104,7 +104,7 @@ def run(
     leader = VirtualLeader(scenario, formation, path, lidar_offset)
     scans = ScanRecorder(lidar_offset)
     apf_config = RepulsionConfig(body_radius=spec.footprint_radius, sensor_offset=lidar_offset)
-    follower_apf = [FollowerRepulsion(apf_config) for _ in range(formation.n)]
+    follower_apf = [RepulsionCache(apf_config) for _ in range(formation.n)]
     robots = list(world.robots)
     if len(robots) != formation.n:
         raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -126,7 +126,7 @@ def run(
             inboxes = comm.exchange(msgs)
             cmds = [c.command(inboxes[i]) for i, c in enumerate(controllers)]
             cmds = [
-                u if s.scan is None else apf(u, s.scan, lead.scale, limits)
+                u if s.scan is None else push(u, apf.force(s.scan), lead.scale, limits)
                 for u, s, apf in zip(cmds, seen, follower_apf, strict=True)
             ]  # follower APF (IV-C.3), last stage before Robot.command()
             for r, u in zip(robots, cmds, strict=True):

@@ -138,23 +138,23 @@ def test_leader_velocity_keeps_its_speed_limit():
         corrected_navigation(Twist2D(math.inf, 0.0, 0.0), Twist2D(), 0.3)
 
 
-def test_follower_repulsion_matches_adjust_follower_and_reuses_the_force_per_scan(monkeypatch):
-    from csmc.perception import FollowerRepulsion, RepulsionConfig, adjust_follower
+def test_repulsion_cache_matches_adjust_follower_and_reuses_the_force_per_scan(monkeypatch):
+    from csmc.perception import RepulsionCache, push
     from csmc.perception import apf as apf_mod
-    from csmc.types import LaserScan, Twist2D
 
     ranges = np.full(360, np.inf)
     ranges[170:190] = 0.3  # beams around 0 rad: a wall just ahead, within d_safe
     scan = LaserScan(0.0, "lidar", -np.pi, 2 * np.pi / 360, 0.05, 8.0, ranges)
-    config = RepulsionConfig()
     calls = []
     real = apf_mod.repulsion
     monkeypatch.setattr(apf_mod, "repulsion", lambda *a: calls.append(1) or real(*a))
-    apf = FollowerRepulsion(config)
+    cache = RepulsionCache(CFG)
     u = Twist2D(0.1, 0.0, 0.2)
-    first = apf(u, scan, 0.8, 0.6)
-    assert first == adjust_follower(u, scan, 0.8, 0.6, config) and first.vx < u.vx  # pushed back
+    first = push(u, cache.force(scan), 0.8, 0.6)
+    assert first == adjust_follower(u, scan, 0.8, 0.6, CFG) and first.vx < u.vx  # pushed back
     calls.clear()
     for s in (0.6, 0.7, 0.9):
-        assert apf(u, scan, s, 0.6) == adjust_follower(u, scan, s, 0.6, config)
-    assert len(calls) == 3  # only adjust_follower recomputed f_r; the cached follower did not
+        assert push(u, cache.force(scan), s, 0.6) == adjust_follower(u, scan, s, 0.6, CFG)
+    assert len(calls) == 3  # only adjust_follower recomputed f_r; the cache did not
+    fresh = LaserScan(0.1, "lidar", -np.pi, 2 * np.pi / 360, 0.05, 8.0, np.full(360, np.inf))
+    assert cache.force(fresh) == (0.0, 0.0)  # a new scan object is a new force

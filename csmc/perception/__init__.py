@@ -2,12 +2,14 @@
 
 from csmc.perception.apf import (
     LEADER_APF,
-    FollowerRepulsion,
+    RepulsionCache,
     RepulsionConfig,
     adjust_follower,
     corrected_navigation,
     leader_correction,
+    push,
     repulsion,
+    scaled_correction,
 )
 from csmc.perception.fusion import FusedScan, FusionConfig, fuse_scans
 from csmc.perception.scaling import AdaptiveScaling, ScaleFilter, ScalingConfig, compare_modes, raw_scale
@@ -15,9 +17,9 @@ from csmc.perception.scaling import AdaptiveScaling, ScaleFilter, ScalingConfig,
 __all__ = [
     "LEADER_APF",
     "AdaptiveScaling",
-    "FollowerRepulsion",
     "FusedScan",
     "FusionConfig",
+    "RepulsionCache",
     "RepulsionConfig",
     "ScaleFilter",
     "ScalingConfig",
@@ -27,5 +29,7 @@ __all__ = [
     "fuse_scans",
     "leader_correction",
     "raw_scale",
+    "push",
     "repulsion",
+    "scaled_correction",
 ]

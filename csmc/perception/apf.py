@@ -98,25 +98,29 @@ def push(command: Twist2D, force: tuple[float, float], s: float, limits: Command
     return _clamp_speed(command.vx + s * fx, command.vy + s * fy, command.omega, limits)
 
 
-class FollowerRepulsion:
-    """adjust_follower for one follower, with f_r kept per scan: scans change at the LiDAR rate, commands at 50 Hz."""
+class RepulsionCache:
+    """f_r of the last scan seen, recomputed only for a new scan: scans change at 10 Hz, commands at 50 Hz."""
 
     def __init__(self, config: RepulsionConfig) -> None:
         self.config = config
         self._scan: LaserScan | None = None
         self._force = (0.0, 0.0)
 
-    def __call__(self, command: Twist2D, scan: LaserScan | None, s: float, limits: CommandLimits | float) -> Twist2D:
+    def force(self, scan: LaserScan | None) -> tuple[float, float]:
         if scan is not self._scan:
             self._scan, self._force = scan, repulsion(scan, self.config)
-        return push(command, self._force, s, limits)
+        return self._force
 
 
 def leader_correction(fused: LaserScan | None, s: float, config: RepulsionConfig = LEADER_APF) -> Twist2D:
     """Delta v in the leader frame from the fused scan, scaled by s (IV-C.3): away from the nearer walls."""
+    return scaled_correction(repulsion(fused, config), s)
+
+
+def scaled_correction(force: tuple[float, float], s: float) -> Twist2D:
+    """Delta v = s f_r: a safety margin in wide spaces, little disruption in tight ones."""
     _check_scale(s)
-    fx, fy = repulsion(fused, config)
-    return Twist2D(s * fx, s * fy, 0.0)
+    return Twist2D(s * force[0], s * force[1], 0.0)
 
 
 def corrected_navigation(v_nav: Twist2D, delta_v: Twist2D, max_speed: float) -> Twist2D:
