@@ -67,20 +67,23 @@ class PathLeader:
         return (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]))
 
     def _project(self) -> float:
-        """Arc length of the closest path point, searched forward of the last one (no backtracking)."""
+        """Arc length of the closest path point within 2 lookaheads ahead of the last one (no backtracking)."""
         x, y = self.pose.x, self.pose.y
-        a, b = self.path[:-1], self.path[1:]
-        d = b - a
-        u = np.clip(
-            ((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / np.einsum("ij,ij->i", d, d),
-            0.0,
-            1.0,
-        )
-        dist = np.hypot(a[:, 0] + u * d[:, 0] - x, a[:, 1] + u * d[:, 1] - y)
-        s = self._cum[:-1] + u * np.diff(self._cum)
-        ahead = s >= self.progress - 1e-9
-        dist = np.where(ahead & (s <= self.progress + 2 * self.lookahead), dist, np.inf)
-        return float(s[np.argmin(dist)]) if np.isfinite(dist).any() else self.progress
+        cum = self._cum
+        k0 = max(int(np.searchsorted(cum, self.progress, side="right")) - 1, 0)
+        k1 = min(int(np.searchsorted(cum, self.progress + 2 * self.lookahead, side="right")), len(cum) - 1)
+        best_s, best_d = self.progress, math.inf
+        for k in range(k0, max(k1, k0 + 1)):
+            (ax, ay), (bx, by) = self.path[k], self.path[k + 1]
+            dx, dy = bx - ax, by - ay
+            u = min(max(((x - ax) * dx + (y - ay) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+            s = cum[k] + u * (cum[k + 1] - cum[k])
+            if s < self.progress - 1e-9:
+                s, u = self.progress, (self.progress - cum[k]) / (cum[k + 1] - cum[k])
+            d = math.hypot(ax + u * dx - x, ay + u * dy - y)
+            if d < best_d and s <= self.progress + 2 * self.lookahead:
+                best_s, best_d = float(s), d
+        return best_s
 
     def _update_velocity(self) -> None:
         self.progress = self._project()
