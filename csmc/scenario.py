@@ -131,9 +131,15 @@ class LeaderSpec(_Strict):
 
 
 class ScalingSpec(_Strict):
+    """Eq. 28 bounds and margin (m), the smoothing (time constant s, rate limit 1/s), the direction mode."""
+
     s_min: Positive = 0.6
     s_max: Positive = 1.0
     d_safety: NonNegative = 0.25
+    time_constant: NonNegative = 0.2
+    max_rate: Positive = 0.3
+    mode: Literal["all", "sector"] = "all"
+    sector_margin_deg: NonNegative = 20.0
 
     @model_validator(mode="after")
     def _range(self) -> ScalingSpec:

@@ -71,3 +71,14 @@ def test_blocked_start_is_refused_naming_robot_and_obstacle(tmp_path):
     )
     with pytest.raises(StartBlockedError, match=r"follower 0 starts at \(0.60, 0.00\).*map.cylinders\[0\]"):
         run(sc, "kinematic", tmp_path)
+
+
+def test_scaling_keys_reach_the_scaler_and_sector_mode_runs(tmp_path):
+    base = load_scenario("corridor", duration=30)
+    data = base.model_dump(by_alias=True)
+    data["scaling"] = {**data["scaling"], "mode": "sector", "max_rate": 0.1, "time_constant": 0.5}
+    r = run(parse_scenario(data, "<sector>"), "kinematic")
+    a = r.log.arrays()
+    rate = np.abs(np.diff(a["scale"])) / np.diff(a["t"])
+    assert rate.max() <= 0.1 + 1e-9 and rate.max() > 0.05  # the slower limit was applied, and reached
+    assert a["scale"].min() < 0.8 and r.metrics.collisions == 0

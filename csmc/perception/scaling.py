@@ -47,13 +47,17 @@ class ScalingConfig:
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, **overrides: object) -> ScalingConfig:
-        """The scenario's s_min, s_max, d_safety and robot footprint radius, plus any overrides."""
+        """The scenario's scaling keys and robot footprint radius, plus any overrides."""
         sp = scenario.scaling
         base = {
             "s_min": sp.s_min,
             "s_max": sp.s_max,
             "d_safety": sp.d_safety,
             "footprint_radius": scenario.robot.footprint_radius,
+            "time_constant": sp.time_constant,
+            "max_rate": sp.max_rate,
+            "mode": sp.mode,
+            "sector_margin": math.radians(sp.sector_margin_deg),
         }
         return cls(**{**base, **overrides})
 
