@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -75,6 +76,29 @@ def backend_factory(name: str) -> BackendFactory:
     )
 
 
+class BackendOptionError(ValueError):
+    """An option the named backend does not take (say --robots for a simulator)."""
+
+
+def _check_options(name: str, factory: BackendFactory, options: dict[str, Any]) -> None:
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    takes = [k for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY or p.default is not p.empty]
+    takes = [k for k in takes if k != "seed"]
+    unknown = sorted(set(options) - set(takes))
+    if unknown:
+        raise BackendOptionError(
+            f"backend {name!r} does not take option(s) {', '.join(unknown)}; "
+            f"expected only: {', '.join(takes) or 'none'} (for example, --robots is for --backend bridge)"
+        )
+
+
 def create_backend(name: str, scenario: Scenario, *, seed: int, **options: Any) -> Backend:
-    """Build the named backend for a scenario."""
-    return backend_factory(name)(scenario, seed=seed, **options)
+    """Build the named backend for a scenario; an option it does not take is a clear error."""
+    factory = backend_factory(name)
+    _check_options(name, factory, options)
+    return factory(scenario, seed=seed, **options)

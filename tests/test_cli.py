@@ -108,3 +108,13 @@ def test_backend_options_reach_the_backend(tmp_path):
     argv = ["run", "open-field", "--backend", "spy", "--duration", "0.1", "--out", str(tmp_path), "--quiet"]
     assert main([*argv, "--robots", str(robots), "--gui"]) == 0
     assert seen == {"robots": robots, "gui": True}
+
+
+def test_default_backend_is_pybullet_and_a_wrong_option_is_an_error(tmp_path, capsys):
+    from csmc.cli import DEFAULT_BACKEND, _parser
+
+    assert DEFAULT_BACKEND == "pybullet" and _parser().parse_args(["run", "x"]).backend == "pybullet"
+    robots = tmp_path / "robots.yaml"
+    robots.write_text("robots: []\n")
+    assert main(["run", "open-field", "--backend", "kinematic", "--robots", str(robots), "--out", str(tmp_path)]) == 2
+    assert "does not take option(s) robots" in capsys.readouterr().err

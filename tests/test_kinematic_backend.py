@@ -61,3 +61,13 @@ def test_non_finite_command_is_refused():
     b = create_backend("kinematic", make_scenario(), seed=0)
     with pytest.raises(ValueError, match="finite twist"):
         b.robots[0].command(Twist2D(math.nan, 0, 0))
+
+
+def test_an_option_the_backend_does_not_take_is_named():
+    from csmc.robot import BackendOptionError
+
+    with pytest.raises(
+        BackendOptionError, match=r"backend 'kinematic' does not take option\(s\) robots; expected only: .*lidar"
+    ):
+        create_backend("kinematic", make_scenario(), seed=0, robots="robots.yaml")
+    assert create_backend("kinematic", make_scenario(), seed=0, lidar=False).lidar is False
