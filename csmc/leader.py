@@ -151,6 +151,7 @@ class VirtualLeader:
         )
         self.max_speed = ls.max_speed
         self.formation = formation
+        self.obstacle_aware = scenario.obstacle_aware
         self.scaling = AdaptiveScaling(ScalingConfig.from_scenario(scenario), formation.nominal_radius)
         self.fusion = FusionConfig(
             footprint_radius=scenario.robot.footprint_radius, sensor_offset=sensor_offset or Pose2D()
@@ -176,6 +177,9 @@ class VirtualLeader:
         if self.fresh:
             self._stamps = stamps
             self.fused = fuse_scans([s.scan for s in states], [s.pose for s in states], self.nav.pose, t, self.fusion)
+        if not self.obstacle_aware:
+            self.velocity = self.nav.velocity
+            return LeaderState(t, self.nav.pose, self.velocity, self.scaling.config.s_max, 0.0)
         offsets = self.formation.offsets(t)[0] if self.scaling.config.mode == "sector" else None
         s, s_dot = self.scaling.update(self.fused.scan if self.fresh else None, dt, offsets)
         if self.fused is None or self.nav.reached:

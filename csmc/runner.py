@@ -126,7 +126,7 @@ def run(
             inboxes = comm.exchange(msgs)
             cmds = [c.command(inboxes[i]) for i, c in enumerate(controllers)]
             cmds = [
-                u if s.scan is None else push(u, apf.force(s.scan), lead.scale, limits)
+                u if s.scan is None or not scenario.obstacle_aware else push(u, apf.force(s.scan), lead.scale, limits)
                 for u, s, apf in zip(cmds, seen, follower_apf, strict=True)
             ]  # follower APF (IV-C.3), last stage before Robot.command()
             for r, u in zip(robots, cmds, strict=True):

@@ -189,6 +189,7 @@ class Scenario(_Strict):
     robot: RobotSpec = RobotSpec()
     start: StartSpec = StartSpec()
     state_source: Literal["truth", "odometry"] = "truth"
+    obstacle_aware: bool = True  # false: no adaptive scaling and no APF (s = s_max), for ablations
     seed: Annotated[int, Field(ge=0)] = 0
 
     @model_validator(mode="after")

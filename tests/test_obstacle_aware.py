@@ -82,3 +82,10 @@ def test_scaling_keys_reach_the_scaler_and_sector_mode_runs(tmp_path):
     rate = np.abs(np.diff(a["scale"])) / np.diff(a["t"])
     assert rate.max() <= 0.1 + 1e-9 and rate.max() > 0.05  # the slower limit was applied, and reached
     assert a["scale"].min() < 0.8 and r.metrics.collisions == 0
+
+
+def test_the_corridor_needs_the_obstacle_aware_layer():
+    """Without scaling and APF the nominal formation hits the corridor's walls."""
+    m = run(load_scenario("corridor", obstacle_aware=False), "kinematic").metrics
+    assert m.collisions > 0 and m.min_clearance < 0
+    assert _run("corridor", "kinematic").metrics.min_clearance > 0.1

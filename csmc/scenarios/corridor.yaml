@@ -1,16 +1,16 @@
 name: corridor
 description: >
-  A straight corridor 1.4 m wide and 10 m long (walls from x = 4 to x = 14). At scale 1 the
-  triangle of radius 0.6 puts its rear followers 0.52 m off the centre line, so their 0.15 m
-  footprints pass within 0.03 m of the walls, far inside d_safety: the formation must shrink
-  (issue 4 asks for a scale of 0.7 or less inside) to pass.
+  A straight corridor 1.2 m wide between the wall faces and 10 m long (walls from x = 4 to
+  x = 14). At scale 1 the triangle of radius 0.6 puts its rear followers 0.52 m off the centre
+  line, so their 0.15 m footprints overlap the walls: the nominal formation cannot pass. At
+  s_min = 0.6 they clear the walls by 0.14 m.
 duration: 80
 rates: {physics: 240, control: 50, lidar: 10}
 map:
   bounds: [[-2, -3], [21, 3]]
   walls:
-    - {from: [4, 0.75], to: [14, 0.75], thickness: 0.1}
-    - {from: [4, -0.75], to: [14, -0.75], thickness: 0.1}
+    - {from: [4, 0.65], to: [14, 0.65], thickness: 0.1}
+    - {from: [4, -0.65], to: [14, -0.65], thickness: 0.1}
 formation: {shape: triangle, radius: 0.6}
 topology: complete
 controller: csmc
