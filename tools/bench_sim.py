@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections import defaultdict
@@ -124,6 +125,16 @@ def measure(n: int, repeats: int = 3) -> dict[str, float]:
 
 
 def run() -> dict[str, dict]:
+    """All figures on one core (the issue's condition): the process is pinned for the measurement."""
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cores)})
+    try:
+        return _figures()
+    finally:
+        os.sched_setaffinity(0, cores)
+
+
+def _figures() -> dict[str, dict]:
     figures: dict[str, dict] = {}
     for n in (3, 5, 10):
         m = measure(n)
