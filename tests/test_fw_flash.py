@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -13,14 +15,17 @@ import serial
 from fw_helpers import emulated_bus
 from stm32loader.bootloader import Stm32Bootloader
 
+from firmware_bridge.emulator.an3154 import An3154
 from firmware_bridge.emulator.an3155 import ACK, NACK, An3155
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.flash import FlashMemory
-from firmware_bridge.emulator.links import UartPtyEmulator
+from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
 from firmware_bridge.flash import FlashError
-from firmware_bridge.flash.can import flash_can
+from firmware_bridge.flash.can import An3154Host, flash_can
 from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
 from firmware_bridge.image import FLASH_BASE, ImageError, build_image, load_image
+from firmware_bridge.protocol import Frame
+from firmware_bridge.transport import Transport
 
 IMAGE = build_image((2, 5, 7), size=3000)
 
@@ -40,12 +45,80 @@ def test_uart_flash_through_stm32loader_on_a_pty() -> None:
 
 
 def test_can_flash_with_the_an3154_host() -> None:
-    with emulated_bus((1, 2)) as (url, emu):
+    with emulated_bus((2,)) as (url, emu):
         result = flash_can(url, FLASH_BASE, IMAGE, 2)
-        one, two = emu.devices
+        two = emu.devices[0]
         assert two.flash.read(FLASH_BASE, len(IMAGE)) == IMAGE and two.firmware.fw_version == (2, 5, 7)
-        assert one.firmware.fw_version == (1, 0, 0), "only the addressed node was flashed"
         assert result.pages == (0, 1, 2)
+
+
+@contextmanager
+def bystander(url: str, node: int) -> Iterator[Device]:
+    """Another robot on the same virtual bus, on its own link so that it hears everything the bus carries."""
+    emu = CanEmulator([Device(node, "can", time.monotonic())], url)
+    emu.start()
+    try:
+        yield emu.devices[0]
+    finally:
+        emu.stop()
+
+
+@pytest.mark.parametrize("other", [1, 3, 9])
+def test_can_flash_refuses_while_another_node_is_on_the_bus(other: int) -> None:
+    with emulated_bus((2,)) as (url, emu), bystander(url, other) as by:
+        with pytest.raises(FlashError, match=rf"refusing to flash node 2.*node {other} \(STATUS.*--bootloader-bus"):
+            flash_can(url, FLASH_BASE, IMAGE, 2)
+        target = emu.devices[0]
+        assert target.mode == "app" and target.firmware.fw_version == (1, 0, 0), "refused before ENTER_BOOTLOADER"
+        assert by.firmware.state.name == "IDLE" and int(by.firmware.faults) == 0, "the bystander heard no AN3154"
+        assert by.firmware.fw_version == (1, 0, 0)
+
+
+def test_can_flash_refuses_when_a_node_appears_with_the_target_in_its_bootloader() -> None:
+    """With --bootloader-bus the application bus may be shared; the bootloader bus must still be quiet."""
+    with emulated_bus((2,)) as (url, emu), bystander(url, 5) as by:
+        with pytest.raises(FlashError, match=r"with node 2 in its bootloader.*node 5 .*power-cycle node 2"):
+            flash_can(url, FLASH_BASE, IMAGE, 2, bootloader_url=url)
+        assert emu.devices[0].mode == "bootloader" and emu.devices[0].flash.read(FLASH_BASE, 4) != b"\xff" * 4
+        assert by.firmware.state.name == "IDLE" and int(by.firmware.faults) == 0
+
+
+class ScriptedBus(Transport):
+    """A bus that answers each sent frame with the scripted frames, to inject cross-talk mid-transfer."""
+
+    def __init__(self, script: dict[int, list[Frame]]) -> None:
+        self.script = script
+        self.inbox: list[Frame] = []
+
+    def send(self, frame: Frame) -> None:
+        self.inbox.extend(self.script.get(frame.arbitration_id, [Frame(frame.arbitration_id, bytes([ACK]))]))
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        return self.inbox.pop(0) if self.inbox else None
+
+    def close(self) -> None:
+        self.inbox.clear()
+
+
+def test_an3154_host_stops_at_cross_talk_during_the_transfer() -> None:
+    status_node1 = Frame(0x41, bytes(8))
+    with pytest.raises(FlashError, match=r"reply to sync.*node 1 \(STATUS\)"):
+        An3154Host(ScriptedBus({0x79: [status_node1]}), 2, timeout=0.05).sync()
+    error_node1 = Frame(0x31, bytes(5))  # node 1's ERROR shares WRITE's id 0x31
+    host = An3154Host(ScriptedBus({0x31: [Frame(0x31, bytes([ACK]))], 0x04: [error_node1]}), 2, timeout=0.05)
+    with pytest.raises(FlashError, match=r"instead of an ACK to Write data 0x08000000.*node 1 \(ERROR\)"):
+        host.write(FLASH_BASE, bytes(16))
+
+
+def test_an3154_emulator_takes_write_data_only_on_id_0x04() -> None:
+    flash = FlashMemory()
+    bl = An3154(flash, lambda a: None)
+    assert bl.on_frame(Frame(0x79, b"")) == [Frame(0x79, bytes([ACK]))]
+    bl.on_frame(Frame(0x43, b"\x00"))
+    assert bl.on_frame(Frame(0x31, FLASH_BASE.to_bytes(4, "big") + bytes([7]))) == [Frame(0x31, bytes([ACK]))]
+    assert bl.on_frame(Frame(0x41, bytes(8))) == [], "another node's STATUS is not write data"
+    assert bl.on_frame(Frame(0x04, bytes(range(8)))) == [Frame(0x31, bytes([ACK])), Frame(0x31, bytes([ACK]))]
+    assert flash.read(FLASH_BASE, 8) == bytes(range(8))
 
 
 def test_failed_verify_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -1,4 +1,4 @@
-"""The STM32 ROM bootloader on CAN, AN3154: commands on ids 0x00-0x92, replies on the command's id, ACK 0x79."""
+"""The STM32 ROM bootloader on CAN, AN3154: commands on their ids, write data on 0x04, replies on the command id."""
 
 from __future__ import annotations
 
@@ -101,6 +101,8 @@ class An3154:
         data = bytearray()
         while len(data) < n:
             chunk = yield
+            if chunk.arbitration_id != DATA_ID:
+                continue  # the ROM takes write data only on id 0x04; other traffic is not data
             data += chunk.data
             self._reply(WRITE, ACK)
         try:

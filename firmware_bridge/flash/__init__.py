@@ -61,8 +61,10 @@ def verify_failed(address: int, offset: int, read: bytes, expected: bytes) -> Fl
     got = f"0x{read[offset]:02X}" if offset < len(read) else "nothing"
     return FlashError(
         f"verify failed at 0x{address + offset:08X}: read {got}, expected 0x{expected[offset]:02X}."
-        " The flash was not written correctly; the robot must not be driven. Run the flash again; if it fails"
-        " at the same address the part may be write-protected (clear it with a write-unprotect) or worn."
+        " The flash was not written correctly; the robot must not be driven. On CAN, first make sure no other"
+        " node or host program was on the bus (their frames share the bootloader's ids and corrupt the"
+        " transfer): power them off or use --bootloader-bus. Run the flash again; if it fails at the same"
+        " address the part may be write-protected (clear it with a write-unprotect) or worn."
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 from firmware_bridge.flash import (
@@ -15,28 +16,93 @@ from firmware_bridge.flash import (
     verify_failed,
     wait_version,
 )
-from firmware_bridge.protocol import Frame
+from firmware_bridge.protocol import Frame, ProtocolError, database, decode
 from firmware_bridge.transport import Transport, open_transport
 
 ACK, NACK = 0x79, 0x1F
 SYNC_ID, DATA_ID = 0x79, 0x04
 GET, READ, GO, WRITE, ERASE = 0x00, 0x11, 0x21, 0x31, 0x43
 REPLY_TIMEOUT = 1.0
+QUIET_S = 0.05
+"""How long the bus must stay silent before an AN3154 session: every application node sends STATUS at 100 Hz."""
+SETTLE_S = 0.1
+"""Time the target gets to reset into its ROM bootloader after ENTER_BOOTLOADER."""
+
+
+def sender(frame: Frame) -> str:
+    """Who sent a frame, as the wheel protocol's id plan reads it (node and message, or another host)."""
+    try:
+        d = decode(frame)
+    except ProtocolError:
+        return f"an unknown sender (id 0x{frame.arbitration_id:03X}, {len(frame.data)} bytes)"
+    if database().get_message_by_name(d.name).senders == ["HOST"]:
+        return f"another host program ({d.name})"
+    return f"node {d.node} ({d.name})"
+
+
+def cross_talk(seen: list[str], node: int, when: str, in_bootloader: bool = True) -> FlashError:
+    """The refusal when other traffic shares the bootloader bus: AN3154's ids are the application's too."""
+    by_sender: dict[str, list[str]] = {}
+    for s in seen:
+        who, _, what = s.partition(" (")
+        by_sender.setdefault(who, [])
+        if what.rstrip(")") not in by_sender[who]:
+            by_sender[who].append(what.rstrip(")"))
+    who = ", ".join(f"{w} ({', '.join(m)})" for w, m in by_sender.items())
+    return FlashError(
+        f"refusing to flash node {node} over CAN: {when} the bus carried traffic from {who}. The ROM bootloader's"
+        " identifiers overlap the application's (its Get reply on id 0x000 is a broadcast ESTOP, id 0x043 is both"
+        " node 3's STATUS and the Erase command), so other nodes would corrupt the flash and latch their e-stop."
+        " Power the other robots off (or unplug them from the bus) and close other host programs, or give a bus"
+        " with only this robot on it via --bootloader-bus; then flash again"
+        + (f" (power-cycle node {node} first to leave its bootloader)." if in_bootloader else ".")
+    )
+
+
+def expect_quiet(bus: Transport, node: int, listen: float, target_ok: float, when: str) -> None:
+    """Listen on the bus: a frame from anyone but `node` is cross-talk; `node` itself may talk for `target_ok` s.
+
+    A finite `target_ok` means the target was sent ENTER_BOOTLOADER: talking later means it never reset.
+    """
+    in_bootloader = math.isfinite(target_ok)
+    start = time.monotonic()
+    seen: list[str] = []
+    while (left := start + listen - time.monotonic()) > 0:
+        f = bus.recv(left)
+        if f is None:
+            continue
+        who = sender(f)
+        if who.startswith(f"node {node} ("):
+            if time.monotonic() - start < target_ok:
+                continue
+            if in_bootloader:
+                raise FlashError(
+                    f"node {node} still runs its application {SETTLE_S:g} s after ENTER_BOOTLOADER ({who} seen):"
+                    " it refuses while ARMED or when the magic is wrong. Stop whatever drives it (DISARM), check"
+                    " `fwbridge monitor` for its ERROR, and flash again"
+                )
+        seen.append(who)
+    if seen:
+        raise cross_talk(seen, node, when, in_bootloader)
 
 
 class An3154Host:
-    """The host side of AN3154 on one transport; every reply is matched on the command's identifier."""
+    """The host side of AN3154 on one transport; a frame on any id but the awaited reply's is cross-talk."""
 
-    def __init__(self, transport: Transport, timeout: float = REPLY_TIMEOUT) -> None:
+    def __init__(self, transport: Transport, node: int, timeout: float = REPLY_TIMEOUT) -> None:
         self.t = transport
+        self.node = node
         self.timeout = timeout
 
     def _reply(self, ident: int, what: str) -> bytes:
         deadline = time.monotonic() + self.timeout
         while (left := deadline - time.monotonic()) > 0:
             f = self.t.recv(left)
-            if f is not None and f.arbitration_id == ident:
-                return f.data
+            if f is None:
+                continue
+            if f.arbitration_id != ident:
+                raise cross_talk([sender(f)], self.node, f"while waiting for the bootloader's reply to {what},")
+            return f.data
         raise FlashError(
             f"no AN3154 reply to {what} within {self.timeout} s. Is the node in its ROM bootloader and alone in"
             " bootloader mode on the bus (at the bootloader's bit rate)? Power-cycle it and flash again"
@@ -44,6 +110,8 @@ class An3154Host:
 
     def _ack(self, ident: int, what: str) -> None:
         data = self._reply(ident, what)
+        if len(data) != 1:
+            raise cross_talk([sender(Frame(ident, data))], self.node, f"instead of an ACK to {what},")
         if data[:1] != bytes([ACK]):
             raise FlashError(f"{what}: bootloader answered {'NACK' if data[:1] == bytes([NACK]) else data.hex()}")
 
@@ -93,31 +161,30 @@ def flash_can(url: str, address: int, data: bytes, node: int, bootloader_url: st
     """Enter the bootloader, erase, write in 256-byte blocks, read every block back, go, check the version.
 
     `bootloader_url` names the bus at the ROM bootloader's bit rate when it differs from the application's.
+    Refused (FlashError) while any other node or host is heard on the bus the bootloader session uses.
     """
     desc = check_image(address, data)
     pages = pages_for(address, len(data))
     if bootloader_url is not None:
         with open_transport(url) as app:
             request_bootloader(app, node)
-        time.sleep(0.1)
         with open_transport(bootloader_url) as bus:
-            _program(bus, address, data, pages)
+            _program(bus, node, address, data, pages)
         with open_transport(url) as app:
             version = wait_version(app, node, desc)
         return FlashResult(address, len(data), pages, version)
     with open_transport(url) as bus:
+        expect_quiet(bus, node, QUIET_S, math.inf, "before ENTER_BOOTLOADER")
         request_bootloader(bus, node)
-        time.sleep(0.1)
-        _program(bus, address, data, pages)
+        _program(bus, node, address, data, pages)
         version = wait_version(bus, node, desc)
     return FlashResult(address, len(data), pages, version)
 
 
-def _program(bus: Transport, address: int, data: bytes, pages: tuple[int, ...]) -> None:
-    """AN3154 session: sync, Get, erase, write, verify every block by read-back, Go."""
-    while bus.recv(0) is not None:
-        pass
-    host = An3154Host(bus)
+def _program(bus: Transport, node: int, address: int, data: bytes, pages: tuple[int, ...]) -> None:
+    """AN3154 session once the bus is quiet: sync, Get, erase, write, verify every block by read-back, Go."""
+    expect_quiet(bus, node, SETTLE_S + QUIET_S, SETTLE_S, f"with node {node} in its bootloader,")
+    host = An3154Host(bus, node)
     host.sync()
     host.get()
     host.erase(pages)

@@ -179,8 +179,21 @@ Sequence: the host sends ENTER_BOOTLOADER (magic 0x{magic:08X}); the MCU resets 
 bootloader, which speaks AN3155 on the UART (sync byte 0x7F, 8E1) and AN3154 on CAN (commands on the
 ids 0x00-0x92, ACK 0x79, NACK 0x1F). The host erases the pages it writes, writes in blocks of 256
 bytes, reads every block back to verify, and sends Go to 0x08000000. The application then boots and
-sends FW_VERSION, which the host compares with the image's descriptor. Only one node may be in the
-ROM bootloader on a CAN bus at a time: its ids overlap the application's.
+sends FW_VERSION, which the host compares with the image's descriptor.
+
+**A CAN node is flashed alone on its bus.** The AN3154 identifiers are fixed by the STM32 ROM and
+overlap this protocol's id plan, which no firmware filter can undo: the Get reply on id 0x000 is a
+broadcast ESTOP (every application node on the bus latches it), 0x001/0x002/0x004 are ESTOPs of
+nodes 1, 2 and 4, and 0x011, 0x021, 0x031, 0x043 and 0x079 (Read, Go, Write, Erase, sync) are
+node 1's CONTROL, WHEEL_CMD and ERROR, node 3's STATUS and node 9's IMU. So a bystander hears
+bootloader replies as commands, and the bootloader takes a bystander's STATUS or IMU for an Erase or
+a sync. The application treats these ids exactly as the table says (an e-stop heard is an e-stop:
+failing safe is its job); the rule is on the bus instead. Bring-up rule: power the other nodes off
+or disconnect them (disarmed is not enough: every node sends STATUS at 100 Hz), stop every other
+host program, or wire a separate bootloader bus with only the target on it. The host flasher
+enforces this: it listens 50 ms before ENTER_BOOTLOADER and again once the target is in its
+bootloader, treats any frame on an id other than the awaited reply as cross-talk during the
+transfer, and refuses with the senders it heard.
 
 ## Bring-up checklist for the firmware
 
