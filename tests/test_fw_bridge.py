@@ -15,10 +15,10 @@ from csmc.types import Pose2D, Twist2D
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.host import HandshakeError, HostLink
 from firmware_bridge.odometry import Odometry
-from firmware_bridge.protocol import choice
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, decode
 from firmware_bridge.protocol.params import COUNTS_PER_TURN
 from firmware_bridge.robots_file import RobotsFileError, parse_robots
-from firmware_bridge.transport import parse_url
+from firmware_bridge.transport import Transport, TransportError, open_transport, parse_url
 from firmware_bridge.transport.can_bus import CanTransport
 
 GEOM = MecanumGeometry()
@@ -112,12 +112,80 @@ def test_handshake_refuses_a_protocol_mismatch() -> None:
     assert state == choice("STATUS", "State", "IDLE"), "a refused node is never armed"
 
 
+def test_handshake_refuses_another_protocol_major_with_the_same_hash() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        fw = emu.devices[0].firmware
+        fw.proto = (PROTO_MAJOR + 1, 0, PROTOCOL_HASH)  # only the major version differs
+        r = robot(url)
+        with pytest.raises(
+            HandshakeError, match=rf"protocol {PROTO_MAJOR + 1}\.0 hash 0x{PROTOCOL_HASH:06X}.*refusing"
+        ):
+            r.connect()
+        time.sleep(0.05)
+        state = fw.state
+        r.link.close()
+    assert state == choice("STATUS", "State", "IDLE"), "a refused node is never armed"
+
+
 def test_handshake_times_out_on_a_silent_node() -> None:
     with emulated_bus((1,)) as (url, _):
         link = HostLink(url)
         with pytest.raises(HandshakeError, match="node 7: no FW_VERSION"):
             link.handshake(7, timeout=0.2)
         link.close()
+
+
+class FailsAfterSending(Transport):
+    """A transport whose send of the chosen WHEEL_CMD puts it on the wire and then reports an error.
+
+    That is what an adapter does when it times out waiting for the ACK of a frame it did transmit: a host
+    that retried would put the same Seq on the wire twice.
+    """
+
+    def __init__(self, url: str, fail_seq: int) -> None:
+        self.inner = open_transport(url)
+        self.url = self.inner.url
+        self.fail_seq = fail_seq
+
+    def send(self, frame: Frame) -> None:
+        self.inner.send(frame)
+        d = decode(frame)
+        if d.name == "WHEEL_CMD" and d.signals["Seq"] == self.fail_seq:
+            self.fail_seq = -1
+            raise TransportError("send failed after transmission (injected)")
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        return self.inner.recv(timeout)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_a_failed_send_is_not_retried_so_no_seq_reaches_the_wire_twice() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        spy = Spy(url)
+        r = robot(url, link=HostLink(url, opener=lambda u: FailsAfterSending(u, fail_seq=10)))
+        r.connect()
+        spy.drain()
+        for _ in range(20):
+            r.command(Twist2D(0.1, 0, 0))
+            time.sleep(0.01)
+        assert r.link.wait_for(1, lambda v: r.link.reconnects > 0, 2.0)
+        time.sleep(0.1)
+        r.clear_fault()
+        time.sleep(0.1)
+        for _ in range(10):
+            r.command(Twist2D(0.1, 0, 0))
+            time.sleep(0.01)
+        sent = [d.signals["Seq"] for d in spy.drain() if d.name == "WHEEL_CMD" and d.node == 1]
+        dropped = r.commands_dropped
+        r.stop()
+        r.link.close()
+        spy.close()
+    assert sent.count(10) == 1, f"the failed Seq 10 reached the wire {sent.count(10)} times"
+    assert len(sent) == len(set(sent)) and sent == sorted(sent), f"duplicate or reordered Seq on the wire: {sent}"
+    assert sent[:10] == list(range(1, 11)) and sent[10] > 10
+    assert dropped >= 10, "setpoints during the fault are dropped, not queued for later"
 
 
 def test_setpoints_are_never_retried_and_stop_goes_out_on_exit() -> None:

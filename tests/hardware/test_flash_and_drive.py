@@ -129,14 +129,18 @@ def test_estop_latches_until_cleared(robot: BridgeRobot) -> None:
     _hold(robot, wheels=(8.0,) * 4, seconds=0.3)
     robot.link.send("ESTOP", 0, Reason=choice("ESTOP", "Reason", "OPERATOR"))
     errors_before = view.error_count
+    seq = robot.seq
     end = time.monotonic() + 1.0
-    while time.monotonic() < end:  # keep commanding: nothing may move
-        robot.link.send("WHEEL_CMD", robot.node, WheelFL=8, WheelFR=8, WheelRL=8, WheelRR=8, Seq=int(end * 100) & 0xFF)
+    while time.monotonic() < end:  # keep commanding with fresh Seqs: only the e-stop may hold the wheels
+        seq = (seq + 1) & 0xFF
+        robot.link.send("WHEEL_CMD", robot.node, WheelFL=8, WheelFR=8, WheelRL=8, WheelRR=8, Seq=seq)
         time.sleep(0.02)
     assert label("STATUS", "State", view.status["State"]) == "ESTOP" and view.status["Faults"] & 2
     assert max(abs(v) for v in view.wheel_vel) < STOPPED
-    assert view.error_count - errors_before > 20
-    assert label("ERROR", "Code", view.errors[-1]["Code"]) == "FAULT_LATCHED"
+    refused = view.error_count - errors_before
+    assert refused > 20
+    codes = {label("ERROR", "Code", e["Code"]) for e in list(view.errors)[-min(refused, len(view.errors)) :]}
+    assert codes == {"FAULT_LATCHED"}, f"commands were refused for {codes}, not only the latched e-stop"
     robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "ARM"))
     time.sleep(0.1)
     assert label("STATUS", "State", view.status["State"]) == "ESTOP", "ARM does not clear an e-stop"
