@@ -14,10 +14,20 @@ from csmc.scenario import Scenario
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import CanEmulator, EmulatorLink, UartPtyEmulator
-from firmware_bridge.host import HostLink
+from firmware_bridge.host import HostLink, NodeView
+from firmware_bridge.protocol import choice
 from firmware_bridge.robots_file import RobotsFile, RobotSpec, load_robots
 
 log = logging.getLogger(__name__)
+
+STOP_CONFIRM_S = 0.15
+"""How long close() waits for every robot's STATUS to leave ARMED before it escalates to ESTOP."""
+STATE_ARMED = choice("STATUS", "State", "ARMED")
+
+
+def _disarmed(view: NodeView) -> bool:
+    """The node's latest STATUS says it no longer drives (IDLE, FAULT or ESTOP)."""
+    return view.status is not None and view.status["State"] != STATE_ARMED
 
 
 def default_geometry() -> MecanumGeometry:
@@ -101,12 +111,22 @@ class BridgeBackend:
             self._deadline = time.monotonic()
 
     def close(self) -> None:
-        """Stop every robot (zero setpoints, DISARM), then close links and emulators; safe to call twice."""
+        """Stop every robot (zero setpoints, DISARM); ESTOP HOST_EXIT any that do not confirm; safe to call twice.
+
+        A healthy robot ends disarmed, not e-stopped, so the next run connects without an operator; one that
+        still reports ARMED (or is silent) after STOP_CONFIRM_S gets the latched e-stop.
+        """
         if self._closed:
             return
         self._closed = True
-        for r in getattr(self, "robots", []):
+        robots = list(getattr(self, "robots", []))
+        for r in robots:
             r.stop()
+        deadline = time.monotonic() + STOP_CONFIRM_S
+        for r in robots:
+            if not r.link.wait_for(r.node, _disarmed, max(0.0, deadline - time.monotonic())):
+                log.warning("%s: node %d did not confirm DISARM; sending ESTOP (HOST_EXIT)", r.name, r.node)
+                r.link.send("ESTOP", r.node, Reason=choice("ESTOP", "Reason", "HOST_EXIT"))
         time.sleep(0.02)
         for link in self.links.values():
             link.close()

@@ -217,6 +217,7 @@ class HostLink:
             counter = (counter + 1) & 0xFF
 
     def _link_failed(self, exc: BaseException) -> None:
+        """Report the fault, make one best-effort broadcast ESTOP (LINK_LOST), then close the transport."""
         with self._lock:
             transport, self._transport = self._transport, None
             if transport is None:
@@ -224,6 +225,10 @@ class HostLink:
             self.bus_errors += 1
             self.fault = f"link error on {self.url}: {exc}"
         log.warning("%s", self.fault)
+        try:
+            transport.send(encode("ESTOP", 0, Reason=choice("ESTOP", "Reason", "LINK_LOST")))
+        except TransportError as again:
+            log.warning("ESTOP (LINK_LOST) on %s not sent: %s; the firmware watchdog stops the wheels", self.url, again)
         transport.close()
 
     def _reconnect(self) -> None:

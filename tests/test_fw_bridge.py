@@ -263,7 +263,10 @@ def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
         fault = r.read().fault
         r.command(Twist2D(0.2, 0, 0))
         state_after = emu.devices[0].firmware.state
-        disarms = [d for d in spy.drain() if d.name == "CONTROL" and d.signals["Action"] == 3]
+        on_wire = spy.drain()
+        disarms = [d for d in on_wire if d.name == "CONTROL" and d.signals["Action"] == 3]
+        estops = [d for d in on_wire if d.name == "ESTOP"]
+        faults_after = emu.devices[0].firmware.faults
         wheels_after = emu.devices[0].firmware.wheel_speeds
         r.clear_fault()
         time.sleep(0.1)
@@ -275,6 +278,10 @@ def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
     assert link.bus_errors >= 1 and link.reconnects == 1
     assert fault is not None and "link error" in fault, fault
     assert disarms, "after reconnecting the host sends DISARM (stop)"
+    assert [(d.node, d.signals["Reason"]) for d in estops] == [(0, choice("ESTOP", "Reason", "LINK_LOST"))], (
+        "one best-effort broadcast ESTOP (LINK_LOST) before the failed transport is closed"
+    )
+    assert faults_after & 2, "the node latched that e-stop"
     assert state_after != choice("STATUS", "State", "ARMED")
     assert max(abs(w) for w in wheels_after) < 0.5
     assert resumed.fault is None and resumed.twist.vx > 0.1, "the robot drives again only after clear_fault()"
@@ -359,6 +366,33 @@ def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
         backend_mod.BridgeBackend.close = real_close
     assert len(seen["sent"]) == 3 and all(sent > 20 for sent in seen["sent"])
     assert seen["states"] == [choice("STATUS", "State", "IDLE")] * 3, "every node got the stop and disarmed"
+
+
+def test_backend_close_disarms_and_estops_with_host_exit_a_node_that_stays_armed(tmp_path: Path) -> None:
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    bus = f"fwclose-{time.monotonic_ns()}"
+    p = tmp_path / "robots.yaml"
+    p.write_text("emulate: true\nrobots:\n" + "".join(
+        f"  - {{name: r{n}, transport: 'can:virtual:{bus}', node: {n}}}\n" for n in (1, 2, 3)))  # fmt: skip
+    backend = create(load_scenario("open-field"), robots=p)
+    fws = {d.node: d.firmware for d in backend.emulators[0].devices}
+    real_control = fws[2]._on_control
+
+    def ignores_disarm(frame: Frame, d, now: float) -> list[Frame]:
+        return [] if d.signals["Action"] == choice("CONTROL", "Action", "DISARM") else real_control(frame, d, now)
+
+    fws[2]._on_control = ignores_disarm
+    spy = Spy(f"can:virtual:{bus}")
+    try:
+        backend.close()
+        estops = [(d.node, d.signals["Reason"]) for d in spy.drain() if d.name == "ESTOP"]
+    finally:
+        spy.close()
+    assert estops == [(2, choice("ESTOP", "Reason", "HOST_EXIT"))], "only the node that stayed armed is e-stopped"
+    assert fws[2].state == choice("STATUS", "State", "ESTOP")
+    assert fws[1].state == fws[3].state == choice("STATUS", "State", "IDLE"), "healthy nodes end disarmed"
 
 
 def test_csmc_cli_forwards_the_robots_file(tmp_path: Path) -> None:
