@@ -57,7 +57,10 @@ class BridgeRobot:
         """Handshake (refusing a protocol mismatch), clear a stale TIMEOUT, arm; an e-stop is never cleared here."""
         self.version = self.link.handshake(self.node, timeout)
         if not self.link.wait_for(self.node, lambda v: v.status is not None, timeout):
-            raise TimeoutError(f"{self.name}: node {self.node} sends no STATUS")
+            raise TimeoutError(
+                f"{self.name}: node {self.node} answered FW_VERSION but sent no STATUS within {timeout:.1f} s;"
+                " expected STATUS every 10 ms (check the firmware's feedback task with `fwbridge monitor`)"
+            )
         faults = int(self._view.status["Faults"])
         if faults & 2:
             raise RuntimeError(

@@ -11,6 +11,17 @@ from pathlib import Path
 TRANSPORT_HELP = "transport URL: can:INTERFACE:CHANNEL (can:socketcan:can0, can:slcan:/dev/ttyACM0) or uart:PORT"
 
 
+def positive_speed(text: str) -> float:
+    """argparse type of `drive --speed`: the patterns divide by it, so it must be a finite number above 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a speed in m/s greater than 0, e.g. 0.2") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text}: expected a speed in m/s greater than 0, e.g. 0.2")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fwbridge", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -29,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("drive", help="drive a test pattern, or a twist from the keyboard")
     link(s)
     s.add_argument("--pattern", choices=["wheels", "square", "spin"], help="test pattern (default: keyboard)")
-    s.add_argument("--speed", type=float, default=0.2, help="m/s for patterns and keys (default 0.2)")
+    s.add_argument("--speed", type=positive_speed, default=0.2, help="m/s for patterns and keys, > 0 (default 0.2)")
     s.add_argument("--clear-faults", action="store_true", help="clear latched faults (TIMEOUT, ESTOP) first")
     s = sub.add_parser("record", help="record frames: python-can log by suffix for CAN, .fwlog for UART")
     link(s, node=False)

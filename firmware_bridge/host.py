@@ -177,7 +177,10 @@ class HostLink:
         op = choice("PARAM_REQ", "Op", "READ" if value is None else "WRITE")
         self.send("PARAM_REQ", node, Op=op, ParamId=spec.id, Value=0.0 if value is None else float(value))
         if not self.wait_for(node, lambda n: spec.id in n.params, timeout):
-            raise TimeoutError(f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s")
+            raise TimeoutError(
+                f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s; expected one answer per"
+                " PARAM_REQ. Check the node number and that the firmware runs (`fwbridge monitor`)"
+            )
         resp = v.params[spec.id]
         if resp["Result"] != 0:
             raise ValueError(

@@ -65,7 +65,9 @@ def load_image(path: Path) -> tuple[int, bytes]:
         raise ImageError(f"{path}: expected a .bin or .hex firmware file, got {path.suffix or 'no suffix'}")
     data = path.read_bytes()
     if not data:
-        raise ImageError(f"{path}: empty firmware file")
+        raise ImageError(
+            f"{path}: the firmware file is empty (0 bytes); expected a .bin image starting at 0x{FLASH_BASE:08X}"
+        )
     return FLASH_BASE, data
 
 
@@ -83,7 +85,10 @@ def _load_hex(path: Path) -> tuple[int, bytes]:
         except ValueError:
             raise ImageError(f"{path}:{n}: expected hexadecimal digits") from None
         if len(rec) < 5 or len(rec) != rec[0] + 5 or sum(rec) & 0xFF:
-            raise ImageError(f"{path}:{n}: bad record length or checksum")
+            raise ImageError(
+                f"{path}:{n}: bad record length or checksum; expected ':' + byte count + 2 address bytes + type +"
+                " that many data bytes + a checksum that makes all bytes sum to 0 mod 256"
+            )
         count, addr, kind, payload = rec[0], int.from_bytes(rec[1:3], "big"), rec[3], rec[4 : 4 + rec[0]]
         if kind == 0:
             for i in range(count):
@@ -95,6 +100,6 @@ def _load_hex(path: Path) -> tuple[int, bytes]:
         elif kind == 2:
             upper = int.from_bytes(payload, "big") << 4
     if not mem:
-        raise ImageError(f"{path}: no data records")
+        raise ImageError(f"{path}: no data records (type 00); expected an Intel HEX image with the firmware's bytes")
     start, end = min(mem), max(mem) + 1
     return start, bytes(mem.get(a, 0xFF) for a in range(start, end))

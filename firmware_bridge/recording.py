@@ -38,15 +38,22 @@ class FramedLogWriter:
 
 
 def read_fwlog(path: Path) -> Iterator[Frame]:
+    """The frames of a `.fwlog`; a damaged record is a ValueError naming it and the expected layout."""
     data = path.read_bytes()
     if not data.startswith(FWLOG_MAGIC):
         raise ValueError(f"{path}: not a framed UART log (expected it to start with {FWLOG_MAGIC!r})")
     from cobs import cobs
 
-    for block in data[len(FWLOG_MAGIC) :].split(b"\x00")[:-1]:
-        raw = cobs.decode(block)
+    layout = "expected COBS(timestamp f64 + id u16 + data + CRC16-CCITT), each ending in 0x00"
+    for n, block in enumerate(data[len(FWLOG_MAGIC) :].split(b"\x00")[:-1], start=1):
+        try:
+            raw = cobs.decode(block)
+        except cobs.DecodeError as exc:
+            raise ValueError(f"{path}: record {n} is not valid COBS ({exc}); {layout}") from None
+        if len(raw) < 12:
+            raise ValueError(f"{path}: record {n} has {len(raw)} bytes, expected at least 12; {layout}")
         if crc16(raw[:-2]) != int.from_bytes(raw[-2:], "big"):
-            raise ValueError(f"{path}: corrupt record (CRC mismatch)")
+            raise ValueError(f"{path}: record {n} is corrupt (CRC mismatch); {layout}")
         (ts,) = struct.unpack(">d", raw[:8])
         yield Frame(int.from_bytes(raw[8:10], "big"), raw[10:-2], ts)
 

@@ -14,7 +14,7 @@ from firmware_bridge.cli import main
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import UartPtyEmulator
 from firmware_bridge.image import build_image
-from firmware_bridge.protocol import decode
+from firmware_bridge.protocol import Frame, decode
 from firmware_bridge.recording import read_log
 
 
@@ -158,3 +158,44 @@ def test_info_writes_parameters_and_refuses_bad_ones(slcan_url: str, capsys: pyt
     assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS"]) == 1
     assert "expected NAME=NUMBER" in capsys.readouterr().err
     assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS=200"]) == 0
+
+
+def test_drive_speed_must_be_above_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    for speed in ("0", "-0.1", "nan", "fast"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["drive", "-t", "can:virtual:unused", "--pattern", "square", "--speed", speed])
+        assert exit_info.value.code == 2
+        assert "--speed" in (err := capsys.readouterr().err) and "expected a speed in m/s greater than 0" in err
+
+
+def test_damaged_fwlog_and_images_say_what_was_expected(tmp_path: Path) -> None:
+    from cobs import cobs
+
+    from firmware_bridge.image import ImageError, load_image
+    from firmware_bridge.recording import FWLOG_MAGIC, FramedLogWriter, read_fwlog
+
+    good = tmp_path / "good.fwlog"
+    writer = FramedLogWriter(good)
+    writer(Frame(0x41, bytes(8), 1.0))
+    writer.stop()
+    record = good.read_bytes()[len(FWLOG_MAGIC) :]
+    flipped = bytearray(cobs.decode(record[:-1]))
+    flipped[9] ^= 1
+    cases = {
+        b"\x05\x01\x00": r"record 1 is not valid COBS",
+        cobs.encode(b"\x01\x02\x03") + b"\x00": r"record 1 has 3 bytes, expected at least 12",
+        record + cobs.encode(bytes(flipped)) + b"\x00": r"record 2 is corrupt \(CRC mismatch\)",
+    }
+    for body, match in cases.items():
+        (tmp_path / "bad.fwlog").write_bytes(FWLOG_MAGIC + body)
+        with pytest.raises(ValueError, match=match + r".*expected COBS\(timestamp"):
+            list(read_fwlog(tmp_path / "bad.fwlog"))
+    (tmp_path / "empty.bin").write_bytes(b"")
+    with pytest.raises(ImageError, match=r"empty \(0 bytes\); expected a .bin image starting at 0x08000000"):
+        load_image(tmp_path / "empty.bin")
+    (tmp_path / "nodata.hex").write_text(":020000040800F2\n:00000001FF\n")
+    with pytest.raises(ImageError, match=r"no data records \(type 00\); expected an Intel HEX image"):
+        load_image(tmp_path / "nodata.hex")
+    (tmp_path / "short.hex").write_text(":0400000001020304FF\n")
+    with pytest.raises(ImageError, match=r"short.hex:1: bad record length or checksum; expected ':' \+ byte count"):
+        load_image(tmp_path / "short.hex")
