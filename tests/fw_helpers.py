@@ -10,7 +10,7 @@ import can
 
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import CanEmulator
-from firmware_bridge.protocol import decode
+from firmware_bridge.protocol import Frame, decode
 
 _ids = itertools.count()
 
@@ -37,11 +37,16 @@ class Spy:
     def __init__(self, url: str) -> None:
         self.bus = can.Bus(interface="virtual", channel=url.split(":", 2)[2])
 
+    def frames(self) -> list[Frame]:
+        """Every raw frame received so far, in order, decodable or not."""
+        out = []
+        while (m := self.bus.recv(0)) is not None:
+            out.append(Frame(m.arbitration_id, bytes(m.data), m.timestamp))
+        return out
+
     def drain(self) -> list:
         out = []
         while (m := self.bus.recv(0)) is not None:
-            from firmware_bridge.protocol import Frame
-
             try:
                 out.append(decode(Frame(m.arbitration_id, bytes(m.data))))
             except ValueError:

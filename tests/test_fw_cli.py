@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import itertools
+import math
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
+from fw_helpers import Spy, bus_name, emulated_bus
 
 from firmware_bridge.busload import bus_load, frame_bits
 from firmware_bridge.cli import main
 from firmware_bridge.emulator.device import Device
-from firmware_bridge.emulator.links import UartPtyEmulator
+from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
 from firmware_bridge.image import build_image
 from firmware_bridge.protocol import Frame, decode
 from firmware_bridge.recording import read_log
@@ -58,13 +62,118 @@ def test_drive_wheel_pattern(slcan_url: str, capsys: pytest.CaptureFixture[str])
     assert out.count("for 1.0 s") == 4 and "fault=None" in out
 
 
+def drive_and_watch(args: list[str]) -> tuple[list[tuple[float, ...]], list]:
+    """Run `fwbridge drive` against an in-process emulator; (ground-truth poses, decoded bus traffic)."""
+    with emulated_bus((1,), tag="drive") as (url, emu):
+        spy = Spy(url)
+        plant = emu.devices[0].firmware.plant
+        poses: list[tuple[float, ...]] = []
+        done = threading.Event()
+
+        def sample() -> None:
+            while not done.wait(0.02):
+                poses.append(plant.pose)
+
+        sampler = threading.Thread(target=sample)
+        sampler.start()
+        try:
+            assert main(["drive", "-t", url, "-n", "1", *args]) == 0
+        finally:
+            done.set()
+            sampler.join()
+        traffic = spy.drain()
+        spy.close()
+    return poses, traffic
+
+
+def test_drive_wheels_turns_each_wheel_forward_in_order() -> None:
+    _, traffic = drive_and_watch(["--pattern", "wheels", "--speed", "0.2"])
+    turning = []
+    for d in traffic:
+        if d.name == "WHEEL_VEL":
+            fast = [w for w in ("FL", "FR", "RL", "RR") if d.signals[f"Vel{w}"] > 3.0]
+            assert len(fast) <= 1, f"more than one wheel turning at once: {d.signals}"
+            assert min(d.signals.values()) > -0.5, f"a wheel turned backwards: {d.signals}"
+            if fast and (not turning or turning[-1] != fast[0]):
+                turning.append(fast[0])
+    assert turning == ["FL", "FR", "RL", "RR"]
+
+
+def test_drive_square_visits_the_corners_in_order_and_closes() -> None:
+    poses, _ = drive_and_watch(["--pattern", "square", "--speed", "0.7"])
+    corners = ((1, 0), (1, 1), (0, 1))
+
+    def first_near(corner: tuple[int, int], after: int) -> int:
+        return next(i for i, p in enumerate(poses) if i > after and math.dist(p[:2], corner) < 0.2)
+
+    visits = [-1]
+    for c in corners:
+        visits.append(first_near(c, visits[-1]))
+    assert visits[1] < visits[2] < visits[3]
+    x, y, theta = poses[-1]
+    assert math.hypot(x, y) < 0.15 and abs(theta) < 0.1, f"square did not close: {poses[-1]}"
+
+
+def test_drive_spin_turns_left_then_back_on_the_spot() -> None:
+    poses, _ = drive_and_watch(["--pattern", "spin", "--speed", "0.3"])
+    yaw = [0.0]
+    for (_, _, a), (_, _, b) in itertools.pairwise(poses):
+        yaw.append(yaw[-1] + math.remainder(b - a, math.tau))
+    peak = max(range(len(yaw)), key=yaw.__getitem__)
+    assert yaw[peak] == pytest.approx(0.6 * 3.0, abs=0.3), "3 s at 2 x 0.3 rad/s counter-clockwise"
+    assert 0.3 < peak / len(yaw) < 0.7 and abs(yaw[-1]) < 0.3, "then as far clockwise"
+    assert max(math.hypot(x, y) for x, y, _ in poses) < 0.05, "on the spot"
+
+
 def test_record_and_replay_a_can_log(slcan_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "bus.asc"
     assert main(["record", "-t", slcan_url, str(log), "--duration", "0.5"]) == 0
     frames = list(read_log(log))
     assert len(frames) > 150 and {decode(f).name for f in frames} >= {"STATUS", "IMU"}
-    assert main(["replay", "-t", slcan_url, str(log), "--speed", "0"]) == 0
+    url = f"can:virtual:{bus_name('replay')}"
+    spy = Spy(url)
+    assert main(["replay", "-t", url, str(log), "--speed", "0"]) == 0
+    received = spy.frames()
+    spy.close()
     assert f"replayed {len(frames)} frames" in capsys.readouterr().out
+    assert [(f.arbitration_id, f.data) for f in received] == [(f.arbitration_id, f.data) for f in frames]
+
+
+def test_replay_of_a_fwlog_keeps_frames_and_spacing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from firmware_bridge.recording import FramedLogWriter
+
+    log = tmp_path / "u.fwlog"
+    writer = FramedLogWriter(log)
+    sent = [Frame(0x41 + (i % 3), bytes([i]) * (i % 9), 100.0 + 0.05 * i) for i in range(8)]
+    for f in sent:
+        writer(f)
+    writer.stop()
+    url = f"can:virtual:{bus_name('fwreplay')}"
+    spy = Spy(url)
+    assert main(["replay", "-t", url, str(log), "--speed", "2"]) == 0
+    received = spy.frames()
+    spy.close()
+    assert "replayed 8 frames" in capsys.readouterr().out
+    assert [(f.arbitration_id, f.data) for f in received] == [(f.arbitration_id, f.data) for f in sent]
+    span = received[-1].timestamp - received[0].timestamp
+    assert 0.15 <= span < 0.6, f"0.35 s of log at speed 2 should take about 0.175 s, took {span:.3f} s"
+
+
+def test_flash_over_can_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fw = tmp_path / "fw.bin"
+    fw.write_bytes(build_image((4, 2, 0), size=2200))
+    with emulated_bus((3,), tag="cliflash") as (url, emu):
+        assert main(["flash", "--can", url.removeprefix("can:"), str(fw), "--node", "3"]) == 0
+        assert "verified; node 3 runs firmware 4.2.0" in capsys.readouterr().out
+        assert emu.devices[0].flash.read(0x08000000, 2200) == fw.read_bytes()
+        bystander = CanEmulator([Device(5, "can", time.monotonic())], url)
+        bystander.start()
+        try:
+            assert main(["flash", "--can", url, str(fw), "--node", "3"]) == 1
+        finally:
+            bystander.stop()
+    err = capsys.readouterr().err
+    assert "refusing to flash node 3" in err and "node 5 (STATUS" in err and "--bootloader-bus" in err
 
 
 def test_uart_record_is_a_framed_log_and_flash_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
