@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from csmc.kinematics import MecanumGeometry
+from csmc.robot_description import load_geometry
 from csmc.scenario import Scenario
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.emulator.device import Device
@@ -31,11 +32,7 @@ def _disarmed(view: NodeView) -> bool:
 
 
 def default_geometry() -> MecanumGeometry:
-    """The wheel geometry from the URDF when csmc.robot_description exists, else MecanumGeometry defaults."""
-    try:
-        from csmc.robot_description import load_geometry  # type: ignore[import-not-found]
-    except ImportError:
-        return MecanumGeometry()
+    """The wheel geometry from the robot's URDF: the same source of truth as the simulation."""
     return load_geometry()
 
 

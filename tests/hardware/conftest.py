@@ -33,12 +33,12 @@ def _emulator(kind: str, node: int) -> tuple[str, EmulatorLink]:
     now = time.monotonic()
     if kind == "virtual":
         url = f"can:virtual:hw-suite-{time.monotonic_ns()}"
-        return url, CanEmulator([Device(node, "can", now)], url)
+        return url, CanEmulator([Device(node, "can", now, geometry=default_geometry())], url)
     if kind == "slcan":
-        emu = SlcanPtyEmulator([Device(node, "can", now)])
+        emu = SlcanPtyEmulator([Device(node, "can", now, geometry=default_geometry())])
         return f"can:slcan:{emu.path}?sleep_after_open=0", emu
     if kind == "uart":
-        emu = UartPtyEmulator(Device(node, "uart", now))
+        emu = UartPtyEmulator(Device(node, "uart", now, geometry=default_geometry()))
         return f"uart:{emu.path}", emu
     raise pytest.UsageError(f"--bridge emulator:{kind}: expected emulator:virtual, emulator:slcan or emulator:uart")
 
