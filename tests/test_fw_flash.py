@@ -20,12 +20,12 @@ from firmware_bridge.emulator.an3155 import ACK, NACK, An3155
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.flash import FlashMemory
 from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
-from firmware_bridge.flash import FlashError
+from firmware_bridge.flash import FlashError, request_bootloader
 from firmware_bridge.flash.can import An3154Host, flash_can
 from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
 from firmware_bridge.image import FLASH_BASE, ImageError, build_image, load_image
 from firmware_bridge.protocol import Frame
-from firmware_bridge.transport import Transport
+from firmware_bridge.transport import Transport, open_transport
 
 IMAGE = build_image((2, 5, 7), size=3000)
 
@@ -81,6 +81,20 @@ def test_can_flash_refuses_when_a_node_appears_with_the_target_in_its_bootloader
             flash_can(url, FLASH_BASE, IMAGE, 2, bootloader_url=url)
         assert emu.devices[0].mode == "bootloader" and emu.devices[0].flash.read(FLASH_BASE, 4) != b"\xff" * 4
         assert by.firmware.state.name == "IDLE" and int(by.firmware.faults) == 0
+
+
+def test_why_the_flasher_refuses_bootloader_replies_latch_a_bystanders_estop() -> None:
+    """The hazard behind the refusal: AN3154's Get reply on id 0x000 is, to the application, a broadcast ESTOP."""
+    with emulated_bus((2,)) as (url, emu), bystander(url, 1) as by, open_transport(url) as raw:
+        request_bootloader(raw, 2)
+        deadline = time.monotonic() + 1.0
+        while emu.devices[0].mode != "bootloader" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert by.firmware.state.name == "IDLE"
+        raw.send(Frame(0x79, b""))  # sync, then Get: what a flasher that ignored the bystander would send
+        raw.send(Frame(0x00, b""))
+        time.sleep(0.05)
+        assert by.firmware.state.name == "ESTOP" and int(by.firmware.faults) & 2
 
 
 class ScriptedBus(Transport):

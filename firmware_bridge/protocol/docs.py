@@ -209,6 +209,8 @@ transfer, and refuses with the senders it heard.
    CAN receive path, so a flood of frames cannot starve it.
 6. Embed the descriptor (*Flashing*) with this document's protocol hash, and check the whole
    contract with `pytest tests/hardware --bridge can:socketcan:can0 --node N` (see docs/bridge.md).
+7. Flash over CAN with the node alone on its bus (*Flashing*): the ROM bootloader's ids are this
+   protocol's too, and an e-stop heard during someone else's flashing is still an e-stop.
 
 ## Protocol hash
 
