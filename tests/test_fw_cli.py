@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 import subprocess
 import sys
 import threading
@@ -173,7 +174,7 @@ def test_flash_over_can_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFi
         finally:
             bystander.stop()
     err = capsys.readouterr().err
-    assert "refusing to flash node 3" in err and "node 5 (STATUS" in err and "--bootloader-bus" in err
+    assert "refusing to flash node 3" in err and re.search(r"node 5 \([^)]*STATUS", err) and "--bootloader-bus" in err
 
 
 def test_uart_record_is_a_framed_log_and_flash_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
@@ -66,7 +66,9 @@ def bystander(url: str, node: int) -> Iterator[Device]:
 @pytest.mark.parametrize("other", [1, 3, 9])
 def test_can_flash_refuses_while_another_node_is_on_the_bus(other: int) -> None:
     with emulated_bus((2,)) as (url, emu), bystander(url, other) as by:
-        with pytest.raises(FlashError, match=rf"refusing to flash node 2.*node {other} \(STATUS.*--bootloader-bus"):
+        with pytest.raises(
+            FlashError, match=rf"refusing to flash node 2.*node {other} \([^)]*STATUS.*--bootloader-bus"
+        ):
             flash_can(url, FLASH_BASE, IMAGE, 2)
         target = emu.devices[0]
         assert target.mode == "app" and target.firmware.fw_version == (1, 0, 0), "refused before ENTER_BOOTLOADER"
@@ -83,9 +85,16 @@ def test_can_flash_refuses_when_a_node_appears_with_the_target_in_its_bootloader
         assert by.firmware.state.name == "IDLE" and int(by.firmware.faults) == 0
 
 
-def test_why_the_flasher_refuses_bootloader_replies_latch_a_bystanders_estop() -> None:
-    """The hazard behind the refusal: AN3154's Get reply on id 0x000 is, to the application, a broadcast ESTOP."""
-    with emulated_bus((2,)) as (url, emu), bystander(url, 1) as by, open_transport(url) as raw:
+@pytest.mark.parametrize("same_link", [False, True])
+def test_why_the_flasher_refuses_bootloader_replies_latch_a_bystanders_estop(same_link: bool) -> None:
+    """The hazard behind the refusal: AN3154's Get reply on id 0x000 is, to the application, a broadcast ESTOP.
+
+    Devices on one emulator link share a bus too, so the bystander may also sit beside the target.
+    """
+    with ExitStack() as stack:
+        url, emu = stack.enter_context(emulated_bus((2, 1) if same_link else (2,)))
+        by = emu.devices[1] if same_link else stack.enter_context(bystander(url, 1))
+        raw = stack.enter_context(open_transport(url))
         request_bootloader(raw, 2)
         deadline = time.monotonic() + 1.0
         while emu.devices[0].mode != "bootloader" and time.monotonic() < deadline:
@@ -95,6 +104,13 @@ def test_why_the_flasher_refuses_bootloader_replies_latch_a_bystanders_estop() -
         raw.send(Frame(0x00, b""))
         time.sleep(0.05)
         assert by.firmware.state.name == "ESTOP" and int(by.firmware.faults) & 2
+
+
+def test_can_flash_refuses_a_node_beside_the_target_on_one_emulator_link() -> None:
+    with emulated_bus((2, 1)) as (url, emu):
+        with pytest.raises(FlashError, match=r"refusing to flash node 2.*node 1 \([^)]*STATUS"):
+            flash_can(url, FLASH_BASE, IMAGE, 2)
+        assert [d.firmware.state.name for d in emu.devices] == ["IDLE", "IDLE"]
 
 
 class ScriptedBus(Transport):

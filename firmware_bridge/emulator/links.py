@@ -55,11 +55,29 @@ class EmulatorLink(ABC, threading.Thread):
                 if now >= next_tick:
                     next_tick = max(next_tick + PHYSICS_DT, now - 0.05)
                     for d in self.devices:
-                        self._send(d.poll(now))
+                        self._emit(d, d.poll(now))
         except BaseException as exc:  # noqa: BLE001 - reported to whoever owns the thread
             self.error = exc
         finally:
             self._close()
+
+    def _emit(self, source: Device, frames: list[Frame]) -> None:
+        """Put a device's frames on the wire; a link with several devices is one CAN bus, so they hear them too.
+
+        No cycle is possible: the application answers only HOST ids and the ROM bootloader only its command
+        ids, and the bootloader's replies to application frames land on ids the application does not take.
+        """
+        if len(self.devices) == 1:
+            self._send(frames)
+            return
+        pending = [(source, f) for f in frames]
+        while pending:
+            src, f = pending.pop(0)
+            self._send([f])
+            now = self.clock()
+            for d in self.devices:
+                if d is not src:
+                    pending.extend((d, reply) for reply in d.on_frame(f, now))
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the thread and release the wire (also when the thread never started)."""
@@ -96,7 +114,7 @@ class CanEmulator(EmulatorLink):
         while frame is not None:
             now = self.clock()
             for d in self.devices:
-                self._send(d.on_frame(frame, now))
+                self._emit(d, d.on_frame(frame, now))
             frame = self.transport.recv(0)
 
     def _send(self, frames: list[Frame]) -> None:
@@ -188,7 +206,7 @@ class SlcanPtyEmulator(EmulatorLink):
         now = self.clock()
         for f in frames:
             for d in self.devices:
-                self._send(d.on_frame(f, now))
+                self._emit(d, d.on_frame(f, now))
 
     def _send(self, frames: list[Frame]) -> None:
         if frames and self.adapter.open:
