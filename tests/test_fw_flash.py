@@ -24,7 +24,7 @@ from firmware_bridge.flash import FlashError, request_bootloader
 from firmware_bridge.flash.can import An3154Host, flash_can
 from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
 from firmware_bridge.image import FLASH_BASE, ImageError, build_image, load_image
-from firmware_bridge.protocol import Frame
+from firmware_bridge.protocol import Frame, choice, encode
 from firmware_bridge.transport import Transport, open_transport
 
 IMAGE = build_image((2, 5, 7), size=3000)
@@ -111,6 +111,18 @@ def test_can_flash_refuses_a_node_beside_the_target_on_one_emulator_link() -> No
         with pytest.raises(FlashError, match=r"refusing to flash node 2.*node 1 \([^)]*STATUS"):
             flash_can(url, FLASH_BASE, IMAGE, 2)
         assert [d.firmware.state.name for d in emu.devices] == ["IDLE", "IDLE"]
+
+
+def test_can_flash_names_a_target_that_refused_to_enter_its_bootloader() -> None:
+    with emulated_bus((2,)) as (url, emu):
+        with open_transport(url) as raw:
+            raw.send(encode("CONTROL", 2, Action=choice("CONTROL", "Action", "ARM")))
+        deadline = time.monotonic() + 1.0
+        while emu.devices[0].firmware.state.name != "ARMED" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with pytest.raises(FlashError, match=r"node 2 still runs its application .*ENTER_BOOTLOADER.*DISARM"):
+            flash_can(url, FLASH_BASE, IMAGE, 2)
+        assert emu.devices[0].mode == "app" and emu.devices[0].firmware.fw_version == (1, 0, 0)
 
 
 class ScriptedBus(Transport):
