@@ -29,25 +29,23 @@ SETTLE_S = 0.1
 """Time the target gets to reset into its ROM bootloader after ENTER_BOOTLOADER."""
 
 
-def sender(frame: Frame) -> str:
-    """Who sent a frame, as the wheel protocol's id plan reads it (node and message, or another host)."""
+def sender(frame: Frame) -> tuple[str, str]:
+    """(who, what) of a frame as the wheel protocol's id plan reads it: a node or another host, and the message."""
     try:
         d = decode(frame)
     except ProtocolError:
-        return f"an unknown sender (id 0x{frame.arbitration_id:03X}, {len(frame.data)} bytes)"
+        return "an unknown sender", f"id 0x{frame.arbitration_id:03X}, {len(frame.data)} bytes"
     if database().get_message_by_name(d.name).senders == ["HOST"]:
-        return f"another host program ({d.name})"
-    return f"node {d.node} ({d.name})"
+        return "another host program", d.name
+    return f"node {d.node}", d.name
 
 
-def cross_talk(seen: list[str], node: int, when: str, in_bootloader: bool = True) -> FlashError:
+def cross_talk(seen: list[tuple[str, str]], node: int, when: str, in_bootloader: bool = True) -> FlashError:
     """The refusal when other traffic shares the bootloader bus: AN3154's ids are the application's too."""
     by_sender: dict[str, list[str]] = {}
-    for s in seen:
-        who, _, what = s.partition(" (")
-        by_sender.setdefault(who, [])
-        if what.rstrip(")") not in by_sender[who]:
-            by_sender[who].append(what.rstrip(")"))
+    for who, what in seen:
+        if what not in by_sender.setdefault(who, []):
+            by_sender[who].append(what)
     who = ", ".join(f"{w} ({', '.join(m)})" for w, m in by_sender.items())
     return FlashError(
         f"refusing to flash node {node} over CAN: {when} the bus carried traffic from {who}. The ROM bootloader's"
@@ -66,22 +64,22 @@ def expect_quiet(bus: Transport, node: int, listen: float, target_ok: float, whe
     """
     in_bootloader = math.isfinite(target_ok)
     start = time.monotonic()
-    seen: list[str] = []
+    seen: list[tuple[str, str]] = []
     while (left := start + listen - time.monotonic()) > 0:
         f = bus.recv(left)
         if f is None:
             continue
-        who = sender(f)
-        if who.startswith(f"node {node} ("):
+        who, what = sender(f)
+        if who == f"node {node}":
             if time.monotonic() - start < target_ok:
                 continue
             if in_bootloader:
                 raise FlashError(
-                    f"node {node} still runs its application {SETTLE_S:g} s after ENTER_BOOTLOADER ({who} seen):"
+                    f"node {node} still runs its application {SETTLE_S:g} s after ENTER_BOOTLOADER ({what} seen):"
                     " it refuses while ARMED or when the magic is wrong. Stop whatever drives it (DISARM), check"
                     " `fwbridge monitor` for its ERROR, and flash again"
                 )
-        seen.append(who)
+        seen.append((who, what))
     if seen:
         raise cross_talk(seen, node, when, in_bootloader)
 
