@@ -177,7 +177,10 @@ class HostLink:
         op = choice("PARAM_REQ", "Op", "READ" if value is None else "WRITE")
         self.send("PARAM_REQ", node, Op=op, ParamId=spec.id, Value=0.0 if value is None else float(value))
         if not self.wait_for(node, lambda n: spec.id in n.params, timeout):
-            raise TimeoutError(f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s")
+            raise TimeoutError(
+                f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s; expected one answer per"
+                " PARAM_REQ. Check the node number and that the firmware runs (`fwbridge monitor`)"
+            )
         resp = v.params[spec.id]
         if resp["Result"] != 0:
             raise ValueError(
@@ -217,6 +220,7 @@ class HostLink:
             counter = (counter + 1) & 0xFF
 
     def _link_failed(self, exc: BaseException) -> None:
+        """Report the fault, make one best-effort broadcast ESTOP (LINK_LOST), then close the transport."""
         with self._lock:
             transport, self._transport = self._transport, None
             if transport is None:
@@ -224,6 +228,10 @@ class HostLink:
             self.bus_errors += 1
             self.fault = f"link error on {self.url}: {exc}"
         log.warning("%s", self.fault)
+        try:
+            transport.send(encode("ESTOP", 0, Reason=choice("ESTOP", "Reason", "LINK_LOST")))
+        except TransportError as again:
+            log.warning("ESTOP (LINK_LOST) on %s not sent: %s; the firmware watchdog stops the wheels", self.url, again)
         transport.close()
 
     def _reconnect(self) -> None:
