@@ -87,14 +87,21 @@ class An3155:
             return None
         return int.from_bytes(raw[:4], "big")
 
-    def _read(self) -> _Session:
+    def _flash_address(self) -> _Session:
+        """An address frame that must point into flash: ACK it, or NACK and give None."""
         address = yield from self._address()
         if address is None:
-            return
+            return None
         if not self.flash.contains(address):
             self._reply(NACK)
-            return
+            return None
         self._reply(ACK)
+        return address
+
+    def _read(self) -> _Session:
+        address = yield from self._flash_address()
+        if address is None:
+            return
         n = yield 2
         if n[0] ^ n[1] != 0xFF or not self.flash.contains(address, n[0] + 1):
             self._reply(NACK)
@@ -109,13 +116,9 @@ class An3155:
         self.go_to(address)
 
     def _write(self) -> _Session:
-        address = yield from self._address()
+        address = yield from self._flash_address()
         if address is None:
             return
-        if not self.flash.contains(address):
-            self._reply(NACK)
-            return
-        self._reply(ACK)
         n = (yield 1)[0]
         data = yield n + 1
         checksum = (yield 1)[0]
