@@ -95,10 +95,7 @@ def run(
         spec.max_wheel_speed,
         getattr(world, "geometry", MecanumGeometry()),
     )
-    gains = dict(scenario.gains.get(scenario.controller, {}))
-    if "c" in gains:
-        gains["c"] = tuple(gains["c"])
-    controllers = make_controllers(scenario.controller, topology, limits, dt, gains)
+    controllers = make_controllers(scenario.controller, topology, limits, dt, scenario.gains.get(scenario.controller))
     comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
     lidar_offset = getattr(world, "lidar_offset", Pose2D())
     leader = VirtualLeader(scenario, formation, path, lidar_offset)
@@ -106,12 +103,12 @@ def run(
     apf_config = RepulsionConfig(body_radius=spec.footprint_radius, sensor_offset=lidar_offset)
     follower_apf = [RepulsionCache(apf_config) for _ in range(formation.n)]
     robots = list(world.robots)
-    if len(robots) != formation.n:
-        raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
     log = RunLog()
     ticks = int(math.ceil(scenario.duration * scenario.rates.control - 1e-9))
     success = False
     try:
+        if len(robots) != formation.n:
+            raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
         for k in range(ticks):
             t = k * dt
             states = [r.read() for r in robots]

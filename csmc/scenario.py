@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -11,6 +12,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from csmc.controllers import CONTROLLERS
 from csmc.formation import SHAPES, Formation, FormationError, make_shape
 from csmc.graph import Topology, TopologyError, build_topology
 from csmc.types import LeaderState, Pose2D, Twist2D
@@ -202,6 +204,18 @@ class Scenario(_Strict):
             self.build_topology(formation.n)
         except TopologyError as exc:
             raise ValueError(f"topology: {exc}") from None
+        for name, values in self.gains.items():
+            gains_cls = CONTROLLERS[name][1]
+            known = [f.name for f in fields(gains_cls)]
+            unknown = sorted(set(values) - set(known))
+            if unknown:
+                raise ValueError(
+                    f"gains.{name}: unknown gain(s) {', '.join(unknown)}; expected any of {', '.join(known)}"
+                )
+            try:
+                gains_cls(**values)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"gains.{name}: {exc}") from None
         if self.map is not None:
             (x0, y0), (x1, y1) = self.map.bounds
             pts = [

@@ -58,6 +58,8 @@ seed: 0
         ({"leader": {"start": [0, 0, 0]}}, r"leader: .*expected leader.goal or leader.waypoints"),
         ({"rates": {"control": 500}}, r"rates: .*control"),
         ({"topology": {"adjacency": [[0, 0, 0], [0, 0, 0], [0, 0, 0]], "leader": [1, 0, 1]}}, r"spanning tree"),
+        ({"gains": {"csmc": {"kk": 1}}}, r"gains.csmc: unknown gain\(s\) kk; expected any of c, k, delta"),
+        ({"gains": {"smc": {"k": -1}}}, r"gains.smc: gains.k: expected a positive number"),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path, patch, expect):
@@ -96,3 +98,11 @@ def test_start_poses_seeded():
     assert a == b and a != c
     exact = parse_scenario(BASE).follower_starts()
     assert exact[0].x == pytest.approx(0.6) and exact[0].y == pytest.approx(0.0)
+
+
+def test_gains_from_yaml_lists_become_the_controllers_gains():
+    from csmc.runner import run
+
+    s = parse_scenario({**BASE, "gains": {"csmc": {"c": [0.4, 0.4, 0.6], "k": 0.08}}, "duration": 0.1})
+    ctrl = run(s, "kinematic").controllers[0]
+    assert ctrl.gains.c == (0.4, 0.4, 0.6) and ctrl.gains.k == 0.08

@@ -26,6 +26,7 @@ class SlidingModeGains:
     i_max: float = 0.1
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "c", tuple(self.c))  # YAML gives a list
         if len(self.c) != 3 or min(self.c) <= 0:
             raise ValueError(f"gains.c: expected three positive weights (c_x, c_y, c_theta), got {self.c}")
         for key in ("k", "delta", "i_max"):
