@@ -50,7 +50,7 @@ class KinematicBackend:
 
     The lag is integrated exactly over each step; the pose moves by the SE(2) exponential of
     the step's mean twist. Odometry integrates the achieved twist plus seeded noise. In a world
-    with obstacles each robot gets an ideal 2D LiDAR at rates.lidar (ray-marched on the map,
+    with obstacles each robot gets an ideal 2D LiDAR at rates.lidar (exact ray casts on the map,
     the other robots as discs, seeded Gaussian range noise); `lidar=False` turns it off.
     Same seed, same trajectory.
     """

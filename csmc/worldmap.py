@@ -78,22 +78,33 @@ class WorldMap:
         out.discs = np.vstack((self.discs, extra))
         return out
 
-    def raycast(
-        self, origin: tuple[float, float], angles: np.ndarray, max_range: float, tol: float = 1e-4
-    ) -> np.ndarray:
-        """Ranges along world-frame beam angles by sphere tracing the signed distance; +inf without a hit."""
+    def raycast(self, origin: tuple[float, float], angles: np.ndarray, max_range: float) -> np.ndarray:
+        """Ranges along world-frame beam angles, exact: slabs for rectangles, the quadratic for discs; +inf, no hit."""
         a = np.asarray(angles, dtype=float)
-        u = np.column_stack((np.cos(a), np.sin(a)))
-        t, hit = np.zeros(len(a)), np.zeros(len(a), dtype=bool)
-        o = np.asarray(origin, dtype=float)
-        for _ in range(100):
-            act = ~hit & (t < max_range)
-            if not act.any():
-                break
-            d = self.distance(o + t[act, None] * u[act])
-            t[act] += d
-            hit[np.flatnonzero(act)[d < tol]] = True
-        return np.where(hit & (t <= max_range), t, np.inf)
+        ux, uy = np.cos(a)[:, None], np.sin(a)[:, None]
+        ox, oy = float(origin[0]), float(origin[1])
+        best = np.full(len(a), np.inf)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # beams parallel to a slab give inf
+            if len(self.rects):
+                cx, cy, hx, hy, yaw = (self.rects[:, k] for k in range(5))
+                c, s = np.cos(yaw), np.sin(yaw)
+                px, py = c * (ox - cx) + s * (oy - cy), -s * (ox - cx) + c * (oy - cy)  # origin, box frame
+                vx, vy = c * ux + s * uy, -s * ux + c * uy  # beam directions, box frame
+                t1, t2 = (-hx - px) / vx, (hx - px) / vx
+                t3, t4 = (-hy - py) / vy, (hy - py) / vy
+                t_in = np.maximum(np.fmin(t1, t2), np.fmin(t3, t4))
+                t_out = np.minimum(np.fmax(t1, t2), np.fmax(t3, t4))
+                t = np.where((t_out >= np.maximum(t_in, 0.0)), np.maximum(t_in, 0.0), np.inf)
+                best = np.minimum(best, np.nan_to_num(t, nan=np.inf).min(axis=1))
+            if len(self.discs):
+                dx, dy, r = ox - self.discs[:, 0], oy - self.discs[:, 1], self.discs[:, 2]
+                b = ux * dx + uy * dy
+                disc = b * b - (dx * dx + dy * dy - r * r)
+                root = np.sqrt(disc)
+                t_in, t_out = -b - root, -b + root
+                t = np.where((disc >= 0) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf)
+                best = np.minimum(best, np.nan_to_num(t, nan=np.inf).min(axis=1))
+        return np.where(best <= max_range, best, np.inf)
 
 
 def synthetic_scan(

@@ -243,3 +243,29 @@ def test_moving_the_whole_world_rigidly_leaves_the_fused_scan_unchanged(world, t
     a = fuse_scans(scans, poses, leader, 1.0)
     b = fuse_scans(scans, [move(p) for p in poses], move(leader), 1.0)
     assert np.allclose(a.scan.ranges, b.scan.ranges, rtol=0, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(-math.pi, math.pi))
+def test_raycast_hits_lie_on_surfaces_with_free_space_before_them(x, y, heading):
+    """Independent of the ray caster: the signed distance is 0 at each hit and positive along the beam."""
+    spec = {
+        "bounds": [[-5, -5], [5, 5]],
+        "walls": [{"from": [-3, 2.5], "to": [3, 2.5]}],
+        "boxes": [{"center": [2.5, -1.0], "size": [0.6, 0.4], "yaw": 30}],
+        "cylinders": [{"center": [-2.5, -1.5], "radius": 0.4}],
+    }
+    world = WorldMap(MapSpec.model_validate(spec))
+    if world.distance(np.array([x, y])) <= 0.01:
+        return
+    scan = synthetic_scan(world, Pose2D(x, y, heading), range_max=8.0)
+    a = scan.angles + heading
+    u = np.column_stack((np.cos(a), np.sin(a)))
+    hit = np.isfinite(scan.ranges)
+    assert hit.any()
+    ends = np.array([x, y]) + scan.ranges[hit, None] * u[hit]
+    np.testing.assert_allclose(world.distance(ends), 0.0, atol=1e-9)
+    for f in (0.25, 0.5, 0.9, 0.99):
+        assert np.all(world.distance(np.array([x, y]) + f * scan.ranges[hit, None] * u[hit]) > 0)
+    far = np.array([x, y]) + 7.9 * u[~hit]
+    assert np.all(world.distance(np.linspace(np.array([x, y]), far, 40, axis=0).reshape(-1, 2)) > 0)
