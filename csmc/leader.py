@@ -119,7 +119,7 @@ def leader_path(scenario: Scenario) -> list[tuple[float, float]]:
     Planning runs before anything moves, so an unreachable goal is an error before the run starts.
     """
     if scenario.leader.waypoints or scenario.map is None:
-        return scenario.leader_path()
+        return scenario.given_path()
     return plan_for_scenario(scenario)
 
 

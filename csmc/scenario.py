@@ -246,7 +246,7 @@ class Scenario(_Strict):
         x, y, yaw = self.leader.start
         return Pose2D(x, y, math.radians(yaw))
 
-    def leader_path(self) -> list[tuple[float, float]]:
+    def given_path(self) -> list[tuple[float, float]]:
         """The leader's polyline: the start, then the waypoints or, without them, the goal."""
         start = (self.leader.start[0], self.leader.start[1])
         rest = list(self.leader.waypoints) if self.leader.waypoints else [self.leader.goal]

@@ -215,3 +215,23 @@ def test_csmc_integral_stays_within_its_bound():
     seen = np.abs(np.array(seen))
     assert seen.max() <= 0.02 + 1e-15
     assert seen.max() == pytest.approx(0.02)  # the bound was reached, so the clamp was exercised
+
+
+def test_flocking_beta_agents_push_away_from_scan_returns_within_d_beta():
+    from csmc.types import LaserScan
+
+    topo = build_topology("complete", 3)
+    formation = Formation(make_shape("triangle"))
+    leader = LeaderState(0.0, Pose2D(), Twist2D())
+    desired = formation.desired(leader, 0.0)
+
+    def first_command(obstacle_range):
+        ranges = np.full(360, np.inf)
+        ranges[180] = obstacle_range  # beam 180 points straight ahead (angle 0)
+        scan = LaserScan(0.0, "lidar", -math.pi, 2 * math.pi / 360, 0.05, 8.0, ranges)
+        states = [RobotState(f"r{i}", 0.0, q, Twist2D(), scan if i == 0 else None) for i, (q, _) in enumerate(desired)]
+        ctrls = make_controllers("flocking", topo, LIMITS, DT)
+        return _tick(ctrls, topo, states, leader, formation)[0][0]
+
+    assert first_command(0.3).vx < -1e-3  # an obstacle 0.3 m ahead pushes the follower back
+    assert first_command(0.8) == first_command(math.inf)  # beyond d_beta = 0.5 m it does nothing

@@ -39,9 +39,9 @@ class FlockingGains:
     k_theta: float = 2.0
 
 
-def sigma_norm(z: float, eps: float) -> float:
-    """||z||_sigma = (sqrt(1 + eps z^2) - 1) / eps, differentiable everywhere."""
-    return (math.sqrt(1.0 + eps * z * z) - 1.0) / eps
+def sigma_norm(z, eps: float):
+    """||z||_sigma = (sqrt(1 + eps z^2) - 1) / eps, differentiable everywhere; floats or arrays."""
+    return ((1.0 + eps * z * z) ** 0.5 - 1.0) / eps
 
 
 def bump(z: float, h: float) -> float:
@@ -53,8 +53,9 @@ def bump(z: float, h: float) -> float:
     return 0.0
 
 
-def _sigma1(z: float) -> float:
-    return z / math.sqrt(1.0 + z * z)
+def _sigma1(z):
+    """z / sqrt(1 + z^2); floats or arrays."""
+    return z / (1.0 + z * z) ** 0.5
 
 
 def phi_alpha(z: float, r_a: float, d_a: float, g: FlockingGains) -> float:
@@ -139,14 +140,10 @@ class Flocking(FollowerController):
         g, eps = self.gains, self.gains.epsilon
         d = pts - (qx, qy)
         dist = np.hypot(d[:, 0], d[:, 1])
-        z = (np.sqrt(1.0 + eps * dist**2) - 1.0) / eps
+        z = sigma_norm(dist, eps)
         d_b = sigma_norm(g.d_beta, eps)
-        u = z / d_b
-        rho = np.where(
-            u < g.h_beta, 1.0, np.where(u <= 1.0, 0.5 * (1.0 + np.cos(np.pi * (u - g.h_beta) / (1.0 - g.h_beta))), 0.0)
-        )
-        w = z - d_b
-        phi_b = rho * (w / np.sqrt(1.0 + w * w) - 1.0)
+        rho = np.array([bump(v, g.h_beta) for v in (z / d_b).tolist()])
+        phi_b = rho * (_sigma1(z - d_b) - 1.0)
         n = d / np.sqrt(1.0 + eps * dist**2)[:, None]
         unit = d / np.maximum(dist, 1e-9)[:, None]
         v_toward = unit[:, 0] * px + unit[:, 1] * py
