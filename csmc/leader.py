@@ -139,10 +139,8 @@ class VirtualLeader:
         sensor_offset: Pose2D | None = None,
     ) -> None:
         ls = scenario.leader
-        path = leader_path(scenario) if path is None else path
-        self.path = path
         self.nav = PathLeader(
-            path,
+            leader_path(scenario) if path is None else path,
             scenario.leader_start,
             ls.max_speed,
             math.radians(ls.max_turn_rate_deg),
@@ -165,10 +163,6 @@ class VirtualLeader:
     @property
     def reached(self) -> bool:
         return self.nav.reached
-
-    @property
-    def pose(self) -> Pose2D:
-        return self.nav.pose
 
     def update(self, t: float, states: Sequence[RobotState], dt: float) -> LeaderState:
         """This tick's broadcast: fuse fresh scans (poses of the same tick), then s, s_dot and v_nav + Delta v."""
