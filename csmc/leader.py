@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from collections.abc import Sequence
 
 import numpy as np
@@ -45,8 +46,9 @@ class PathLeader:
             raise ValueError(f"leader path: expected at least two (x, y) points, got {path!r}")
         seg = np.diff(pts, axis=0)
         keep = np.concatenate(([True], np.hypot(seg[:, 0], seg[:, 1]) > 1e-9))
-        self.path = pts[keep]
-        self._cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(self.path, axis=0).T))))
+        # plain floats: the follower below does scalar work at 50 Hz, where numpy scalars cost 10x
+        self.path: list[tuple[float, float]] = [(float(x), float(y)) for x, y in pts[keep]]
+        self._cum: list[float] = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts[keep], axis=0).T)))).tolist()
         self.max_speed, self.max_turn_rate = max_speed, max_turn_rate
         self.lookahead, self.goal_tolerance = lookahead, goal_tolerance
         self.pose = start
@@ -57,11 +59,11 @@ class PathLeader:
 
     @property
     def length(self) -> float:
-        return float(self._cum[-1])
+        return self._cum[-1]
 
     def _point_at(self, s: float) -> tuple[float, float]:
         s = min(max(s, 0.0), self.length)
-        k = min(int(np.searchsorted(self._cum, s, side="right")) - 1, len(self.path) - 2)
+        k = min(bisect_right(self._cum, s) - 1, len(self.path) - 2)
         u = (s - self._cum[k]) / (self._cum[k + 1] - self._cum[k])
         a, b = self.path[k], self.path[k + 1]
         return (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]))
@@ -70,8 +72,8 @@ class PathLeader:
         """Arc length of the closest path point within 2 lookaheads ahead of the last one (no backtracking)."""
         x, y = self.pose.x, self.pose.y
         cum = self._cum
-        k0 = max(int(np.searchsorted(cum, self.progress, side="right")) - 1, 0)
-        k1 = min(int(np.searchsorted(cum, self.progress + 2 * self.lookahead, side="right")), len(cum) - 1)
+        k0 = max(bisect_right(cum, self.progress) - 1, 0)
+        k1 = min(bisect_right(cum, self.progress + 2 * self.lookahead), len(cum) - 1)
         best_s, best_d = self.progress, math.inf
         for k in range(k0, max(k1, k0 + 1)):
             (ax, ay), (bx, by) = self.path[k], self.path[k + 1]

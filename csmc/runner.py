@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import csv
+import gc
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,12 +64,31 @@ class RunResult:
     controllers: list[FollowerController]
 
 
+# Young objects allowed between cyclic-GC passes during a run (CPython's default is 700). A
+# 10-robot LiDAR tick returns ~11k hit tuples, and with the default every pass in the middle of
+# that call walks them all: 15 % of the scan's cost (tools/bench_sim.py). The loop makes almost
+# no reference cycles, so fewer passes keep the memory the same.
+LOOP_GC_THRESHOLD = 100_000
+
+
+@contextmanager
+def _fewer_gc_passes() -> Iterator[None]:
+    """Raise the collector's first threshold for a run, and restore it afterwards."""
+    saved = gc.get_threshold()
+    gc.set_threshold(max(saved[0], LOOP_GC_THRESHOLD), *saved[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*saved)
+
+
 def _controller_pose(state: RobotState, source: str) -> RobotState:
     if source == "odometry" and state.odometry is not None:
         return RobotState(state.name, state.stamp, state.odometry, state.twist, state.scan, None, state.fault)
     return state
 
 
+@_fewer_gc_passes()
 def run(
     scenario: Scenario,
     backend: str | Backend = "kinematic",

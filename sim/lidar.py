@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 import pybullet as p
@@ -14,6 +15,7 @@ from sim.world import LIDAR_SEES
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
 OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
+_UID, _FRACTION = itemgetter(0), itemgetter(2)  # of a rayTestBatch hit (uid, link, fraction, position, normal)
 
 
 @dataclass(frozen=True)
@@ -61,8 +63,8 @@ def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = N
             physicsClientId=cid,
             **extra,
         )
-        uids[k : k + len(res)] = [r[0] for r in res]
-        frac[k : k + len(res)] = [r[2] for r in res]
+        uids[k : k + len(res)] = np.fromiter(map(_UID, res), int, len(res))
+        frac[k : k + len(res)] = np.fromiter(map(_FRACTION, res), float, len(res))
     return uids, frac
 
 
@@ -91,7 +93,7 @@ class Lidar:
         s = self.spec
         n, b = len(frames), s.beams
         rot = np.array([r for _, r in frames])
-        dirs = np.einsum("bj,nij->nbi", self._dirs, rot).reshape(n * b, 3)
+        dirs = (self._dirs @ rot.transpose(0, 2, 1)).reshape(n * b, 3)  # each robot's R d_k
         origin = np.repeat(np.array([o for o, _ in frames]), b, axis=0)
         start = origin + s.range_min * dirs
         end = origin + s.range_max * dirs

@@ -76,7 +76,7 @@ def fusion_figures(repeat: int = 300) -> dict[str, dict]:
     stages = {
         "project": _ms(lambda: project_scans(scans, poses, leader), repeat)[0],
         "remove_robots": _ms(lambda: [remove_robots(p, robots, 0.2) for p in pts], repeat)[0],
-        "open3d_merge_crop": _ms(lambda: filter_cloud(clouds, no_sor), repeat)[0],
+        "merge_crop": _ms(lambda: filter_cloud(clouds, no_sor), repeat)[0],
         "open3d_filter": _ms(lambda: filter_cloud(clouds, cfg), repeat)[0],
         "synthesize": _ms(lambda: synthesize_scan(merged, 0.0, 360, 8.0), repeat)[0],
     }
@@ -90,7 +90,7 @@ def fusion_figures(repeat: int = 300) -> dict[str, dict]:
             f"open3d_filter = merge + crop + statistical outlier removal ({cfg.outlier_neighbors} neighbours)",
         },
         "fusion_outlier_removal_ms": {
-            "value": stages["open3d_filter"] - stages["open3d_merge_crop"],
+            "value": stages["open3d_filter"] - stages["merge_crop"],
             "unit": "ms",
             "note": "the statistical outlier removal alone: most of the open3d cost",
         },

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import open3d as o3d
@@ -75,14 +76,27 @@ def to_parent(points: np.ndarray, frame: Pose2D) -> np.ndarray:
     return points @ np.array([[c, s], [-s, c]]) + (frame.x, frame.y)
 
 
+def compose(parent: Pose2D, child: Pose2D) -> Pose2D:
+    """The pose of `child` (given in `parent`'s frame) in `parent`'s parent: parent * child in SE(2)."""
+    c, s = math.cos(parent.theta), math.sin(parent.theta)
+    return Pose2D(
+        parent.x + c * child.x - s * child.y, parent.y + s * child.x + c * child.y, parent.theta + child.theta
+    )
+
+
+@lru_cache(maxsize=16)
+def _beam_directions(angle_min: float, angle_increment: float, n: int) -> np.ndarray:
+    """Unit vectors (n, 2) of a scan's beams; every scan of a sensor shares them."""
+    a = angle_min + angle_increment * np.arange(n)
+    return np.column_stack((np.cos(a), np.sin(a)))
+
+
 def scan_points(scan: LaserScan) -> np.ndarray:
     """Valid returns (K, 2) in the sensor frame: finite and within [range_min, range_max] (REP-117)."""
     r = np.asarray(scan.ranges, dtype=float)
     with np.errstate(invalid="ignore"):
         keep = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
-    a = scan.angles[keep]
-    r = r[keep]
-    return np.column_stack((r * np.cos(a), r * np.sin(a)))
+    return _beam_directions(scan.angle_min, scan.angle_increment, len(r))[keep] * r[keep, None]
 
 
 def project_scans(
@@ -101,8 +115,7 @@ def project_scans(
         if scan is None:
             out.append(np.empty((0, 2)))
             continue
-        body = to_parent(scan_points(scan), sensor_offset)
-        out.append(to_parent(body, Pose2D(*_relative(pose, leader))))
+        out.append(to_parent(scan_points(scan), compose(Pose2D(*_relative(pose, leader)), sensor_offset)))
     return out
 
 
@@ -110,31 +123,34 @@ def remove_robots(points: np.ndarray, robots: np.ndarray, radius: float) -> np.n
     """Drop the points within `radius` of any formation robot (M, 2); followers see each other."""
     if len(points) == 0 or len(robots) == 0:
         return points
-    d2 = ((points[:, None, :] - robots[None, :, :]) ** 2).sum(axis=2)
-    return points[(d2 > radius * radius).all(axis=1)]
+    dx = points[:, :1] - robots[:, 0]
+    dy = points[:, 1:2] - robots[:, 1]
+    return points[(dx * dx + dy * dy > radius * radius).all(axis=1)]
 
 
 def filter_cloud(clouds: Sequence[np.ndarray], config: FusionConfig) -> np.ndarray:
-    """Merge the robots' clouds in open3d, crop by range and height, remove outliers, down-sample.
+    """Merge the robots' clouds, crop by range and height, remove outliers in open3d, down-sample.
 
-    The range crop is radial around the leader, done on the arrays before the merge; open3d's
-    box crop takes the height band.
+    The merge and both crops (radial around the leader, and the height band with each planar
+    scan at `sensor_height`) are array masks; open3d's statistical outlier removal and voxel
+    grid then run on the one merged cloud.
     """
-    merged = o3d.geometry.PointCloud()
-    for pts in clouds:
-        pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= config.max_range]
-        xyz = np.column_stack((pts, np.full(len(pts), config.sensor_height)))
-        merged += o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    pts = np.concatenate([np.asarray(c, dtype=float).reshape(-1, 2) for c in clouds]) if clouds else np.empty((0, 2))
     lo, hi = config.height_band
-    box = o3d.geometry.AxisAlignedBoundingBox(
-        (-config.max_range, -config.max_range, lo), (config.max_range,) * 2 + (hi,)
+    if not lo <= config.sensor_height <= hi:
+        return np.empty((0, 2))
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= config.max_range]
+    sor = config.outlier_neighbors > 0 and len(pts) > config.outlier_neighbors
+    if not sor and config.voxel_size is None:
+        return pts
+    cloud = o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(np.column_stack((pts, np.full(len(pts), config.sensor_height))))
     )
-    merged = merged.crop(box)
-    if config.outlier_neighbors > 0 and len(merged.points) > config.outlier_neighbors:
-        merged, _ = merged.remove_statistical_outlier(config.outlier_neighbors, config.outlier_std_ratio)
+    if sor:
+        cloud, _ = cloud.remove_statistical_outlier(config.outlier_neighbors, config.outlier_std_ratio)
     if config.voxel_size is not None:
-        merged = merged.voxel_down_sample(config.voxel_size)
-    return np.asarray(merged.points)[:, :2].copy()
+        cloud = cloud.voxel_down_sample(config.voxel_size)
+    return np.asarray(cloud.points)[:, :2].copy()
 
 
 def bin_index(angles: np.ndarray, n_bins: int) -> np.ndarray:
@@ -170,6 +186,5 @@ def fuse_scans(
     robot_points = tuple(project_scans(scans, poses, leader, config.sensor_offset))
     robots = np.array([_relative(p, leader)[:2] for p in poses], dtype=float).reshape(-1, 2)
     radius = config.footprint_radius + config.self_margin
-    clouds = [remove_robots(p, robots, radius) for p in robot_points]
-    points = filter_cloud(clouds, config)
+    points = filter_cloud([remove_robots(np.concatenate(robot_points), robots, radius)], config)
     return FusedScan(synthesize_scan(points, stamp, config.n_bins, config.max_range), points, robot_points)
