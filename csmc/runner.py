@@ -65,9 +65,9 @@ class RunResult:
 
 
 # Young objects allowed between cyclic-GC passes during a run (CPython's default is 700). A
-# 10-robot LiDAR tick returns ~11k hit tuples, and with the default every pass in the middle of
-# that call walks them all: 15 % of the scan's cost (tools/bench_sim.py). The loop makes almost
-# no reference cycles, so fewer passes keep the memory the same.
+# 10-robot LiDAR tick returns ~11k hit tuples, and with the default the passes in the middle of
+# that call walk them all: 15 % of the tick (lidar_tick_10_robots_ms in `tools/bench.py sim`).
+# The loop makes almost no reference cycles, so fewer passes keep the memory the same.
 LOOP_GC_THRESHOLD = 100_000
 
 

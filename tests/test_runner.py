@@ -1,10 +1,12 @@
 """The runner: formation switching, comm impairments and odometry feedback in closed loop."""
 
+import gc
+
 import numpy as np
 import pytest
 
 from csmc.formation import make_shape
-from csmc.runner import run
+from csmc.runner import LOOP_GC_THRESHOLD, run
 from tests.conftest import make_scenario
 
 
@@ -62,3 +64,18 @@ def test_success_ends_the_run_early_and_writes_files(tmp_path):
 def test_no_success_when_time_runs_out():
     scenario = make_scenario(duration=5)
     assert not run(scenario, "kinematic").metrics.success
+
+
+def test_a_run_collects_garbage_less_often_and_restores_the_collector():
+    saved = gc.get_threshold()
+    during = []
+    try:
+        gc.set_threshold(700, 10, 10)
+        run(make_scenario(duration=0.2), "kinematic", on_tick=lambda t, d: during.append(gc.get_threshold()))
+        assert during and all(th == (LOOP_GC_THRESHOLD, 10, 10) for th in during)
+        assert gc.get_threshold() == (700, 10, 10)
+        with pytest.raises(ZeroDivisionError):
+            run(make_scenario(duration=0.2), "kinematic", on_tick=lambda t, d: 1 / 0)
+        assert gc.get_threshold() == (700, 10, 10)
+    finally:
+        gc.set_threshold(*saved)

@@ -7,6 +7,7 @@ and physics cost against the solver iteration count (the table in docs/sim.md).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -18,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 import pybullet as p
 
+from csmc.runner import LOOP_GC_THRESHOLD, RunLog
 from csmc.runner import run as run_pipeline
 from csmc.scenario import Scenario, load_scenario, parse_scenario
 from csmc.types import Pose2D, Twist2D
@@ -68,29 +70,69 @@ class Timers:
             setattr(p, name, real)
 
 
-def full_pipeline(sc: Scenario) -> tuple[float, float, int, dict[str, float]]:
-    """Wall and CPU time of csmc.runner.run (LiDAR, control, logging, metrics) on an already built world."""
+def full_pipeline(sc: Scenario) -> tuple[float, float, RunLog, dict[str, float]]:
+    """Wall and CPU time of csmc.runner.run (LiDAR, control, logging, metrics) on an already built world.
+
+    Also returns the run's log: the commands the followers were sent, tick by tick, for the replay.
+    """
     world = PyBulletBackend(sc, seed=sc.seed)
     with Timers(("stepSimulation", "rayTestBatch", "getContactPoints")) as timers:
         t, c = time.perf_counter(), time.process_time()
         result = run_pipeline(sc, world)
         wall, cpu = time.perf_counter() - t, time.process_time() - c
-    return wall, cpu, len(result.log.t), dict(timers.total)
+    return wall, cpu, result.log, dict(timers.total)
 
 
-def bare_physics(sc: Scenario, steps: int) -> tuple[float, float]:
-    """Wall and CPU time of as many stepSimulation calls on the same world, robots driving forward."""
+def bare_physics(sc: Scenario, commands: list) -> tuple[float, float, list]:
+    """Wall and CPU time of stepSimulation alone on the same world, replaying the pipeline's commands.
+
+    Each control tick sets the followers' hub motors to the command the pipeline sent then and
+    runs the backend's number of physics steps for that tick; only the steps are timed. The
+    robots so make the same motion as in the pipeline, bit for bit (the poses at each tick are
+    returned, and tests/test_sim_bench.py compares them with the pipeline's log): the same
+    contacts and broadphase work, which straight-ahead driving would not have.
+    """
     world = PyBulletBackend(sc, seed=sc.seed)
     try:
-        for r in world.robots:
-            r.command(Twist2D(sc.leader.max_speed, 0.0, 0.0))
-        cid = world._cid
-        t, c = time.perf_counter(), time.process_time()
-        for _ in range(steps):
-            p.stepSimulation(physicsClientId=cid)
-        return time.perf_counter() - t, time.process_time() - c
+        cid, rate, dt = world._cid, sc.rates.physics, 1.0 / sc.rates.control
+        wall = cpu = 0.0
+        done = 0
+        poses = []
+        for k, tick in enumerate(commands):
+            poses.append([r.truth()[0].as_tuple() for r in world.robots])
+            for r, u in zip(world.robots, tick, strict=True):
+                r.command(Twist2D(*u))
+            n = round((k + 1) * dt * rate) - done
+            done += n
+            t, c = time.perf_counter(), time.process_time()
+            for _ in range(n):
+                p.stepSimulation(physicsClientId=cid)
+            wall, cpu = wall + time.perf_counter() - t, cpu + time.process_time() - c
+        return wall, cpu, poses
     finally:
         world.close()
+
+
+def scan_cost(n: int, repeat: int = 40) -> dict[str, float]:
+    """ms per LiDAR tick (all n robots' beams) at the corridor's start, under CPython's default
+    collector threshold and under the runner's LOOP_GC_THRESHOLD; best of 5 batches."""
+    world = PyBulletBackend(corridor(n), seed=0)
+    saved = gc.get_threshold()
+    out = {}
+    try:
+        for name, first in (("default_gc", 700), ("run_gc", LOOP_GC_THRESHOLD)):
+            gc.set_threshold(first, *saved[1:])
+            best = math.inf
+            for _ in range(5):
+                t = time.perf_counter()
+                for _ in range(repeat):
+                    world._scan()
+                best = min(best, (time.perf_counter() - t) / repeat)
+            out[name] = 1e3 * best
+    finally:
+        gc.set_threshold(*saved)
+        world.close()
+    return out
 
 
 def measure(n: int, repeats: int = 3) -> dict[str, float]:
@@ -104,11 +146,12 @@ def measure(n: int, repeats: int = 3) -> dict[str, float]:
     bare = {"wall": math.inf, "cpu": math.inf}
     shares: dict[str, float] = {}
     for _ in range(repeats):
-        wall, cpu, ticks, timers = full_pipeline(sc)
-        sim_time = ticks / sc.rates.control
-        b_wall, b_cpu = bare_physics(sc, round(sim_time * sc.rates.physics))
+        wall, cpu, log, timers = full_pipeline(sc)
+        sim_time = len(log.commands) / sc.rates.control
+        b_wall, b_cpu, _ = bare_physics(sc, log.commands)
         if wall < full["wall"]:
             shares = {k: v / wall for k, v in timers.items()}
+            shares["physics_over_replay"] = timers["stepSimulation"] / b_wall
         full = {"wall": min(full["wall"], wall), "cpu": min(full["cpu"], cpu)}
         bare = {"wall": min(bare["wall"], b_wall), "cpu": min(bare["cpu"], b_cpu)}
     return {
@@ -121,6 +164,7 @@ def measure(n: int, repeats: int = 3) -> dict[str, float]:
         "physics_share": shares.get("stepSimulation", 0.0),
         "lidar_share": shares.get("rayTestBatch", 0.0),
         "contacts_share": shares.get("getContactPoints", 0.0),
+        "physics_over_replay": shares.get("physics_over_replay", 0.0),
     }
 
 
@@ -160,7 +204,16 @@ def _figures() -> dict[str, dict]:
             "value": m["ratio"],
             "unit": "wall time ratio",
             "target": RATIO_TARGET,
-            "note": f"bare stepSimulation alone runs at {m['bare_rtf']:.1f}x real time",
+            "note": f"bare stepSimulation replaying the pipeline's commands runs at {m['bare_rtf']:.1f}x real time; "
+            f"the pipeline's own stepSimulation calls took {m['physics_over_replay']:.2f}x the replay's time",
+        }
+        scan = scan_cost(n)
+        figures[f"lidar_tick_{n}_robots_ms"] = {
+            "value": scan["run_gc"],
+            "unit": "ms",
+            "target": "",
+            "note": f"one rayTestBatch of {n} x 360 beams and the scans made from it; {scan['default_gc']:.2f} ms with "
+            "CPython's default collector threshold, which the runner raises for a run",
         }
         figures[f"pipeline_over_bare_{n}_robots_cpu"] = {
             "value": m["ratio_cpu"],
