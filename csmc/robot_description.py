@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,17 +13,28 @@ import numpy as np
 from csmc.kinematics import WHEELS, MecanumGeometry
 
 URDF_NAME = "mecanum.urdf"
+SHARE_DIR = "csmc-formation"  # the distribution's name: <prefix>/share/csmc-formation/urdf/
+
+
+def urdf_locations() -> tuple[Path, Path]:
+    """Where the robot description can be: the source tree's urdf/ (pip install -e .), then the
+    copy a wheel installs under <prefix>/share (pyproject.toml's data-files)."""
+    return (
+        Path(__file__).resolve().parent.parent / "urdf" / URDF_NAME,
+        Path(sys.prefix) / "share" / SHARE_DIR / "urdf" / URDF_NAME,
+    )
 
 
 def default_urdf_path() -> Path:
-    """The packaged robot: urdf/mecanum.urdf of the source tree that csmc runs from (pip install -e .)."""
-    path = Path(__file__).resolve().parent.parent / "urdf" / URDF_NAME
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{path}: the robot description is missing; expected urdf/{URDF_NAME} next to the csmc package "
-            "(install from a source checkout with `pip install -e .`, or pass urdf_path)"
-        )
-    return path
+    """The packaged robot: the first of urdf_locations() that exists."""
+    paths = urdf_locations()
+    for path in paths:
+        if path.is_file():
+            return path
+    raise FileNotFoundError(
+        f"the robot description urdf/{URDF_NAME} is missing; expected it at {' or '.join(map(str, paths))} "
+        "(install from a source checkout or its wheel, or pass urdf_path)"
+    )
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,9 @@ import yourdfpy
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from csmc import robot_description
 from csmc.kinematics import WHEELS
-from csmc.robot_description import default_urdf_path, load_geometry, wheel_hulls
+from csmc.robot_description import SHARE_DIR, default_urdf_path, load_geometry, wheel_hulls
 from csmc.types import Twist2D
 from sim.capsules import pybullet_urdf
 
@@ -50,6 +51,24 @@ def test_regenerating_gives_the_committed_file(tmp_path):
 
 def test_default_path_is_the_packaged_urdf():
     assert default_urdf_path() == URDF
+
+
+def test_a_wheel_ships_the_urdf_where_the_lookup_finds_it():
+    tomllib = pytest.importorskip("tomllib")
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["data-files"]
+    assert config == {f"share/{SHARE_DIR}/urdf": ["urdf/mecanum.urdf"]}
+
+
+def test_without_a_source_tree_the_installed_copy_is_used(tmp_path, monkeypatch):
+    installed = tmp_path / "prefix" / "share" / SHARE_DIR / "urdf" / "mecanum.urdf"
+    installed.parent.mkdir(parents=True)
+    installed.write_bytes(URDF.read_bytes())
+    monkeypatch.setattr(robot_description, "__file__", str(tmp_path / "site" / "csmc" / "robot_description.py"))
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))
+    assert default_urdf_path() == installed
+    installed.unlink()
+    with pytest.raises(FileNotFoundError, match=r"site/urdf/mecanum\.urdf or .*prefix/share/csmc-formation"):
+        default_urdf_path()
 
 
 @pytest.mark.skipif(shutil.which("check_urdf") is None, reason="check_urdf (liburdfdom-tools) not installed")
