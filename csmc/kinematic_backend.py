@@ -50,8 +50,9 @@ class KinematicBackend:
 
     The lag is integrated exactly over each step; the pose moves by the SE(2) exponential of
     the step's mean twist. Odometry integrates the achieved twist plus seeded noise. In a world
-    with obstacles each robot gets an ideal 2D LiDAR at rates.lidar (exact ray casts on the map,
-    the other robots as discs, seeded Gaussian range noise); `lidar=False` turns it off.
+    with obstacles each robot gets an ideal 2D LiDAR at rates.lidar (the scenario's robot.lidar_*:
+    exact ray casts on the map, the other robots as discs, seeded Gaussian range noise);
+    `lidar=False` turns it off.
     Same seed, same trajectory.
     """
 
@@ -77,7 +78,7 @@ class KinematicBackend:
         self.world = WorldMap(scenario.map)
         self.lidar = (not self.world.empty) if lidar is None else lidar
         self.lidar_period = 1.0 / scenario.rates.lidar
-        self.lidar_noise = spec.lidar_noise
+        self.lidar_spec = spec.lidar()
         self.footprint = spec.footprint_radius
         self._next_scan = 0.0
         self._scan()
@@ -118,11 +119,8 @@ class KinematicBackend:
         centres = np.array([r.pose[:2] for r in self.robots])
         for i, r in enumerate(self.robots):
             world = self.world.with_discs(np.delete(centres, i, axis=0), self.footprint)
-            scan = synthetic_scan(world, Pose2D(*r.pose), self._t)
-            if self.lidar_noise:
-                ranges = scan.ranges + self._scan_rng.normal(0.0, self.lidar_noise, len(scan.ranges))
-                scan = replace(scan, ranges=ranges)
-            r.scan = scan
+            scan = synthetic_scan(world, Pose2D(*r.pose), self._t, self.lidar_spec)
+            r.scan = replace(scan, ranges=self.lidar_spec.with_noise(scan.ranges, self._scan_rng))
 
     def close(self) -> None:
         for r in self.robots:

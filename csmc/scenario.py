@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from csmc.controllers import CONTROLLERS
 from csmc.formation import SHAPES, Formation, FormationError, make_shape
 from csmc.graph import Topology, TopologyError, build_topology
-from csmc.types import LeaderState, Pose2D, Twist2D
+from csmc.types import LeaderState, LidarSpec, Pose2D, Twist2D
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -165,7 +165,20 @@ class RobotSpec(_Strict):
     velocity_lag: NonNegative = 0.1
     actuator_noise: NonNegative = 0.0
     odometry_noise: NonNegative = 0.0
-    lidar_noise: NonNegative = 0.01
+    lidar_noise: NonNegative = LidarSpec.noise  # the LiDAR's defaults are LidarSpec's
+    lidar_beams: Annotated[int, Field(ge=1, le=100_000)] = LidarSpec.beams
+    lidar_range: tuple[Positive, Positive] = (LidarSpec.range_min, LidarSpec.range_max)
+
+    @field_validator("lidar_range")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"expected [range_min, range_max] in m with range_min < range_max, got {list(v)}")
+        return v
+
+    def lidar(self) -> LidarSpec:
+        """Every robot's LiDAR, for any backend that scans."""
+        return LidarSpec(self.lidar_beams, *self.lidar_range, self.lidar_noise)
 
 
 class StartSpec(_Strict):

@@ -58,6 +58,41 @@ class LaserScan:
         return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
 
 
+@dataclass(frozen=True)
+class LidarSpec:
+    """A planar LiDAR: beam count, range limits (m) and Gaussian range noise std dev (m) over 360 degrees."""
+
+    beams: int = 360
+    range_min: float = 0.12
+    range_max: float = 8.0
+    noise: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.beams < 1:
+            raise ValueError(f"lidar beams: expected at least 1, got {self.beams}")
+        if not (0 < self.range_min < self.range_max and math.isfinite(self.range_max)):
+            raise ValueError(
+                f"lidar range: expected 0 < range_min < range_max < inf, got {self.range_min}, {self.range_max}"
+            )
+        if not (self.noise >= 0 and math.isfinite(self.noise)):
+            raise ValueError(f"lidar noise: expected a std dev >= 0 in m, got {self.noise}")
+
+    @property
+    def angle_min(self) -> float:
+        return -math.pi
+
+    @property
+    def angle_increment(self) -> float:
+        return 2.0 * math.pi / self.beams
+
+    def with_noise(self, ranges: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Seeded Gaussian noise on the returns, clipped into [range_min, range_max]; REP-117 infinities stay."""
+        if not self.noise:
+            return ranges
+        noisy = np.clip(ranges + rng.normal(0.0, self.noise, len(ranges)), self.range_min, self.range_max)
+        return np.where(np.isfinite(ranges), noisy, ranges)
+
+
 @dataclass(frozen=True, slots=True)
 class RobotState:
     """What Robot.read() returns: ground truth or the robot's own estimate, and its sensors.

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from csmc.scenario import MapSpec
-from csmc.types import LaserScan, Pose2D
+from csmc.types import LaserScan, LidarSpec, Pose2D
 
 
 class WorldMap:
@@ -107,13 +107,14 @@ class WorldMap:
         return np.where(best <= max_range, best, np.inf)
 
 
-def synthetic_scan(
-    world: WorldMap, pose: Pose2D, stamp: float = 0.0, beams: int = 360, range_min: float = 0.05, range_max: float = 8.0
-) -> LaserScan:
-    """A noiseless planar scan from `pose` (beam 0 at -pi in the sensor frame), REP-117 conventions."""
-    a = -math.pi + 2.0 * math.pi * np.arange(beams) / beams
-    r = world.raycast((pose.x, pose.y), a + pose.theta, range_max)
-    return LaserScan(stamp, "lidar", -math.pi, 2.0 * math.pi / beams, range_min, range_max, r)
+DEFAULT_LIDAR = LidarSpec()  # 360 beams, 0.12-8 m, as the scenario's robot.lidar_* defaults
+
+
+def synthetic_scan(world: WorldMap, pose: Pose2D, stamp: float = 0.0, spec: LidarSpec = DEFAULT_LIDAR) -> LaserScan:
+    """A noiseless planar scan of `spec`'s beams from `pose` (beam 0 at -pi in the sensor frame), REP-117."""
+    a = spec.angle_min + spec.angle_increment * np.arange(spec.beams)
+    r = world.raycast((pose.x, pose.y), a + pose.theta, spec.range_max)
+    return LaserScan(stamp, "lidar", spec.angle_min, spec.angle_increment, spec.range_min, spec.range_max, r)
 
 
 class StartBlockedError(ValueError):

@@ -12,10 +12,10 @@ import pybullet as p
 from csmc.kinematics import MecanumGeometry
 from csmc.robot_description import default_urdf_path, hull_peak, load_geometry
 from csmc.scenario import Scenario
-from csmc.types import Pose2D
+from csmc.types import LidarSpec, Pose2D
 from sim.capsules import pybullet_urdf
 from sim.collisions import ContactCounter
-from sim.lidar import Lidar, LidarSpec
+from sim.lidar import Lidar
 from sim.robot import PyBulletRobot
 from sim.world import StartPoseError, build, check_starts
 
@@ -38,7 +38,7 @@ class PyBulletBackend:
 
     Options: gui opens a window (p.GUI) and paces the run to real time unless realtime=False;
     starts replaces the formation's start poses; urdf another robot description; lidar the
-    beams, range and noise (default: 360 beams, 0.12-8 m, robot.lidar_noise); solver_iterations
+    beams, range and noise (default: the scenario's robot.lidar_*); solver_iterations
     the engine's count. `lidar_offset` is the scan frame's planar pose on the base, for fusion.
     """
 
@@ -97,7 +97,7 @@ class PyBulletBackend:
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
-            self.lidar = Lidar(cid, lidar or LidarSpec(noise=spec.lidar_noise), np.random.default_rng([seed, 4]))
+            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]))
             self.lidar_offset = self.robots[0].lidar_offset() if self.robots else Pose2D()
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane

@@ -2,48 +2,18 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from operator import itemgetter
 
 import numpy as np
 import pybullet as p
 
-from csmc.types import LaserScan
+from csmc.types import LaserScan, LidarSpec
 from sim.world import LIDAR_SEES
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
 OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
 _UID, _FRACTION = itemgetter(0), itemgetter(2)  # of a rayTestBatch hit (uid, link, fraction, position, normal)
-
-
-@dataclass(frozen=True)
-class LidarSpec:
-    """Beam count, range limits (m) and Gaussian range noise std dev (m); the scan covers 360 degrees."""
-
-    beams: int = 360
-    range_min: float = 0.12
-    range_max: float = 8.0
-    noise: float = 0.01
-
-    def __post_init__(self) -> None:
-        if self.beams < 1:
-            raise ValueError(f"lidar beams: expected at least 1, got {self.beams}")
-        if not (0 < self.range_min < self.range_max and math.isfinite(self.range_max)):
-            raise ValueError(
-                f"lidar range: expected 0 < range_min < range_max < inf, got {self.range_min}, {self.range_max}"
-            )
-        if not (self.noise >= 0 and math.isfinite(self.noise)):
-            raise ValueError(f"lidar noise: expected a std dev >= 0 in m, got {self.noise}")
-
-    @property
-    def angle_min(self) -> float:
-        return -math.pi
-
-    @property
-    def angle_increment(self) -> float:
-        return 2.0 * math.pi / self.beams
 
 
 def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -104,10 +74,7 @@ class Lidar:
         if len(idx):
             uids[idx], frac[idx] = self._others(start[idx], end[idx], own[idx])
         dist = s.range_min + frac * (s.range_max - s.range_min)
-        ranges = np.where(uids >= 0, dist, np.inf)
-        if s.noise:
-            noise = self._rng.normal(0.0, s.noise, n * b)
-            ranges = np.where(np.isfinite(ranges), np.clip(ranges + noise, s.range_min, s.range_max), ranges)
+        ranges = s.with_noise(np.where(uids >= 0, dist, np.inf), self._rng)
         scans = [
             LaserScan(
                 stamp,

@@ -18,7 +18,7 @@ from csmc.perception.fusion import (
     synthesize_scan,
 )
 from csmc.scenario import MapSpec
-from csmc.types import LaserScan, Pose2D
+from csmc.types import LaserScan, LidarSpec, Pose2D
 from csmc.worldmap import WorldMap, synthetic_scan
 
 N_BEAMS = 360
@@ -27,7 +27,7 @@ FOOTPRINT = 0.15
 
 def raycast(spec: dict, pose: Pose2D, n: int = N_BEAMS, range_max: float = 8.0) -> LaserScan:
     """A noiseless scan from `pose` (beam 0 at -pi)."""
-    return synthetic_scan(WorldMap(MapSpec.model_validate(spec)), pose, beams=n, range_max=range_max)
+    return synthetic_scan(WorldMap(MapSpec.model_validate(spec)), pose, spec=LidarSpec(n, range_max=range_max))
 
 
 def formation_scans(spec: dict, poses: list[Pose2D]) -> list[LaserScan]:
@@ -258,7 +258,7 @@ def test_raycast_hits_lie_on_surfaces_with_free_space_before_them(x, y, heading)
     world = WorldMap(MapSpec.model_validate(spec))
     if world.distance(np.array([x, y])) <= 0.01:
         return
-    scan = synthetic_scan(world, Pose2D(x, y, heading), range_max=8.0)
+    scan = synthetic_scan(world, Pose2D(x, y, heading))
     a = scan.angles + heading
     u = np.column_stack((np.cos(a), np.sin(a)))
     hit = np.isfinite(scan.ranges)

@@ -71,3 +71,21 @@ def test_an_option_the_backend_does_not_take_is_named():
     ):
         create_backend("kinematic", make_scenario(), seed=0, robots="robots.yaml")
     assert create_backend("kinematic", make_scenario(), seed=0, lidar=False).lidar is False
+
+
+def test_scans_follow_the_scenarios_lidar():
+    walls = {
+        "bounds": [[-6, -4], [26, 3]],
+        "walls": [{"from": [-5, 1.0], "to": [25, 1.0]}, {"from": [-5, -3.0], "to": [25, -3.0]}],
+    }
+    scenario = make_scenario(
+        map=walls, robot={"lidar_beams": 90, "lidar_range": [0.2, 2.5], "lidar_noise": 0.05}, start={}
+    )
+    b = create_backend("kinematic", scenario, seed=0)
+    scans = [r.read().scan for r in b.robots]
+    for scan in scans:
+        assert len(scan.ranges) == 90 and scan.angle_increment == pytest.approx(2 * math.pi / 90)
+        assert (scan.range_min, scan.range_max) == (0.2, 2.5)
+        finite = scan.ranges[np.isfinite(scan.ranges)]
+        assert len(finite) and (finite >= 0.2).all() and (finite <= 2.5).all()
+        assert np.isinf(scan.ranges).any()  # along the corridor nothing is within 2.5 m

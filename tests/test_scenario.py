@@ -60,6 +60,10 @@ seed: 0
         ({"topology": {"adjacency": [[0, 0, 0], [0, 0, 0], [0, 0, 0]], "leader": [1, 0, 1]}}, r"spanning tree"),
         ({"gains": {"csmc": {"kk": 1}}}, r"gains.csmc: unknown gain\(s\) kk; expected any of c, k, delta"),
         ({"gains": {"smc": {"k": -1}}}, r"gains.smc: gains.k: expected a positive number"),
+        ({"robot": {"lidar_range": [8, 0.12]}}, r"robot.lidar_range: .*expected \[range_min, range_max\].*\[8"),
+        ({"robot": {"lidar_range": [0, 8]}}, r"robot.lidar_range.0: Input should be greater than 0"),
+        ({"robot": {"lidar_beams": 0}}, r"robot.lidar_beams: Input should be greater than or equal to 1"),
+        ({"robot": {"lidar_beams": 2.5}}, r"robot.lidar_beams: Input should be a valid integer"),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path, patch, expect):

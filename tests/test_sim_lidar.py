@@ -12,15 +12,14 @@ from hypothesis import strategies as st
 
 import sim.lidar as lidar_mod
 from csmc.scenario import parse_scenario
-from csmc.types import LaserScan, Pose2D
+from csmc.types import LaserScan, LidarSpec, Pose2D
 from sim.backend import PyBulletBackend
-from sim.lidar import LidarSpec
 
 HX, HY = 2.0, 1.5  # inner half sizes of the room (m)
 T = 0.1  # wall thickness
 
 
-def scenario(walls: bool = True, n: int = 1):
+def scenario(walls: bool = True, n: int = 1, robot: dict | None = None):
     m = {
         "bounds": [[-3, -3], [3, 3]],
         "walls": [
@@ -39,6 +38,7 @@ def scenario(walls: bool = True, n: int = 1):
             "map": m,
             "leader": {"waypoints": [[1, 0]]},
             "formation": {"shape": "custom", "followers": followers},
+            "robot": robot or {},
         }
     )
 
@@ -177,5 +177,17 @@ def test_one_batch_per_tick_for_all_robots_in_chunks(monkeypatch):
             stamps.append(b.robots[0].read().scan.stamp)
         assert len(calls) == 20 and b.lidar.batches == 11
         assert sorted(set(stamps)) == pytest.approx([0.1 * k for k in range(11)])  # t = 0 until the first tick
+    finally:
+        b.close()
+
+
+def test_the_scenarios_lidar_keys_set_the_scans():
+    sc = scenario(robot={"lidar_beams": 120, "lidar_range": [0.15, 1.8], "lidar_noise": 0.0})
+    b = PyBulletBackend(sc, starts=[Pose2D(0.0, 0.0, 0.0)])
+    try:
+        scan = b.robots[0].read().scan
+        assert len(scan.ranges) == 120 and (scan.range_min, scan.range_max) == (0.15, 1.8)
+        ahead, left = scan.ranges[60], scan.ranges[90]  # beams at 0 and pi/2: walls 2.0 and 1.5 m away
+        assert math.isinf(ahead) and left == pytest.approx(HY, abs=0.01)
     finally:
         b.close()
