@@ -87,6 +87,8 @@ class KinematicBackend:
         return self._t
 
     def step(self, dt: float) -> None:
+        if not dt > 0:
+            raise ValueError(f"step: expected dt > 0 s, got {dt}")
         lag = math.exp(-dt / self.tau) if self.tau > 0 else 0.0
         mean = self.tau / dt * (1.0 - lag) if self.tau > 0 else 0.0
         n = len(self.robots)

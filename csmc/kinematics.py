@@ -55,6 +55,11 @@ class MecanumGeometry:
         peak = max(map(abs, wheels))
         if peak <= max_wheel_speed:
             return twist, wheels
+        if math.isinf(peak):  # a finite twist so large that its IK overflows: scale its direction instead
+            m = max(abs(twist.vx), abs(twist.vy), abs(twist.omega))
+            twist = Twist2D(twist.vx / m, twist.vy / m, twist.omega / m)
+            wheels = self.inverse(twist)
+            peak = max(map(abs, wheels))
         f = max_wheel_speed / peak
         return Twist2D(twist.vx * f, twist.vy * f, twist.omega * f), tuple(w * f for w in wheels)
 

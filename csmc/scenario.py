@@ -42,6 +42,8 @@ class Rates(_Strict):
     def _order(self) -> Rates:
         if self.control > self.physics:
             raise ValueError(f"expected control ({self.control} Hz) <= physics ({self.physics} Hz)")
+        if self.lidar > self.control:  # scans are read once per control tick
+            raise ValueError(f"expected lidar ({self.lidar} Hz) <= control ({self.control} Hz)")
         return self
 
 

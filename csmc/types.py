@@ -68,8 +68,8 @@ class LidarSpec:
     noise: float = 0.01
 
     def __post_init__(self) -> None:
-        if self.beams < 1:
-            raise ValueError(f"lidar beams: expected at least 1, got {self.beams}")
+        if not (isinstance(self.beams, int) and not isinstance(self.beams, bool) and self.beams >= 1):
+            raise ValueError(f"lidar beams: expected a whole number >= 1, got {self.beams!r}")
         if not (0 < self.range_min < self.range_max and math.isfinite(self.range_max)):
             raise ValueError(
                 f"lidar range: expected 0 < range_min < range_max < inf, got {self.range_min}, {self.range_max}"

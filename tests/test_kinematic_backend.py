@@ -63,6 +63,14 @@ def test_non_finite_command_is_refused():
         b.robots[0].command(Twist2D(math.nan, 0, 0))
 
 
+@pytest.mark.parametrize("dt", [0.0, -0.02, math.nan])
+def test_a_step_that_does_not_move_time_forward_is_refused(dt):
+    b = create_backend("kinematic", make_scenario(), seed=0)
+    with pytest.raises(ValueError, match=r"step: expected dt > 0 s"):
+        b.step(dt)
+    assert b.now() == 0.0
+
+
 def test_an_option_the_backend_does_not_take_is_named():
     from csmc.robot import BackendOptionError
 

@@ -40,6 +40,23 @@ def test_limit_keeps_direction_and_bounds_wheels(vx, vy, w, limit):
         np.testing.assert_allclose(got, f * orig, atol=1e-12)
 
 
+huge = st.floats(-1.7e308, 1.7e308, allow_nan=False, allow_infinity=False)
+
+
+@given(huge, huge, huge)
+def test_a_twist_whose_ik_overflows_is_limited_not_turned_into_nan(vx, vy, w):
+    with np.errstate(over="ignore"):
+        beyond = max(map(abs, G.inverse(Twist2D(vx, vy, w)))) > 20.0  # inf when the IK overflows
+    twist, wheels = G.limit(Twist2D(vx, vy, w), 20.0)
+    assert all(math.isfinite(x) for x in wheels) and twist.is_finite()
+    peak = max(abs(x) for x in wheels)
+    assert peak <= 20.0 * (1 + 1e-12)
+    if beyond:  # the largest command in the twist's direction, no smaller
+        assert peak == pytest.approx(20.0)
+        m, n = max(abs(vx), abs(vy), abs(w)), max(map(abs, twist.as_tuple()))
+        np.testing.assert_allclose(np.array(twist.as_tuple()) / n, np.array([vx, vy, w]) / m, atol=1e-9)
+
+
 def test_bad_geometry():
     with pytest.raises(ValueError, match="wheel_radius"):
         MecanumGeometry(0.0)

@@ -35,7 +35,8 @@ def test_noise_is_seeded_and_has_the_stated_spread():
 @pytest.mark.parametrize(
     ("kwargs", "expect"),
     [
-        ({"beams": 0}, "lidar beams: expected at least 1"),
+        ({"beams": 0}, "lidar beams: expected a whole number >= 1"),
+        ({"beams": 2.5}, "lidar beams: expected a whole number >= 1, got 2.5"),
         ({"range_min": 2.0, "range_max": 1.0}, "lidar range: expected 0 < range_min < range_max"),
         ({"noise": float("nan")}, "lidar noise: expected a std dev >= 0"),
     ],

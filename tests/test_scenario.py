@@ -57,6 +57,7 @@ seed: 0
         ({"map": {"bounds": [[-1, -1], [3, 3]]}}, r"leader: path point \[5.*outside map.bounds"),
         ({"leader": {"start": [0, 0, 0]}}, r"leader: .*expected leader.goal or leader.waypoints"),
         ({"rates": {"control": 500}}, r"rates: .*control"),
+        ({"rates": {"lidar": 100}}, r"rates: .*expected lidar \(100.0 Hz\) <= control \(50.0 Hz\)"),
         ({"topology": {"adjacency": [[0, 0, 0], [0, 0, 0], [0, 0, 0]], "leader": [1, 0, 1]}}, r"spanning tree"),
         ({"gains": {"csmc": {"kk": 1}}}, r"gains.csmc: unknown gain\(s\) kk; expected any of c, k, delta"),
         ({"gains": {"smc": {"k": -1}}}, r"gains.smc: gains.k: expected a positive number"),
