@@ -111,9 +111,14 @@ DEFAULT_LIDAR = LidarSpec()  # 360 beams, 0.12-8 m, as the scenario's robot.lida
 
 
 def synthetic_scan(world: WorldMap, pose: Pose2D, stamp: float = 0.0, spec: LidarSpec = DEFAULT_LIDAR) -> LaserScan:
-    """A noiseless planar scan of `spec`'s beams from `pose` (beam 0 at -pi in the sensor frame), REP-117."""
+    """A noiseless planar scan of `spec`'s beams from `pose` (beam 0 at -pi in the sensor frame).
+
+    REP-117: +inf where nothing lies within range_max, -inf where the first surface is nearer
+    than range_min (too close to measure).
+    """
     a = spec.angle_min + spec.angle_increment * np.arange(spec.beams)
     r = world.raycast((pose.x, pose.y), a + pose.theta, spec.range_max)
+    r = np.where(r < spec.range_min, -np.inf, r)
     return LaserScan(stamp, "lidar", spec.angle_min, spec.angle_increment, spec.range_min, spec.range_max, r)
 
 

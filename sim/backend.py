@@ -13,6 +13,7 @@ from csmc.kinematics import MecanumGeometry
 from csmc.robot_description import default_urdf_path, hull_peak, load_geometry
 from csmc.scenario import Scenario
 from csmc.types import LidarSpec, Pose2D
+from csmc.worldmap import WorldMap
 from sim.capsules import pybullet_urdf
 from sim.collisions import ContactCounter
 from sim.lidar import Lidar
@@ -97,7 +98,8 @@ class PyBulletBackend:
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
-            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]))
+            clearance = WorldMap(scenario.map).distance
+            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), clearance)
             self.lidar_offset = self.robots[0].lidar_offset() if self.robots else Pose2D()
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane

@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from operator import itemgetter
 
 import numpy as np
 import pybullet as p
 
 from csmc.types import LaserScan, LidarSpec
-from sim.world import LIDAR_SEES
+from sim.world import LIDAR_SEES, OBSTACLE
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
+CLOSE_MARGIN = 0.01  # m: cylinders are circumscribed 48-gons, up to 0.2 % of their radius beyond the map's disc
 OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
 _UID, _FRACTION = itemgetter(0), itemgetter(2)  # of a rayTestBatch hit (uid, link, fraction, position, normal)
 
 
-def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def cast(
+    cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None, mask: int = LIDAR_SEES
+) -> tuple[np.ndarray, np.ndarray]:
     """rayTestBatch in chunks of at most MAX_BATCH rays on all threads: (hit body ids, hit fractions).
 
     hit=None gives each ray's nearest hit; hit=k gives its k-th hit in Bullet's (unsorted) order.
@@ -29,7 +32,7 @@ def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = N
             origins[k : k + MAX_BATCH],  # (n, 3) float arrays parse faster than lists of lists
             targets[k : k + MAX_BATCH],
             numThreads=0,
-            collisionFilterMask=LIDAR_SEES,
+            collisionFilterMask=mask,
             physicsClientId=cid,
             **extra,
         )
@@ -41,17 +44,30 @@ def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = N
 class Lidar:
     """Scans of all robots in one batch. Rays start range_min out from the lidar_link origin.
 
-    A real LiDAR reports nothing nearer than range_min, so starting there loses nothing, and the
-    ray can never start inside the robot's own housing (radius 0.035 m < 0.12 m). The scan plane
-    lies 0.03 m above the robot's own body, so on flat ground no beam can reach it. For a tilted
+    A real LiDAR reports nothing nearer than range_min, so starting there loses nothing, and with
+    range_min beyond the housing's 0.035 m radius the ray starts outside the robot's own housing.
+    The scan plane lies 0.115 m above the rest of the robot's collision shapes (the footprint
+    box), so on flat ground no beam can reach its own body. For a tilted
     robot, beams whose nearest hit is its own body are re-cast listing every hit along the beam,
     and the nearest hit on anything else is kept.
+
+    `clearance` gives each scan origin's distance (n, 2) -> (n,) to the nearest obstacle. For a
+    robot nearer than range_min to one, its beams are also cast from the origin out to
+    range_min, and each that meets the obstacle there reads -inf (REP-117: too close to measure)
+    instead of whatever lies beyond, or the obstacle's far face if the beam starts inside it.
     """
 
-    def __init__(self, cid: int, spec: LidarSpec, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        cid: int,
+        spec: LidarSpec,
+        rng: np.random.Generator,
+        clearance: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
         self._cid = cid
         self.spec = spec
         self._rng = rng
+        self._clearance = clearance
         a = spec.angle_min + spec.angle_increment * np.arange(spec.beams)
         self._dirs = np.column_stack((np.cos(a), np.sin(a), np.zeros_like(a)))
         self.batches = 0  # rayTestBatch calls of the first pass, one per tick (tests check it)
@@ -64,7 +80,8 @@ class Lidar:
         n, b = len(frames), s.beams
         rot = np.array([r for _, r in frames])
         dirs = (self._dirs @ rot.transpose(0, 2, 1)).reshape(n * b, 3)  # each robot's R d_k
-        origin = np.repeat(np.array([o for o, _ in frames]), b, axis=0)
+        origins = np.array([o for o, _ in frames])
+        origin = np.repeat(origins, b, axis=0)
         start = origin + s.range_min * dirs
         end = origin + s.range_max * dirs
         uids, frac = cast(self._cid, start, end)
@@ -74,7 +91,14 @@ class Lidar:
         if len(idx):
             uids[idx], frac[idx] = self._others(start[idx], end[idx], own[idx])
         dist = s.range_min + frac * (s.range_max - s.range_min)
-        ranges = s.with_noise(np.where(uids >= 0, dist, np.inf), self._rng)
+        ranges = np.where(uids >= 0, dist, np.inf)
+        if self._clearance is not None:
+            close = np.flatnonzero(self._clearance(origins[:, :2]) < s.range_min + CLOSE_MARGIN)
+            if len(close):
+                beams = (close[:, None] * b + np.arange(b)).ravel()
+                inner, _ = cast(self._cid, origin[beams], start[beams], mask=OBSTACLE)
+                ranges[beams[inner >= 0]] = -np.inf
+        ranges = s.with_noise(ranges, self._rng)
         scans = [
             LaserScan(
                 stamp,

@@ -269,3 +269,13 @@ def test_raycast_hits_lie_on_surfaces_with_free_space_before_them(x, y, heading)
         assert np.all(world.distance(np.array([x, y]) + f * scan.ranges[hit, None] * u[hit]) > 0)
     far = np.array([x, y]) + 7.9 * u[~hit]
     assert np.all(world.distance(np.linspace(np.array([x, y]), far, 40, axis=0).reshape(-1, 2)) > 0)
+
+
+def test_a_synthetic_scan_reads_minus_inf_where_a_surface_is_nearer_than_range_min():
+    world = WorldMap(MapSpec.model_validate({"bounds": [[-3, -3], [3, 3]], "walls": [{"from": [1, -2], "to": [1, 2]}]}))
+    x = 1 - 0.05 - 0.25  # the wall's face 0.25 m ahead
+    scan = synthetic_scan(world, Pose2D(x, 0.0, 0.0), spec=LidarSpec(range_min=0.3))
+    ahead = np.abs(scan.angles) < np.arccos(0.25 / 0.3) - 0.02
+    assert ahead.sum() > 10 and np.all(scan.ranges[ahead] == -np.inf)
+    beyond = np.abs(scan.angles) > np.arccos(0.25 / 0.3) + 0.02
+    assert np.all((scan.ranges[beyond] >= 0.3) | np.isposinf(scan.ranges[beyond]))

@@ -191,3 +191,20 @@ def test_the_scenarios_lidar_keys_set_the_scans():
         assert math.isinf(ahead) and left == pytest.approx(HY, abs=0.01)
     finally:
         b.close()
+
+
+def test_a_wall_nearer_than_range_min_reads_minus_inf_not_its_far_face():
+    sc = scenario(robot={"lidar_range": [0.3, 8.0], "lidar_noise": 0.0})
+    x = HX - 0.25  # the wall's face 0.25 m ahead, inside range_min; the footprint still clear of it
+    b = PyBulletBackend(sc, starts=[Pose2D(x, 0.0, 0.0)])
+    try:
+        scan = b.robots[0].read().scan
+        a = scan.angles
+        ahead = np.abs(a) < math.acos(0.25 / 0.3) - 0.02  # beams that meet the face within 0.3 m
+        assert ahead.sum() > 10 and np.all(scan.ranges[ahead] == -np.inf)
+        rest = np.abs(a) > math.acos(0.25 / 0.3) + 0.02
+        expect = room_distance(x, 0.0, a[rest])
+        assert np.all(np.isfinite(scan.ranges[rest]))
+        np.testing.assert_allclose(scan.ranges[rest], expect, atol=0.01)
+    finally:
+        b.close()
