@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from csmc.kinematics import MecanumGeometry, integrate_twist
+from csmc.kinematics import MecanumGeometry, encoder_twist, integrate_twist
 from csmc.scenario import Scenario
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
 from csmc.worldmap import WorldMap, synthetic_scan
@@ -93,7 +93,6 @@ class KinematicBackend:
         mean = self.tau / dt * (1.0 - lag) if self.tau > 0 else 0.0
         n = len(self.robots)
         wheel_noise = self._rng.normal(0.0, self.actuator_noise, (n, 4)) if self.actuator_noise else None
-        odo_noise = self._rng.normal(0.0, self.odometry_noise, (n, 3)) if self.odometry_noise else None
         geom = self.geometry
         for i, r in enumerate(self.robots):
             _, wheels = geom.limit(r.cmd, self.max_wheel_speed)
@@ -104,11 +103,11 @@ class KinematicBackend:
             ax, ay, aw = tx + (vx - tx) * mean, ty + (vy - ty) * mean, tw + (vw - tw) * mean
             r.twist = (tx + (vx - tx) * lag, ty + (vy - ty) * lag, tw + (vw - tw) * lag)
             r.pose = integrate_twist(*r.pose, ax, ay, aw, dt)
-            if odo_noise is None:
+            if not self.odometry_noise:
                 r.odom = r.pose  # noiseless odometry integrates the same twist exactly
             else:
-                nx, ny, nw = odo_noise[i].tolist()
-                r.odom = integrate_twist(*r.odom, ax + nx, ay + ny, aw + nw, dt)
+                o = encoder_twist(geom, geom.inverse(Twist2D(ax, ay, aw)), self.odometry_noise, self._rng)
+                r.odom = integrate_twist(*r.odom, o.vx, o.vy, o.omega, dt)
             r.stamp = self._t + dt
         self._t += dt
         self._scan()

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from csmc.types import Twist2D
 
 WHEELS = ("fl", "fr", "rl", "rr")
@@ -62,6 +64,16 @@ class MecanumGeometry:
             peak = max(map(abs, wheels))
         f = max_wheel_speed / peak
         return Twist2D(twist.vx * f, twist.vy * f, twist.omega * f), tuple(w * f for w in wheels)
+
+
+def encoder_twist(
+    geometry: MecanumGeometry, wheels: tuple[float, float, float, float], noise: float, rng: np.random.Generator
+) -> Twist2D:
+    """Wheel odometry's twist: each wheel's speed plus seeded Gaussian noise of std `noise` m/s at
+    the rim (noise / r rad/s), then FK; both simulated backends' odometry model."""
+    if noise:
+        wheels = tuple((np.asarray(wheels) + rng.normal(0.0, noise / geometry.wheel_radius, 4)).tolist())
+    return geometry.forward(wheels)
 
 
 def _sinc(x: float) -> float:

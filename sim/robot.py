@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
-from csmc.kinematics import WHEELS, MecanumGeometry, integrate_twist
+from csmc.kinematics import WHEELS, MecanumGeometry, encoder_twist, integrate_twist
 from csmc.scenario import RobotSpec
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
 from sim.world import BODY, MASKS, ROLLER
@@ -142,10 +142,7 @@ class PyBulletRobot:
         angles = self._hub_positions()
         wheels = [(a - b) / dt for a, b in zip(angles, self._hub_angles, strict=True)]
         self._hub_angles = angles
-        if self.odometry_noise:
-            noise = self._rng_odo.normal(0.0, self.odometry_noise / self.geometry.wheel_radius, 4).tolist()
-            wheels = [w + e for w, e in zip(wheels, noise, strict=True)]
-        v = self.geometry.forward(tuple(wheels))
+        v = encoder_twist(self.geometry, tuple(wheels), self.odometry_noise, self._rng_odo)
         self.odom = integrate_twist(*self.odom, v.vx, v.vy, v.omega, dt)
 
     def invalidate(self, stamp: float) -> None:

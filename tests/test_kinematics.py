@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from csmc.kinematics import MecanumGeometry, integrate_twist
+from csmc.kinematics import MecanumGeometry, encoder_twist, integrate_twist
 from csmc.types import Twist2D
 
 speed = st.floats(-2, 2, allow_nan=False)
@@ -55,6 +55,20 @@ def test_a_twist_whose_ik_overflows_is_limited_not_turned_into_nan(vx, vy, w):
         assert peak == pytest.approx(20.0)
         m, n = max(abs(vx), abs(vy), abs(w)), max(map(abs, twist.as_tuple()))
         np.testing.assert_allclose(np.array(twist.as_tuple()) / n, np.array([vx, vy, w]) / m, atol=1e-9)
+
+
+@given(speed, speed, speed)
+def test_noiseless_encoder_odometry_is_the_twist(vx, vy, w):
+    out = encoder_twist(G, G.inverse(Twist2D(vx, vy, w)), 0.0, np.random.default_rng(0))
+    assert out.as_tuple() == pytest.approx((vx, vy, w), abs=1e-9)
+
+
+def test_encoder_noise_is_per_wheel_at_the_rim():
+    rng = np.random.default_rng(3)
+    wheels = G.inverse(Twist2D(0.3, -0.1, 0.5))
+    out = np.array([encoder_twist(G, wheels, 0.02, rng).as_tuple() for _ in range(20_000)])
+    assert out.mean(axis=0) == pytest.approx((0.3, -0.1, 0.5), abs=1e-3)
+    assert out.std(axis=0) == pytest.approx((0.01, 0.01, 0.01 / G.k), rel=0.05)  # sigma / 2, sigma / (2 k)
 
 
 def test_bad_geometry():
