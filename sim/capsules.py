@@ -9,6 +9,7 @@ instead of a cylinder edge and a sphere fighting (docs/sim.md has the measuremen
 from __future__ import annotations
 
 import hashlib
+import os
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -59,20 +60,26 @@ def _fuse_link(link: ET.Element) -> bool:
     return True
 
 
-def pybullet_urdf(path: str | Path) -> tuple[Path, int]:
+def pybullet_urdf(path: str | Path, cache_dir: str | Path | None = None) -> tuple[Path, int]:
     """A copy of the URDF for PyBullet with capsules fused; returns its path and how many were fused.
 
-    The copy lives in the temp directory under a name derived from the source's content, so
-    every backend of a process (and of later processes) reuses it.
+    The copy lives in cache_dir (the temp directory by default) under a name derived from its
+    own content, so every backend of a process (and of later processes) reuses it, and a change
+    to the source or to the fusing gives a new file.
     """
     src = Path(path)
-    text = src.read_bytes()
-    tree = ET.ElementTree(ET.fromstring(text))
-    fused = sum(_fuse_link(link) for link in tree.getroot().iter("link"))
-    digest = hashlib.sha256(text).hexdigest()[:16]
-    out = Path(tempfile.gettempdir()) / f"csmc-sim-{src.stem}-{digest}.urdf"
+    root = ET.fromstring(src.read_bytes())
+    fused = sum(_fuse_link(link) for link in root.iter("link"))
+    data = ET.tostring(root, encoding="utf-8", xml_declaration=True)
+    digest = hashlib.sha256(data).hexdigest()[:16]
+    out = Path(cache_dir if cache_dir is not None else tempfile.gettempdir()) / f"csmc-sim-{src.stem}-{digest}.urdf"
     if not out.is_file():
-        with tempfile.NamedTemporaryFile("wb", dir=out.parent, suffix=".part", delete=False) as f:
-            tree.write(f, encoding="utf-8", xml_declaration=True)
-        Path(f.name).replace(out)
+        fd, part = tempfile.mkstemp(suffix=".part", dir=out.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(part, out)  # atomic: a concurrent process sees the whole file or none
+        except BaseException:
+            Path(part).unlink(missing_ok=True)
+            raise
     return out, fused

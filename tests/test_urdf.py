@@ -207,6 +207,17 @@ def _link(cyl_len: float, sphere_z: tuple[float, float], sphere_r: float) -> str
 def test_only_exact_capsule_decompositions_are_fused(tmp_path, link, fused):
     path = tmp_path / "r.urdf"
     path.write_text(f'<?xml version="1.0"?><robot name="r">{link}</robot>')
-    out, count = pybullet_urdf(path)
+    out, count = pybullet_urdf(path, cache_dir=tmp_path)
+    assert out.parent == tmp_path
     assert count == fused
     assert ("<capsule" in out.read_text()) == bool(fused)
+
+
+def test_a_failed_write_leaves_no_partial_copy(tmp_path, monkeypatch):
+    def fail(*_):
+        raise OSError("disk full")
+
+    monkeypatch.setattr("sim.capsules.os.replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        pybullet_urdf(URDF, cache_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []

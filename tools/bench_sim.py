@@ -212,7 +212,8 @@ def _figures() -> dict[str, dict]:
             "value": scan["run_gc"],
             "unit": "ms",
             "target": "",
-            "note": f"one rayTestBatch of {n} x 360 beams and the scans made from it; {scan['default_gc']:.2f} ms with "
+            "note": f"one LiDAR tick ({n} x {corridor(n).robot.lidar_beams} beams in one rayTestBatch, and the scans "
+            f"made from it); {scan['default_gc']:.2f} ms with "
             "CPython's default collector threshold, which the runner raises for a run",
         }
         figures[f"pipeline_over_bare_{n}_robots_cpu"] = {
