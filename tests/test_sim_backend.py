@@ -46,11 +46,19 @@ def test_registered_as_pybullet_and_satisfies_the_protocols():
         b.close()  # closing twice is harmless
 
 
-def test_engine_settings_of_the_issue():
+def test_engine_settings_of_the_issue(monkeypatch):
+    sent = {}
+    real = p.setPhysicsEngineParameter
+
+    def spy(**kw):
+        sent.update(kw)
+        return real(**kw)
+
+    monkeypatch.setattr(p, "setPhysicsEngineParameter", spy)  # pybullet does not report these two back
     b = PyBulletBackend(scenario())
     try:
-        assert b.engine_parameters["enableConeFriction"] == 0
-        assert b.engine_parameters["deterministicOverlappingPairs"] == 1
+        assert sent["enableConeFriction"] == 0
+        assert sent["deterministicOverlappingPairs"] == 1
         params = p.getPhysicsEngineParameters(physicsClientId=b._cid)  # what pybullet reports back
         assert params["fixedTimeStep"] == pytest.approx(1 / 240)
         assert params["numSolverIterations"] == b.solver_iterations
@@ -229,4 +237,9 @@ def test_robots_starting_on_top_of_each_other_are_refused():
 def test_a_clear_start_next_to_an_obstacle_is_accepted():
     box = [{"center": [0.6, 0.0], "size": [0.4, 0.4]}]  # 0.4 m from the robot's centre: clear
     b = PyBulletBackend(scenario(boxes=box), starts=[Pose2D(0.0, 0.0, 0.0)])
-    b.close()
+    try:
+        b.step(0.2)
+        pose = b.robots[0].read().pose
+        assert math.hypot(pose.x, pose.y) < 0.005 and b.collisions == 0  # placed where asked, touching nothing
+    finally:
+        b.close()

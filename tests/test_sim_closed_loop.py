@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from csmc.cli import main
@@ -30,7 +31,8 @@ def test_controllers_can_run_on_wheel_odometry(open_field):
     odo = open_field.model_copy(update={"duration": 10.0, "state_source": "odometry"})
     truth = open_field.model_copy(update={"duration": 10.0})
     a, b = run(odo, "pybullet"), run(truth, "pybullet")
-    assert a.metrics.j_overall != b.metrics.j_overall  # the controllers saw a different pose
+    apart = np.abs(np.array(a.log.poses) - np.array(b.log.poses))[..., :2].max()
+    assert apart > 1e-3, apart  # the controllers saw a different pose, and the robots moved differently
     assert a.metrics.j_overall < 3 * b.metrics.j_overall + 0.05  # and odometry is good enough to hold formation
 
 
