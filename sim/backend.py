@@ -63,7 +63,6 @@ class PyBulletBackend:
         starts = list(starts) if starts is not None else scenario.follower_starts()
         names = [f"follower{i}" for i in range(len(starts))]
         check_starts(scenario.map, names, starts, spec.footprint_radius)
-        self.gui = gui
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,

@@ -26,8 +26,8 @@ class ContactCounter:
         self.count = 0
         self.onsets: list[frozenset[int]] = []
 
-    def update(self) -> int:
-        """Check the current contact points (after a physics step); returns the new onsets."""
+    def update(self) -> None:
+        """Check the current contact points (after a physics step) and count the new onsets."""
         near: dict[frozenset[int], float] = {}
         robots, bodies = self.robots, self.robots | self.obstacles
         for c in p.getContactPoints(physicsClientId=self._cid):
@@ -43,4 +43,3 @@ class ContactCounter:
         self.touching = now
         self.onsets.extend(sorted(new, key=sorted))
         self.count += len(new)
-        return len(new)

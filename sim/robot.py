@@ -77,7 +77,6 @@ class PyBulletRobot:
         if max(abs(v) for v in local) > 1e-9:
             raise ValueError(f"{urdf}: expected base_link's inertial origin at the link origin, got {local}")
         self._configure(info)
-        self.cmd = Twist2D()
         self.wheel_targets = (0.0, 0.0, 0.0, 0.0)
         self.odom = start.as_tuple()
         self._hub_angles = self._hub_positions()
@@ -115,7 +114,6 @@ class PyBulletRobot:
         """Body twist -> IK with the wheel-speed limit (direction kept) -> hub velocity targets."""
         if not twist.is_finite():
             raise ValueError(f"{self.name}: expected a finite twist, got {twist}")
-        self.cmd = twist
         _, wheels = self.geometry.limit(twist, self.max_wheel_speed)
         if self.actuator_noise:
             wheels = tuple((np.asarray(wheels) + self._rng_act.normal(0.0, self.actuator_noise, 4)).tolist())
