@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -123,16 +125,26 @@ def synthetic_scan(world: WorldMap, pose: Pose2D, stamp: float = 0.0, spec: Lida
 
 
 class StartBlockedError(ValueError):
-    """A robot's start pose overlaps an obstacle of the scenario map."""
+    """A robot's start pose overlaps an obstacle of the scenario map or another robot's footprint."""
 
 
-def check_starts(world: WorldMap, starts: list[Pose2D], footprint: float, source: str) -> None:
-    """Refuse start poses whose footprint touches an obstacle, naming the robot and the obstacle."""
-    for i, p in enumerate(starts):
+def check_starts(
+    world: WorldMap, starts: Sequence[Pose2D], footprint: float, source: str, names: Sequence[str] | None = None
+) -> None:
+    """Refuse start poses whose footprint disc touches an obstacle or another robot's, naming both."""
+    names = list(names) if names is not None else [f"follower{i}" for i in range(len(starts))]
+    for name, p in zip(names, starts, strict=True):
         d, label = world.nearest((p.x, p.y))
         if d < footprint:
             raise StartBlockedError(
-                f"{source}: follower {i} starts at ({p.x:.2f}, {p.y:.2f}) with {d - footprint:+.2f} m clearance "
+                f"{source}: {name} starts at ({p.x:.2f}, {p.y:.2f}) with {d - footprint:+.3f} m clearance "
                 f"to {label}; expected its {footprint} m footprint clear of every obstacle: move leader.start, "
                 "shrink the formation or move the obstacle"
+            )
+    for i, k in itertools.combinations(range(len(starts)), 2):
+        gap = math.dist(starts[i].as_tuple()[:2], starts[k].as_tuple()[:2])
+        if gap < 2 * footprint:
+            raise StartBlockedError(
+                f"{source}: {names[i]} and {names[k]} start {gap:.3f} m apart, closer than two footprint radii "
+                f"({2 * footprint} m); expected a larger formation radius or smaller start noise"
             )

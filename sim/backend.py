@@ -13,12 +13,12 @@ from csmc.kinematics import MecanumGeometry
 from csmc.robot_description import default_urdf_path, hull_peak, load_geometry
 from csmc.scenario import Scenario
 from csmc.types import LidarSpec, Pose2D
-from csmc.worldmap import WorldMap
+from csmc.worldmap import WorldMap, check_starts
 from sim.capsules import pybullet_urdf
 from sim.collisions import ContactCounter
 from sim.lidar import Lidar
 from sim.robot import PyBulletRobot
-from sim.world import StartPoseError, build, check_starts
+from sim.world import StartPoseError, build
 
 # Solver iterations per physics step, from tools/bench_sim.py --sweep (docs/sim.md has the table):
 # the worst twist error falls from 7.0 % (2) to 4.2 % (5) and 3.2 % (8), then slowly (1.9 % at
@@ -62,7 +62,8 @@ class PyBulletBackend:
         self.geometry: MecanumGeometry = load_geometry(urdf_path)
         starts = list(starts) if starts is not None else scenario.follower_starts()
         names = [f"follower{i}" for i in range(len(starts))]
-        check_starts(scenario.map, names, starts, spec.footprint_radius)
+        world = WorldMap(scenario.map)
+        check_starts(world, starts, spec.footprint_radius, scenario.name, names)
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,
@@ -97,8 +98,7 @@ class PyBulletBackend:
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
-            clearance = WorldMap(scenario.map).distance
-            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), clearance)
+            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), world.distance)
             self.lidar_offset = self.robots[0].lidar_offset() if self.robots else Pose2D()
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane

@@ -9,8 +9,7 @@ from dataclasses import dataclass
 import pybullet as p
 
 from csmc.scenario import MapSpec
-from csmc.types import Pose2D
-from csmc.worldmap import WorldMap
+from csmc.worldmap import StartBlockedError
 
 OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.2 m) and the robots
 CYLINDER_SIDES = 48  # prism sides for a cylinder: 0.2 % of the radius off a true circle
@@ -23,8 +22,8 @@ MASKS = {GROUND: ROLLER | RAY, ROLLER: GROUND, BODY: BODY | OBSTACLE | RAY, OBST
 LIDAR_SEES = GROUND | BODY | OBSTACLE
 
 
-class StartPoseError(ValueError):
-    """A start pose that overlaps an obstacle or another robot; names both and the clearance."""
+class StartPoseError(StartBlockedError):
+    """Collision shapes that overlap after placement, which the footprint discs did not show."""
 
 
 @dataclass(frozen=True)
@@ -33,52 +32,6 @@ class Obstacle:
 
     body: int
     key: str
-
-
-def _describe(spec: MapSpec) -> list[tuple[str, MapSpec]]:
-    """Each obstacle as (key and description, a MapSpec holding only it) for per-obstacle distances."""
-    out = []
-    for i, w in enumerate(spec.walls):
-        out.append(
-            (
-                f"map.walls[{i}] (from {list(w.start)} to {list(w.to)})",
-                MapSpec(bounds=spec.bounds, walls=[w]),
-            )
-        )
-    for i, b in enumerate(spec.boxes):
-        out.append(
-            (f"map.boxes[{i}] (center {list(b.center)}, size {list(b.size)})", MapSpec(bounds=spec.bounds, boxes=[b]))
-        )
-    for i, c in enumerate(spec.cylinders):
-        out.append(
-            (
-                f"map.cylinders[{i}] (center {list(c.center)}, radius {c.radius})",
-                MapSpec(bounds=spec.bounds, cylinders=[c]),
-            )
-        )
-    return out
-
-
-def check_starts(spec: MapSpec | None, names: Sequence[str], starts: Sequence[Pose2D], radius: float) -> None:
-    """Refuse start poses whose footprint disc (radius m) overlaps an obstacle or another robot's."""
-    pts = [(s.x, s.y) for s in starts]
-    if spec is not None:
-        for key, single in _describe(spec):
-            d = WorldMap(single).distance(pts) - radius
-            for name, (x, y), c in zip(names, pts, d.tolist(), strict=True):
-                if c < 0:
-                    raise StartPoseError(
-                        f"{name} starts at ({x:.3f}, {y:.3f}) inside {key}: footprint clearance {c:.3f} m with "
-                        f"footprint radius {radius} m; expected >= 0 (move leader.start, the formation or the obstacle)"
-                    )
-    for i in range(len(pts)):
-        for k in range(i + 1, len(pts)):
-            gap = math.dist(pts[i], pts[k]) - 2 * radius
-            if gap < 0:
-                raise StartPoseError(
-                    f"{names[i]} and {names[k]} start {math.dist(pts[i], pts[k]):.3f} m apart, closer than two "
-                    f"footprint radii ({2 * radius} m); expected a larger formation radius or smaller start noise"
-                )
 
 
 def prism(polygon: Sequence[tuple[float, float]], height: float) -> tuple[list[list[float]], list[int]]:

@@ -69,7 +69,7 @@ def test_blocked_start_is_refused_naming_robot_and_obstacle(tmp_path):
             "leader": {"start": [0, 0, 0], "waypoints": [[5, 0]]},
         }
     )
-    with pytest.raises(StartBlockedError, match=r"follower 0 starts at \(0.60, 0.00\).*map.cylinders\[0\]"):
+    with pytest.raises(StartBlockedError, match=r"follower0 starts at \(0.60, 0.00\).*map.cylinders\[0\]"):
         run(sc, "kinematic", tmp_path)
 
 

@@ -14,8 +14,8 @@ from csmc.robot import Backend, Robot, backend_factory, create_backend
 from csmc.robot_description import load_geometry
 from csmc.scenario import load_scenario, parse_scenario
 from csmc.types import Pose2D, Twist2D
+from csmc.worldmap import StartBlockedError
 from sim.backend import PyBulletBackend
-from sim.world import StartPoseError
 
 
 def scenario(n: int = 1, robot: dict | None = None, **map_keys):
@@ -225,12 +225,12 @@ def test_a_start_inside_an_obstacle_is_refused_naming_both(kind, dx, dy):
         "boxes": {"center": [dx, dy], "size": [0.3, 0.3]},
         "cylinders": {"center": [dx, dy], "radius": 0.1},
     }[kind]
-    with pytest.raises(StartPoseError, match=rf"follower0 starts at .* inside map\.{kind}\[0\]"):
+    with pytest.raises(StartBlockedError, match=rf"t: follower0 starts at .* clearance to map\.{kind}\[0\]"):
         PyBulletBackend(scenario(**{kind: [obstacle]}), starts=[start])
 
 
 def test_robots_starting_on_top_of_each_other_are_refused():
-    with pytest.raises(StartPoseError, match="follower0 and follower1 start 0.200 m apart"):
+    with pytest.raises(StartBlockedError, match="follower0 and follower1 start 0.200 m apart"):
         PyBulletBackend(scenario(n=2), starts=[Pose2D(0, 0, 0), Pose2D(0.2, 0, 0)])
 
 
