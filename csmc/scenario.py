@@ -158,7 +158,7 @@ class CommSpec(_Strict):
 
 
 class RobotSpec(_Strict):
-    """Limits and the kinematic model's actuator: speeds in m/s and rad/s, noise as std devs."""
+    """Limits, the kinematic model's actuator, odometry and the LiDAR: m, m/s, rad/s; noise as std devs."""
 
     max_speed: Positive = 0.6
     max_omega: Positive = 2.0

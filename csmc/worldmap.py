@@ -1,4 +1,4 @@
-"""Signed distances to a scenario map's walls, boxes and cylinders (clearance, start checks)."""
+"""The scenario map as exact geometry: signed distances, ray casts and synthetic scans, start checks."""
 
 from __future__ import annotations
 
