@@ -53,15 +53,17 @@ class MecanumGeometry:
 
     def limit(self, twist: Twist2D, max_wheel_speed: float) -> tuple[Twist2D, tuple[float, float, float, float]]:
         """Scale all four wheels together so none exceeds the limit; the direction is kept."""
+        if not twist.is_finite():
+            raise ValueError(f"limit: expected a finite twist, got {twist}")
         wheels = self.inverse(twist)
-        peak = max(map(abs, wheels))
-        if peak <= max_wheel_speed:
-            return twist, wheels
-        if math.isinf(peak):  # a finite twist so large that its IK overflows: scale its direction instead
+        overflow = not all(map(math.isfinite, wheels))
+        if overflow:  # a finite twist so large that its IK overflows: scale its direction instead
             m = max(abs(twist.vx), abs(twist.vy), abs(twist.omega))
             twist = Twist2D(twist.vx / m, twist.vy / m, twist.omega / m)
             wheels = self.inverse(twist)
-            peak = max(map(abs, wheels))
+        peak = max(map(abs, wheels))
+        if peak <= max_wheel_speed and not overflow:
+            return twist, wheels
         f = max_wheel_speed / peak
         return Twist2D(twist.vx * f, twist.vy * f, twist.omega * f), tuple(w * f for w in wheels)
 

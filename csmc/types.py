@@ -57,6 +57,17 @@ class LaserScan:
     def angles(self) -> np.ndarray:
         return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
 
+    def returns(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mask of the beams with a return, ranges): finite and within [range_min, range_max].
+
+        A -inf beam (REP-117: too close to measure) counts as a return at range_min, since the
+        surface is no farther; +inf (nothing) and NaN (invalid) are no return.
+        """
+        r = np.asarray(self.ranges, dtype=float)
+        r = np.where(r == -np.inf, self.range_min, r)
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(r) & (r >= self.range_min) & (r <= self.range_max), r
+
 
 @dataclass(frozen=True)
 class LidarSpec:

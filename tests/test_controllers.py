@@ -235,3 +235,5 @@ def test_flocking_beta_agents_push_away_from_scan_returns_within_d_beta():
 
     assert first_command(0.3).vx < -1e-3  # an obstacle 0.3 m ahead pushes the follower back
     assert first_command(0.8) == first_command(math.inf)  # beyond d_beta = 0.5 m it does nothing
+    too_close = first_command(-math.inf)  # REP-117: too close to measure, a surface within range_min (0.05 m)
+    assert too_close == first_command(0.05) and too_close.vx < -1e-4

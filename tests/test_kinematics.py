@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from csmc.kinematics import MecanumGeometry, encoder_twist, integrate_twist
@@ -43,11 +43,12 @@ def test_limit_keeps_direction_and_bounds_wheels(vx, vy, w, limit):
 huge = st.floats(-1.7e308, 1.7e308, allow_nan=False, allow_infinity=False)
 
 
-@given(huge, huge, huge)
-def test_a_twist_whose_ik_overflows_is_limited_not_turned_into_nan(vx, vy, w):
-    with np.errstate(over="ignore"):
-        beyond = max(map(abs, G.inverse(Twist2D(vx, vy, w)))) > 20.0  # inf when the IK overflows
-    twist, wheels = G.limit(Twist2D(vx, vy, w), 20.0)
+@given(huge, huge, huge, st.sampled_from([G, MecanumGeometry(0.04, 0.6, 0.6)]))  # k >= 1: inf - inf in the IK
+@example(1e308, -1e308, 1.7e308, MecanumGeometry(0.04, 0.6, 0.6))  # every wheel nan, which isinf misses
+def test_a_twist_whose_ik_overflows_is_limited_not_turned_into_nan(vx, vy, w, geometry):
+    ik = np.array(geometry.inverse(Twist2D(vx, vy, w)))  # Python floats: inf or nan on overflow, no error
+    beyond = not np.all(np.abs(ik) <= 20.0)
+    twist, wheels = geometry.limit(Twist2D(vx, vy, w), 20.0)
     assert all(math.isfinite(x) for x in wheels) and twist.is_finite()
     peak = max(abs(x) for x in wheels)
     assert peak <= 20.0 * (1 + 1e-12)
@@ -55,6 +56,11 @@ def test_a_twist_whose_ik_overflows_is_limited_not_turned_into_nan(vx, vy, w):
         assert peak == pytest.approx(20.0)
         m, n = max(abs(vx), abs(vy), abs(w)), max(map(abs, twist.as_tuple()))
         np.testing.assert_allclose(np.array(twist.as_tuple()) / n, np.array([vx, vy, w]) / m, atol=1e-9)
+
+
+def test_a_non_finite_twist_is_refused_by_the_limit():
+    with pytest.raises(ValueError, match="limit: expected a finite twist"):
+        G.limit(Twist2D(math.nan, 0.0, 0.0), 20.0)
 
 
 @given(speed, speed, speed)

@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from csmc.types import LidarSpec
+from csmc.types import LaserScan, LidarSpec
 
 RANGES = hnp.arrays(float, st.integers(1, 50), elements=st.one_of(st.floats(0.12, 8.0), st.just(np.inf)))
 
@@ -44,3 +44,10 @@ def test_noise_is_seeded_and_has_the_stated_spread():
 def test_an_impossible_lidar_is_refused(kwargs, expect):
     with pytest.raises(ValueError, match=expect):
         LidarSpec(**kwargs)
+
+
+def test_returns_follow_rep_117():
+    ranges = np.array([1.0, np.inf, -np.inf, np.nan, 0.05, 9.0, 0.12, 8.0])
+    keep, r = LaserScan(0.0, "lidar", -np.pi, np.pi / 4, 0.12, 8.0, ranges).returns()
+    assert keep.tolist() == [True, False, True, False, False, False, True, True]
+    assert r[keep].tolist() == [1.0, 0.12, 0.12, 8.0]  # -inf: a surface within range_min, taken at range_min

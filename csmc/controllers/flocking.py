@@ -97,8 +97,8 @@ class Flocking(FollowerController):
         scan = state.scan
         if scan is None:
             return np.zeros((0, 2))
-        r = np.asarray(scan.ranges, dtype=float)
-        keep = np.isfinite(r) & (r < self.gains.d_beta) & (r >= scan.range_min)
+        keep, r = scan.returns()
+        keep &= r < self.gains.d_beta
         if not keep.any():
             return np.zeros((0, 2))
         a = scan.angles[keep] + state.pose.theta

@@ -92,10 +92,8 @@ def _beam_directions(angle_min: float, angle_increment: float, n: int) -> np.nda
 
 
 def scan_points(scan: LaserScan) -> np.ndarray:
-    """Valid returns (K, 2) in the sensor frame: finite and within [range_min, range_max] (REP-117)."""
-    r = np.asarray(scan.ranges, dtype=float)
-    with np.errstate(invalid="ignore"):
-        keep = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
+    """The returns (K, 2) in the sensor frame (LaserScan.returns: REP-117)."""
+    keep, r = scan.returns()
     return _beam_directions(scan.angle_min, scan.angle_increment, len(r))[keep] * r[keep, None]
 
 
