@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import functools
 import math
+import site
 import sys
+import sysconfig
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,12 +18,14 @@ URDF_NAME = "mecanum.urdf"
 SHARE_DIR = "csmc-formation"  # the distribution's name: <prefix>/share/csmc-formation/urdf/
 
 
-def urdf_locations() -> tuple[Path, Path]:
+def urdf_locations() -> tuple[Path, ...]:
     """Where the robot description can be: the source tree's urdf/ (pip install -e .), then the
-    copy a wheel installs under <prefix>/share (pyproject.toml's data-files)."""
+    copy a wheel installs under <data>/share (pyproject.toml's data-files), for a venv or system
+    install (sys.prefix, the install scheme's data path) and a `pip install --user`."""
+    roots = dict.fromkeys((sys.prefix, sysconfig.get_path("data"), site.getuserbase()))
     return (
         Path(__file__).resolve().parent.parent / "urdf" / URDF_NAME,
-        Path(sys.prefix) / "share" / SHARE_DIR / "urdf" / URDF_NAME,
+        *(Path(root) / "share" / SHARE_DIR / "urdf" / URDF_NAME for root in roots),
     )
 
 

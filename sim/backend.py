@@ -62,8 +62,9 @@ class PyBulletBackend:
         self.geometry: MecanumGeometry = load_geometry(urdf_path)
         starts = list(starts) if starts is not None else scenario.follower_starts()
         names = [f"follower{i}" for i in range(len(starts))]
-        world = WorldMap(scenario.map)
-        check_starts(world, starts, spec.footprint_radius, scenario.name, names)
+        self.world = WorldMap(scenario.map)
+        self.footprint = spec.footprint_radius
+        check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,
@@ -98,7 +99,7 @@ class PyBulletBackend:
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
-            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), world.distance)
+            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), self._clearance)
             self.lidar_offset = self.robots[0].lidar_offset() if self.robots else Pose2D()
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane
@@ -133,6 +134,16 @@ class PyBulletBackend:
 
     def now(self) -> float:
         return self._steps / self.rate
+
+    def _clearance(self, origins: np.ndarray) -> np.ndarray:
+        """A lower bound on each scan centre's (n, 3) distance to what its beams can meet: the map's
+        obstacles (exact), and the other robots, none of which reaches farther than its footprint."""
+        d = self.world.distance(origins[:, :2])
+        if len(origins) > 1:
+            gaps = np.hypot(*(origins[:, None, :2] - origins[None, :, :2]).transpose(2, 0, 1)) - self.footprint
+            np.fill_diagonal(gaps, np.inf)
+            d = np.minimum(d, gaps.min(axis=1))
+        return d
 
     def _scan(self) -> None:
         frames = [r.lidar_frame() for r in self.robots]

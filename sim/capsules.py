@@ -78,6 +78,7 @@ def pybullet_urdf(path: str | Path, cache_dir: str | Path | None = None) -> tupl
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
+            os.chmod(part, 0o644)  # mkstemp makes it private; other users of the temp directory read it too
             os.replace(part, out)  # atomic: a concurrent process sees the whole file or none
         except BaseException:
             Path(part).unlink(missing_ok=True)

@@ -9,7 +9,7 @@ import numpy as np
 import pybullet as p
 
 from csmc.types import LaserScan, LidarSpec
-from sim.world import LIDAR_SEES, OBSTACLE
+from sim.world import LIDAR_SEES
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
 CLOSE_MARGIN = 0.01  # m: cylinders are circumscribed 48-gons, up to 0.2 % of their radius beyond the map's disc
@@ -51,10 +51,11 @@ class Lidar:
     robot, beams whose nearest hit is its own body are re-cast listing every hit along the beam,
     and the nearest hit on anything else is kept.
 
-    `clearance` gives each scan origin's distance (n, 2) -> (n,) to the nearest obstacle. For a
-    robot nearer than range_min to one, its beams are also cast from the origin out to
-    range_min, and each that meets the obstacle there reads -inf (REP-117: too close to measure)
-    instead of whatever lies beyond, or the obstacle's far face if the beam starts inside it.
+    `clearance` gives a lower bound on each scan origin's distance (n, 3) -> (n,) to anything
+    else the beams can meet. For a robot nearer than range_min to something, its beams are also
+    cast from the origin out to range_min, and each that meets anything but the robot itself
+    there reads -inf (REP-117: too close to measure) instead of whatever lies beyond, or an
+    obstacle's far face if the beam starts inside it.
     """
 
     def __init__(
@@ -93,10 +94,10 @@ class Lidar:
         dist = s.range_min + frac * (s.range_max - s.range_min)
         ranges = np.where(uids >= 0, dist, np.inf)
         if self._clearance is not None:
-            close = np.flatnonzero(self._clearance(origins[:, :2]) < s.range_min + CLOSE_MARGIN)
+            close = np.flatnonzero(self._clearance(origins) < s.range_min + CLOSE_MARGIN)
             if len(close):
                 beams = (close[:, None] * b + np.arange(b)).ravel()
-                inner, _ = cast(self._cid, origin[beams], start[beams], mask=OBSTACLE)
+                inner, _ = self._others(origin[beams], start[beams], own[beams])
                 ranges[beams[inner >= 0]] = -np.inf
         ranges = s.with_noise(ranges, self._rng)
         scans = [

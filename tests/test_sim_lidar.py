@@ -208,3 +208,16 @@ def test_a_wall_nearer_than_range_min_reads_minus_inf_not_its_far_face():
         np.testing.assert_allclose(scan.ranges[rest], expect, atol=0.01)
     finally:
         b.close()
+
+
+def test_another_robot_nearer_than_range_min_reads_minus_inf():
+    sc = scenario(n=2, robot={"lidar_range": [0.4, 8.0], "lidar_noise": 0.0})
+    b = PyBulletBackend(sc, starts=[Pose2D(0.0, 0.0, 0.0), Pose2D(0.0, 0.35, 0.0)])  # side by side, 0.35 m apart
+    try:
+        left, right = (r.read().scan for r in b.robots)
+        up, down = 270, 90  # beams at +pi/2 and -pi/2: towards each other's housing, 0.315 m away
+        assert left.ranges[up] == -np.inf and right.ranges[down] == -np.inf
+        assert left.ranges[down] == pytest.approx(HY, abs=0.01)  # and the walls away from each other
+        assert right.ranges[up] == pytest.approx(HY - 0.35, abs=0.01)
+    finally:
+        b.close()

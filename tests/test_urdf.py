@@ -5,8 +5,10 @@ from __future__ import annotations
 import importlib.util
 import math
 import shutil
+import site
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import numpy as np
@@ -59,15 +61,18 @@ def test_a_wheel_ships_the_urdf_where_the_lookup_finds_it():
     assert config == {f"share/{SHARE_DIR}/urdf": ["urdf/mecanum.urdf"]}
 
 
-def test_without_a_source_tree_the_installed_copy_is_used(tmp_path, monkeypatch):
-    installed = tmp_path / "prefix" / "share" / SHARE_DIR / "urdf" / "mecanum.urdf"
+@pytest.mark.parametrize("where", ["prefix", "data", "user"])
+def test_without_a_source_tree_the_installed_copy_is_used(tmp_path, monkeypatch, where):
+    installed = tmp_path / where / "share" / SHARE_DIR / "urdf" / "mecanum.urdf"
     installed.parent.mkdir(parents=True)
     installed.write_bytes(URDF.read_bytes())
     monkeypatch.setattr(robot_description, "__file__", str(tmp_path / "site" / "csmc" / "robot_description.py"))
-    monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))  # a venv or system install
+    monkeypatch.setattr(sysconfig, "get_path", lambda name: str(tmp_path / name))  # the scheme's data path
+    monkeypatch.setattr(site, "getuserbase", lambda: str(tmp_path / "user"))  # pip install --user
     assert default_urdf_path() == installed
     installed.unlink()
-    with pytest.raises(FileNotFoundError, match=r"site/urdf/mecanum\.urdf or .*prefix/share/csmc-formation"):
+    with pytest.raises(FileNotFoundError, match=r"site/urdf/mecanum\.urdf or .*prefix/share/csmc-formation.* or "):
         default_urdf_path()
 
 
