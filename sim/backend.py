@@ -27,6 +27,7 @@ from sim.world import StartPoseError, build
 SOLVER_ITERATIONS = 8
 SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
+MESH_MARGIN = 0.01  # m: cylinders are built as circumscribed 48-gons, up to 0.2 % of their radius beyond the map's disc
 
 
 class PyBulletBackend:
@@ -137,10 +138,10 @@ class PyBulletBackend:
 
     def _clearance(self, origins: np.ndarray) -> np.ndarray:
         """A lower bound on each scan centre's (n, 3) distance to what its beams can meet: the map's
-        obstacles (exact), and the other robots, none of which reaches farther than its footprint."""
-        d = self.world.distance(origins[:, :2])
+        obstacles (less MESH_MARGIN), and the other robots, none reaching farther than its footprint."""
+        d = self.world.distance(origins[:, :2]) - MESH_MARGIN
         if len(origins) > 1:
-            gaps = np.hypot(*(origins[:, None, :2] - origins[None, :, :2]).transpose(2, 0, 1)) - self.footprint
+            gaps = np.linalg.norm(origins[:, None, :2] - origins[None, :, :2], axis=-1) - self.footprint
             np.fill_diagonal(gaps, np.inf)
             d = np.minimum(d, gaps.min(axis=1))
         return d

@@ -12,14 +12,11 @@ from csmc.types import LaserScan, LidarSpec
 from sim.world import LIDAR_SEES
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
-CLOSE_MARGIN = 0.01  # m: cylinders are circumscribed 48-gons, up to 0.2 % of their radius beyond the map's disc
 OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
 _UID, _FRACTION = itemgetter(0), itemgetter(2)  # of a rayTestBatch hit (uid, link, fraction, position, normal)
 
 
-def cast(
-    cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None, mask: int = LIDAR_SEES
-) -> tuple[np.ndarray, np.ndarray]:
+def cast(cid: int, origins: np.ndarray, targets: np.ndarray, hit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """rayTestBatch in chunks of at most MAX_BATCH rays on all threads: (hit body ids, hit fractions).
 
     hit=None gives each ray's nearest hit; hit=k gives its k-th hit in Bullet's (unsorted) order.
@@ -32,7 +29,7 @@ def cast(
             origins[k : k + MAX_BATCH],  # (n, 3) float arrays parse faster than lists of lists
             targets[k : k + MAX_BATCH],
             numThreads=0,
-            collisionFilterMask=mask,
+            collisionFilterMask=LIDAR_SEES,
             physicsClientId=cid,
             **extra,
         )
@@ -94,7 +91,7 @@ class Lidar:
         dist = s.range_min + frac * (s.range_max - s.range_min)
         ranges = np.where(uids >= 0, dist, np.inf)
         if self._clearance is not None:
-            close = np.flatnonzero(self._clearance(origins) < s.range_min + CLOSE_MARGIN)
+            close = np.flatnonzero(self._clearance(origins) < s.range_min)
             if len(close):
                 beams = (close[:, None] * b + np.arange(b)).ravel()
                 inner, _ = self._others(origin[beams], start[beams], own[beams])
