@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
 import bench_sim  # noqa: E402
@@ -12,15 +14,16 @@ import bench_sim  # noqa: E402
 
 def test_the_bare_replay_makes_the_pipelines_motion_bit_for_bit() -> None:
     sc = bench_sim.corridor(3).model_copy(update={"duration": 3.0})
-    full, log, timers = bench_sim.full_pipeline(sc)
+    full, log = bench_sim.full_pipeline(sc)
     bare, replayed = bench_sim.bare_physics(sc, log.commands)
     logged = log.poses
     assert len(log.commands) == len(logged) == 150
     assert replayed == logged
     assert logged[-1][0][0] - logged[0][0][0] > 0.3  # the formation moved: the replay is not trivially equal
-    assert timers["stepSimulation"] > 0 and timers["rayTestBatch"] > 0
     # one row per control tick (and the pipeline's final step and close), every one timed
-    assert full.shape == (151, 2) and bare.shape == (150, 2)
+    assert full.shape == (151, len(bench_sim.COLUMNS)) and bare.shape == (150, 2)
     assert (full[:, 0] > 0).all() and (bare[:, 0] > 0).all()
-    # the per-tick rows add up to the whole: the pybullet calls inside them are part of the sum
-    assert full[:, 0].sum() > timers["stepSimulation"] + timers["rayTestBatch"]
+    step, rays = (full[:, bench_sim.COLUMNS.index(k)] for k in ("stepSimulation", "rayTestBatch"))
+    # the timed pybullet calls lie inside their ticks' rows, and each tick but the first steps physics
+    assert (full[:, 0] >= step + rays).all() and (step[1:] > 0).all()
+    assert np.count_nonzero(rays) == 30  # the 10 Hz LiDAR over 3 s (the scan at t = 0 comes with the build)

@@ -29,6 +29,8 @@ DURATION = 20.0  # s of simulated time per measurement: the formation reaches th
 TARGETS = {3: ">= 10", 10: ">= 2"}
 RATIO_TARGET = "<= 1.25"
 REPEATS = 5  # runs of each size; each tick counts at its fastest (measure())
+TIMED = ("stepSimulation", "rayTestBatch", "getContactPoints")  # pybullet calls timed inside the pipeline
+COLUMNS = ("wall", "cpu", *TIMED)  # of full_pipeline's per-tick times
 
 
 def corridor(n: int) -> Scenario:
@@ -71,26 +73,26 @@ class Timers:
             setattr(p, name, real)
 
 
-def full_pipeline(sc: Scenario) -> tuple[np.ndarray, RunLog, dict[str, float]]:
-    """Wall and CPU time of csmc.runner.run (LiDAR, control, logging, metrics) on an already built
-    world, per control tick: a (ticks + 1, 2) array of seconds.
+def full_pipeline(sc: Scenario) -> tuple[np.ndarray, RunLog]:
+    """Times of csmc.runner.run (LiDAR, control, logging, metrics) on an already built world, per
+    control tick: a (ticks + 1, len(COLUMNS)) array of seconds, wall, CPU and inside each TIMED call.
 
     Row k runs from the end of tick k - 1's control to the end of tick k's (the physics steps and
     LiDAR scans between them, then the reads and control), row 0 from the call; the last row is
-    the final step, the metrics and the close. Also returns the run's log (the commands the
-    followers were sent, tick by tick, for the replay) and the time inside chosen pybullet calls.
+    the final step, the metrics and the close. Also returns the run's log: the commands the
+    followers were sent, tick by tick, for the replay.
     """
     world = PyBulletBackend(sc, seed=sc.seed)
-    marks: list[tuple[float, float]] = []
+    marks: list[tuple[float, ...]] = []
+    with Timers(TIMED) as timers:
 
-    def mark(*_: float) -> None:
-        marks.append((time.perf_counter(), time.process_time()))
+        def mark(*_: float) -> None:
+            marks.append((time.perf_counter(), time.process_time(), *(timers.total[k] for k in TIMED)))
 
-    with Timers(("stepSimulation", "rayTestBatch", "getContactPoints")) as timers:
         mark()
         result = run_pipeline(sc, world, on_tick=mark)
         mark()
-    return np.diff(np.array(marks), axis=0), result.log, dict(timers.total)
+    return np.diff(np.array(marks), axis=0), result.log
 
 
 def bare_physics(sc: Scenario, commands: list) -> tuple[np.ndarray, list]:
@@ -157,33 +159,30 @@ def measure(n: int, repeats: int = REPEATS) -> dict[str, float]:
     all its threads) is reported beside it.
     """
     sc = corridor(n)
-    full_runs, bare_runs, shares = [], [], {}
+    full_runs, bare_runs = [], []
     for _ in range(repeats):
-        full, log, timers = full_pipeline(sc)
+        full, log = full_pipeline(sc)
         bare, _ = bare_physics(sc, log.commands)
-        if not full_runs or full[:, 0].sum() < min(r[:, 0].sum() for r in full_runs):
-            shares = {k: v / full[:, 0].sum() for k, v in timers.items()}
-            shares["physics_over_replay"] = timers["stepSimulation"] / bare[:, 0].sum()
         full_runs.append(full)
         bare_runs.append(bare)
     sim_time = len(log.commands) / sc.rates.control
-    full = np.min(full_runs, axis=0).sum(axis=0)  # (wall, cpu), each tick at its fastest
-    bare = np.min(bare_runs, axis=0).sum(axis=0)
+    full = dict(zip(COLUMNS, np.min(full_runs, axis=0).sum(axis=0), strict=True))  # each tick at its fastest
+    bare_wall, bare_cpu = np.min(bare_runs, axis=0).sum(axis=0)
     best_full = min(r[:, 0].sum() for r in full_runs)
     best_bare = min(r[:, 0].sum() for r in bare_runs)
     return {
         "sim_time": sim_time,
-        "rtf": sim_time / full[0],
-        "rtf_cpu": sim_time / full[1],
-        "ratio": full[0] / bare[0],
-        "ratio_cpu": full[1] / bare[1],
-        "bare_rtf": sim_time / bare[0],
+        "rtf": sim_time / full["wall"],
+        "rtf_cpu": sim_time / full["cpu"],
+        "ratio": full["wall"] / bare_wall,
+        "ratio_cpu": full["cpu"] / bare_cpu,
+        "bare_rtf": sim_time / bare_wall,
         "best_run_rtf": sim_time / best_full,
         "best_run_ratio": best_full / best_bare,
-        "physics_share": shares.get("stepSimulation", 0.0),
-        "lidar_share": shares.get("rayTestBatch", 0.0),
-        "contacts_share": shares.get("getContactPoints", 0.0),
-        "physics_over_replay": shares.get("physics_over_replay", 0.0),
+        "physics_share": full["stepSimulation"] / full["wall"],
+        "lidar_share": full["rayTestBatch"] / full["wall"],
+        "contacts_share": full["getContactPoints"] / full["wall"],
+        "physics_over_replay": full["stepSimulation"] / bare_wall,
     }
 
 
@@ -205,8 +204,8 @@ def _figures() -> dict[str, dict]:
         note = (
             f"{m['sim_time']:.0f} s of corridor, solver iterations {SOLVER_ITERATIONS}; wall time: physics "
             f"{100 * m['physics_share']:.0f} %, LiDAR rays {100 * m['lidar_share']:.0f} %, contact queries "
-            f"{100 * m['contacts_share']:.0f} %, control/leader/logging/state reads {100 * rest:.0f} % (of the best "
-            f"whole run); each tick at its fastest of {REPEATS} runs; the best whole run {m['best_run_rtf']:.2f}x"
+            f"{100 * m['contacts_share']:.0f} %, control/leader/logging/state reads {100 * rest:.0f} %; "
+            f"each tick at its fastest of {REPEATS} runs; the best whole run {m['best_run_rtf']:.2f}x"
         )
         figures[f"rtf_{n}_robots"] = {
             "value": m["rtf"],
@@ -225,7 +224,7 @@ def _figures() -> dict[str, dict]:
             "unit": "wall time ratio",
             "target": RATIO_TARGET,
             "note": f"bare stepSimulation replaying the pipeline's commands runs at {m['bare_rtf']:.1f}x real time; "
-            f"the pipeline's own stepSimulation calls took {m['physics_over_replay']:.2f}x the replay's time; "
+            f"the pipeline's own stepSimulation calls took {m['physics_over_replay']:.3f}x the replay's time; "
             f"best whole run over best whole replay {m['best_run_ratio']:.3f}",
         }
         scan = scan_cost(n)
