@@ -60,7 +60,7 @@ class Lidar:
         cid: int,
         spec: LidarSpec,
         rng: np.random.Generator,
-        clearance: Callable[[np.ndarray], np.ndarray] | None = None,
+        clearance: Callable[[np.ndarray], np.ndarray],
     ) -> None:
         self._cid = cid
         self.spec = spec
@@ -90,12 +90,11 @@ class Lidar:
             uids[idx], frac[idx] = self._others(start[idx], end[idx], own[idx])
         dist = s.range_min + frac * (s.range_max - s.range_min)
         ranges = np.where(uids >= 0, dist, np.inf)
-        if self._clearance is not None:
-            close = np.flatnonzero(self._clearance(origins) < s.range_min)
-            if len(close):
-                beams = (close[:, None] * b + np.arange(b)).ravel()
-                inner, _ = self._others(origin[beams], start[beams], own[beams])
-                ranges[beams[inner >= 0]] = -np.inf
+        close = np.flatnonzero(self._clearance(origins) < s.range_min)
+        if len(close):
+            beams = (close[:, None] * b + np.arange(b)).ravel()
+            inner, _ = self._others(origin[beams], start[beams], own[beams])
+            ranges[beams[inner >= 0]] = -np.inf
         ranges = s.with_noise(ranges, self._rng)
         scans = [
             LaserScan(
