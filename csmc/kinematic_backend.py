@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 
 from csmc.kinematics import MecanumGeometry, encoder_twist, integrate_twist
+from csmc.robot import check_step
 from csmc.scenario import Scenario
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
 from csmc.worldmap import WorldMap, synthetic_scan
@@ -23,6 +24,7 @@ class KinematicRobot:
         self.pose = pose.as_tuple()
         self.odom = pose.as_tuple()
         self.twist = (0.0, 0.0, 0.0)
+        self.odom_twist = (0.0, 0.0, 0.0)  # the encoders' twist over the last step
         self.cmd = Twist2D()
         self.stamp = 0.0
 
@@ -34,7 +36,8 @@ class KinematicRobot:
         else:
             ox, oy, oth = self.odom
             odometry = Pose2D(ox, oy, wrap_angle(oth))
-        return RobotState(self.name, self.stamp, pose, Twist2D(*self.twist), self.scan, odometry)
+        twist, odom_twist = Twist2D(*self.twist), Twist2D(*self.odom_twist)
+        return RobotState(self.name, self.stamp, pose, twist, self.scan, odometry, odom_twist)
 
     def command(self, twist: Twist2D) -> None:
         if not twist.is_finite():
@@ -87,8 +90,7 @@ class KinematicBackend:
         return self._t
 
     def step(self, dt: float) -> None:
-        if not dt > 0:
-            raise ValueError(f"step: expected dt > 0 s, got {dt}")
+        check_step(dt)
         lag = math.exp(-dt / self.tau) if self.tau > 0 else 0.0
         mean = self.tau / dt * (1.0 - lag) if self.tau > 0 else 0.0
         n = len(self.robots)
@@ -104,10 +106,10 @@ class KinematicBackend:
             r.twist = (tx + (vx - tx) * lag, ty + (vy - ty) * lag, tw + (vw - tw) * lag)
             r.pose = integrate_twist(*r.pose, ax, ay, aw, dt)
             if not self.odometry_noise:
-                r.odom = r.pose  # noiseless odometry integrates the same twist exactly
+                r.odom, r.odom_twist = r.pose, (ax, ay, aw)  # noiseless odometry integrates the same twist exactly
             else:
                 o = encoder_twist(geom, geom.inverse(Twist2D(ax, ay, aw)), self.odometry_noise, self._rng)
-                r.odom = integrate_twist(*r.odom, o.vx, o.vy, o.omega, dt)
+                r.odom, r.odom_twist = integrate_twist(*r.odom, o.vx, o.vy, o.omega, dt), o.as_tuple()
             r.stamp = self._t + dt
         self._t += dt
         self._scan()

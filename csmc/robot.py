@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -39,6 +40,12 @@ class Backend(Protocol):
     def step(self, dt: float) -> None: ...
 
     def close(self) -> None: ...
+
+
+def check_step(dt: float) -> None:
+    """Every backend's step(dt) refuses a control step that does not move its clock forward by a finite time."""
+    if not 0 < dt < math.inf:
+        raise ValueError(f"step: expected a finite dt > 0 s, got {dt}")
 
 
 BackendFactory = Callable[..., Backend]

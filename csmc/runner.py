@@ -8,7 +8,7 @@ import json
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,9 +82,12 @@ def _fewer_gc_passes() -> Iterator[None]:
         gc.set_threshold(*saved)
 
 
-def _controller_pose(state: RobotState, source: str) -> RobotState:
+def _controller_state(state: RobotState, source: str) -> RobotState:
+    """What the controllers see: the state, or under `state_source: odometry` the encoders' pose and twist
+    (the state's twist where a backend keeps no odometry twist)."""
     if source == "odometry" and state.odometry is not None:
-        return RobotState(state.name, state.stamp, state.odometry, state.twist, state.scan, None, state.fault)
+        twist = state.odometry_twist if state.odometry_twist is not None else state.twist
+        return replace(state, pose=state.odometry, twist=twist, odometry=None, odometry_twist=None)
     return state
 
 
@@ -133,7 +136,7 @@ def run(
         for k in range(ticks):
             t = k * dt
             states = [r.read() for r in robots]
-            seen = [_controller_pose(s, scenario.state_source) for s in states]
+            seen = [_controller_state(s, scenario.state_source) for s in states]
             lead = leader.update(t, seen, dt)
             if leader.fresh and out_dir is not None:
                 fused = leader.fused

@@ -108,9 +108,10 @@ class LidarSpec:
 class RobotState:
     """What Robot.read() returns: ground truth or the robot's own estimate, and its sensors.
 
-    `pose` is the best pose the backend has (ground truth in simulation, the fused odometry
-    estimate on hardware); `odometry` is the wheel-odometry estimate where the backend keeps one
-    apart from `pose`. `fault` names a latched fault or a stale link, None when healthy.
+    `pose` and `twist` are the best the backend has (ground truth in simulation, the fused
+    odometry estimate on hardware); `odometry` and `odometry_twist` are the wheel encoders' own
+    estimate where the backend keeps one apart. `fault` names a latched fault or a stale link,
+    None when healthy.
     """
 
     name: str
@@ -119,6 +120,7 @@ class RobotState:
     twist: Twist2D
     scan: LaserScan | None = None
     odometry: Pose2D | None = None
+    odometry_twist: Twist2D | None = None
     fault: str | None = None
 
 

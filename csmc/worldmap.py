@@ -70,14 +70,14 @@ class WorldMap:
             return math.inf, "no obstacle"
         d = self.distances(np.array([point]))[0]
         k = int(np.argmin(d))
-        return float(d[k]), self.labels[k] if k < len(self.labels) else f"robot disc {k - len(self.labels)}"
+        return float(d[k]), self.labels[k]
 
     def with_discs(self, centres: np.ndarray, radius: float) -> WorldMap:
         """The same world plus discs of one radius (other robots, seen by a robot's LiDAR)."""
         out = WorldMap(None)
-        out.rects, out.labels = self.rects, self.labels
         extra = np.column_stack((np.asarray(centres, dtype=float).reshape(-1, 2), np.full(len(centres), radius)))
-        out.discs = np.vstack((self.discs, extra))
+        out.rects, out.discs = self.rects, np.vstack((self.discs, extra))
+        out.labels = [*self.labels, *(f"robot disc {i}" for i in range(len(extra)))]
         return out
 
     def raycast(self, origin: tuple[float, float], angles: np.ndarray, max_range: float) -> np.ndarray:
@@ -134,6 +134,8 @@ def check_starts(
     """Refuse start poses whose footprint disc touches an obstacle or another robot's, naming both."""
     names = list(names) if names is not None else [f"follower{i}" for i in range(len(starts))]
     for name, p in zip(names, starts, strict=True):
+        if not all(math.isfinite(v) for v in p.as_tuple()):
+            raise StartBlockedError(f"{source}: {name} starts at {p}; expected a finite pose (x, y, theta)")
         d, label = world.nearest((p.x, p.y))
         if d < footprint:
             raise StartBlockedError(

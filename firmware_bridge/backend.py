@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from csmc.kinematics import MecanumGeometry
+from csmc.robot import check_step
 from csmc.robot_description import load_geometry
 from csmc.scenario import Scenario
 from firmware_bridge.bridge_robot import BridgeRobot
@@ -100,6 +101,7 @@ class BridgeBackend:
 
     def step(self, dt: float) -> None:
         """Hardware time: sleep until the next control deadline (a late tick restarts the schedule)."""
+        check_step(dt)
         self._deadline += dt
         delay = self._deadline - time.monotonic()
         if delay > 0:

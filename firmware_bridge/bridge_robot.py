@@ -97,6 +97,7 @@ class BridgeRobot:
                 self.odometry.fused,
                 self.odometry.twist,
                 odometry=self.odometry.encoders,
+                odometry_twist=self.odometry.encoder_twist,
                 fault=fault,
             )
 

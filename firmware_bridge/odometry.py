@@ -24,6 +24,7 @@ class Odometry:
         self.pose = start.as_tuple()
         self.encoder_pose = start.as_tuple()
         self.twist = Twist2D()
+        self.encoder_twist = Twist2D()
         self._ticks: tuple[int, ...] | None = None
         self._uptime: int | None = None
 
@@ -43,8 +44,9 @@ class Odometry:
         w = self.gyro_weight
         dtheta = w * gyro_z * dt + (1.0 - w) * body.omega
         self.twist = Twist2D(body.vx / dt, body.vy / dt, dtheta / dt)
-        self.pose = integrate_twist(*self.pose, body.vx / dt, body.vy / dt, dtheta / dt, dt)
-        self.encoder_pose = integrate_twist(*self.encoder_pose, body.vx / dt, body.vy / dt, body.omega / dt, dt)
+        self.encoder_twist = Twist2D(body.vx / dt, body.vy / dt, body.omega / dt)
+        self.pose = integrate_twist(*self.pose, *self.twist.as_tuple(), dt)
+        self.encoder_pose = integrate_twist(*self.encoder_pose, *self.encoder_twist.as_tuple(), dt)
         return True
 
     @property

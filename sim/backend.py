@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -10,6 +12,7 @@ import numpy as np
 import pybullet as p
 
 from csmc.kinematics import MecanumGeometry
+from csmc.robot import check_step
 from csmc.robot_description import default_urdf_path, hull_peak, load_geometry
 from csmc.scenario import Scenario
 from csmc.types import LidarSpec, Pose2D
@@ -28,6 +31,31 @@ SOLVER_ITERATIONS = 8
 SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
 MESH_MARGIN = 0.01  # m: cylinders are built as circumscribed 48-gons, up to 0.2 % of their radius beyond the map's disc
+
+
+def _check_options(gui: object, starts: list, lidar: object, solver_iterations: object) -> None:
+    """Refuse backend options of the wrong kind before a physics client is opened, saying what was expected."""
+    if not isinstance(gui, bool):
+        raise TypeError(f"gui: expected True or False, got {gui!r}")
+    if (
+        gui
+        and sys.platform.startswith("linux")
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    ):
+        # pybullet's GUI client exits the process when it cannot reach an X server, with no exception
+        raise RuntimeError(
+            "pybullet GUI: no display (DISPLAY is unset); expected a desktop session or X forwarding, "
+            "or a headless run without --gui"
+        )
+    if isinstance(solver_iterations, bool) or not isinstance(solver_iterations, int) or solver_iterations < 1:
+        raise ValueError(f"solver_iterations: expected a whole number >= 1, got {solver_iterations!r}")
+    if lidar is not None and not isinstance(lidar, LidarSpec):
+        raise TypeError(f"lidar: expected a csmc.types.LidarSpec, got {type(lidar).__name__}")
+    if not starts:
+        raise ValueError("starts: expected at least one start pose")
+    for i, s in enumerate(starts):
+        if not isinstance(s, Pose2D):
+            raise TypeError(f"starts[{i}]: expected a csmc.types.Pose2D, got {s!r}")
 
 
 class PyBulletBackend:
@@ -55,13 +83,14 @@ class PyBulletBackend:
         solver_iterations: int = SOLVER_ITERATIONS,
         realtime: bool | None = None,
     ) -> None:
+        starts = list(starts) if starts is not None else scenario.follower_starts()
+        _check_options(gui, starts, lidar, solver_iterations)
         spec = scenario.robot
         rates = scenario.rates
         self.rate = rates.physics
         self.lidar_rate = rates.lidar
         urdf_path = Path(urdf) if urdf is not None else default_urdf_path()
         self.geometry: MecanumGeometry = load_geometry(urdf_path)
-        starts = list(starts) if starts is not None else scenario.follower_starts()
         names = [f"follower{i}" for i in range(len(starts))]
         self.world = WorldMap(scenario.map)
         self.footprint = spec.footprint_radius
@@ -154,8 +183,7 @@ class PyBulletBackend:
         self._lidar_ticks += 1
 
     def step(self, dt: float) -> None:
-        if not dt > 0:
-            raise ValueError(f"step: expected dt > 0 s, got {dt}")
+        check_step(dt)
         self._control_time += dt
         target = round(self._control_time * self.rate)
         n = target - self._steps

@@ -73,12 +73,19 @@ class PyBulletRobot:
         self.wheel_torque = [info[j][10] for j in self.hubs]  # URDF <limit effort>, N m
         if min(self.wheel_torque) <= 0:
             raise ValueError(f"{urdf}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
+        no_load = min(info[j][11] for j in self.hubs)  # URDF <limit velocity>, rad/s: the motor's no-load speed
+        if no_load > 0 and spec.max_wheel_speed > no_load:
+            raise ValueError(
+                f"robot.max_wheel_speed {spec.max_wheel_speed} rad/s: expected at most the hub motors' no-load "
+                f"speed, {no_load} rad/s in {urdf}"
+            )
         local = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3]
         if max(abs(v) for v in local) > 1e-9:
             raise ValueError(f"{urdf}: expected base_link's inertial origin at the link origin, got {local}")
         self._configure(info)
         self.wheel_targets = (0.0, 0.0, 0.0, 0.0)
         self.odom = start.as_tuple()
+        self.odom_twist = Twist2D()
         self._hub_angles = self._hub_positions()
         self.scan: LaserScan | None = None
         self.scan_hits: np.ndarray | None = None
@@ -133,6 +140,7 @@ class PyBulletRobot:
     def reset_odometry(self) -> None:
         """Start odometry at the current true pose and encoder angles (after the robots settle)."""
         self.odom = self.truth()[0].as_tuple()
+        self.odom_twist = Twist2D()
         self._hub_angles = self._hub_positions()
 
     def update_odometry(self, dt: float) -> None:
@@ -142,6 +150,7 @@ class PyBulletRobot:
         self._hub_angles = angles
         v = encoder_twist(self.geometry, tuple(wheels), self.odometry_noise, self._rng_odo)
         self.odom = integrate_twist(*self.odom, v.vx, v.vy, v.omega, dt)
+        self.odom_twist = v
 
     def invalidate(self, stamp: float) -> None:
         """Physics moved on: the next read() queries PyBullet again."""
@@ -160,7 +169,8 @@ class PyBulletRobot:
         if self._state is None:
             pose, twist = self.truth()
             ox, oy, oth = self.odom
-            self._state = RobotState(self.name, self.stamp, pose, twist, self.scan, Pose2D(ox, oy, wrap_angle(oth)))
+            odometry = Pose2D(ox, oy, wrap_angle(oth))
+            self._state = RobotState(self.name, self.stamp, pose, twist, self.scan, odometry, self.odom_twist)
         return self._state
 
     def lidar_offset(self) -> Pose2D:

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
+from csmc.kinematics import integrate_twist
 from csmc.scenario import parse_scenario
+from csmc.types import Twist2D
 
 
 def pytest_addoption(parser) -> None:
@@ -30,6 +35,29 @@ def make_scenario(**overrides):
     }
     data.update(overrides)
     return parse_scenario(data, "<test>")
+
+
+def odometry_twists(backend, steps: int = 50, dt: float = 0.02) -> tuple[float, np.ndarray]:
+    """Drive every robot on a curving twist; return the worst gap between each step's odometry pose and
+    the previous one moved by the reported odometry twist over the step (m or rad), and the
+    odometry twists, (steps, robots, 3)."""
+    worst, twists = 0.0, []
+    for k in range(steps):
+        before = [r.read() for r in backend.robots]
+        for r in backend.robots:
+            r.command(Twist2D(0.3, 0.2 * math.sin(k / 8), 0.5))
+        backend.step(dt)
+        for r, s0 in zip(backend.robots, before, strict=True):
+            s = r.read()
+            moved = integrate_twist(*s0.odometry.as_tuple(), *s.odometry_twist.as_tuple(), s.stamp - s0.stamp)
+            worst = max(
+                worst,
+                abs(moved[0] - s.odometry.x),
+                abs(moved[1] - s.odometry.y),
+                abs(math.remainder(moved[2] - s.odometry.theta, math.tau)),
+            )
+        twists.append([r.read().odometry_twist.as_tuple() for r in backend.robots])
+    return worst, np.array(twists)
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import pytest
 
 from csmc.robot import Backend, Robot, UnknownBackendError, available_backends, create_backend
 from csmc.types import Twist2D
-from tests.conftest import make_scenario
+from tests.conftest import make_scenario, odometry_twists
 
 
 def test_registered_through_entry_points_and_protocols():
@@ -57,16 +57,26 @@ def test_deterministic_for_a_seed_and_noisy_odometry():
     assert 0 < drift < 0.5
 
 
+def test_odometry_twist_is_what_the_odometry_pose_integrates():
+    runs = [
+        odometry_twists(create_backend("kinematic", make_scenario(robot={"odometry_noise": e}), seed=3))
+        for e in (0, 0.05)
+    ]
+    assert max(gap for gap, _ in runs) < 1e-12
+    noise = runs[1][1] - runs[0][1]  # the same motion: only the encoders' noise differs
+    assert 0.02 < noise[..., :2].std() < 0.03  # std odometry_noise / 2 in vx and vy (docs/core.md)
+
+
 def test_non_finite_command_is_refused():
     b = create_backend("kinematic", make_scenario(), seed=0)
     with pytest.raises(ValueError, match="finite twist"):
         b.robots[0].command(Twist2D(math.nan, 0, 0))
 
 
-@pytest.mark.parametrize("dt", [0.0, -0.02, math.nan])
+@pytest.mark.parametrize("dt", [0.0, -0.02, math.nan, math.inf])
 def test_a_step_that_does_not_move_time_forward_is_refused(dt):
     b = create_backend("kinematic", make_scenario(), seed=0)
-    with pytest.raises(ValueError, match=r"step: expected dt > 0 s"):
+    with pytest.raises(ValueError, match=r"step: expected a finite dt > 0 s"):
         b.step(dt)
     assert b.now() == 0.0
 

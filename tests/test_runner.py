@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from csmc.formation import make_shape
-from csmc.runner import LOOP_GC_THRESHOLD, run
+from csmc.runner import LOOP_GC_THRESHOLD, _controller_state, run
+from csmc.types import Pose2D, RobotState, Twist2D
 from tests.conftest import make_scenario
 
 
@@ -51,6 +52,14 @@ def test_odometry_feedback_drifts_from_truth():
     odo = run(make_scenario(**base, state_source="odometry"), "kinematic")
     assert _final_error(truth) < 0.03
     assert _final_error(odo) > _final_error(truth)  # the controller tracked its own drifting estimate
+
+
+def test_controllers_on_odometry_get_the_encoders_pose_and_twist_not_the_truth():
+    s = RobotState("f", 1.0, Pose2D(1, 2, 0.1), Twist2D(0.5, 0, 0), None, Pose2D(1.1, 2, 0.2), Twist2D(0.4, 0.1, 0.2))
+    seen = _controller_state(s, "odometry")
+    assert (seen.pose, seen.twist) == (s.odometry, s.odometry_twist)
+    assert seen.odometry is None and seen.odometry_twist is None  # no ground truth left in what they see
+    assert _controller_state(s, "truth") is s
 
 
 def test_success_ends_the_run_early_and_writes_files(tmp_path):

@@ -16,6 +16,8 @@ from csmc.scenario import load_scenario, parse_scenario
 from csmc.types import Pose2D, Twist2D
 from csmc.worldmap import StartBlockedError
 from sim.backend import PyBulletBackend
+from sim.world import StartPoseError
+from tests.conftest import odometry_twists
 
 
 def scenario(n: int = 1, robot: dict | None = None, **map_keys):
@@ -151,6 +153,19 @@ def test_odometry_integrates_the_wheels_and_drifts_only_with_noise():
         assert lo <= gap / moved <= hi, (noise, gap, moved)
 
 
+def test_odometry_twist_is_what_the_odometry_pose_integrates():
+    runs = []
+    for e in (0, 0.05):
+        b = PyBulletBackend(scenario(n=2, robot={"odometry_noise": e}), seed=3)
+        try:
+            runs.append(odometry_twists(b))
+        finally:
+            b.close()
+    assert max(gap for gap, _ in runs) < 1e-12
+    noise = runs[1][1] - runs[0][1]  # the same physics: only the encoders' noise differs
+    assert 0.02 < noise[..., :2].std() < 0.03  # std odometry_noise / 2 in vx and vy
+
+
 def test_wheel_speed_limit_scales_the_whole_command():
     b = PyBulletBackend(scenario(robot={"max_wheel_speed": 10.0}))
     try:
@@ -241,5 +256,52 @@ def test_a_clear_start_next_to_an_obstacle_is_accepted():
         b.step(0.2)
         pose = b.robots[0].read().pose
         assert math.hypot(pose.x, pose.y) < 0.005 and b.collisions == 0  # placed where asked, touching nothing
+    finally:
+        b.close()
+
+
+def test_collision_shapes_that_overlap_where_the_discs_do_not_are_refused():
+    corner = [{"center": [0.155, 0.13], "radius": 0.02}]  # 0.03 m clear of the disc, over the footprint box's corner
+    with pytest.raises(StartPoseError, match=r"follower0 starts overlapping map\.cylinders\[0\] by 0\.0"):
+        PyBulletBackend(scenario(cylinders=corner), starts=[Pose2D(0, 0, 0)])
+    turned = [Pose2D(0, 0, math.pi / 4), Pose2D(0.31, 0, math.pi / 4)]  # discs clear (0.30), boxes' corners not
+    with pytest.raises(StartPoseError, match="follower0 starts overlapping follower1"):
+        PyBulletBackend(scenario(n=2), starts=turned)
+
+
+@pytest.mark.parametrize(
+    ("options", "error", "match"),
+    [
+        ({"gui": 1}, TypeError, "gui: expected True or False, got 1"),
+        ({"solver_iterations": 0}, ValueError, "solver_iterations: expected a whole number >= 1, got 0"),
+        ({"solver_iterations": 2.5}, ValueError, "expected a whole number >= 1, got 2.5"),
+        ({"solver_iterations": "8"}, ValueError, "expected a whole number >= 1, got '8'"),
+        ({"lidar": "x"}, TypeError, "lidar: expected a csmc.types.LidarSpec, got str"),
+        ({"starts": []}, ValueError, "starts: expected at least one start pose"),
+        ({"starts": [(0, 0, 0)]}, TypeError, r"starts\[0\]: expected a csmc.types.Pose2D, got \(0, 0, 0\)"),
+        ({"starts": [Pose2D(math.nan, 0, 0)]}, StartBlockedError, "follower0 starts at .*; expected a finite pose"),
+    ],
+)
+def test_bad_options_are_refused_before_any_physics_saying_what_was_expected(monkeypatch, options, error, match):
+    monkeypatch.setattr(p, "connect", lambda *_: pytest.fail("connected with bad options"))
+    with pytest.raises(error, match=match):
+        PyBulletBackend(scenario(), **options)
+
+
+def test_a_gui_without_a_display_is_refused_instead_of_exiting(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(p, "connect", lambda *_: pytest.fail("pybullet's GUI client would exit the process"))
+    with pytest.raises(RuntimeError, match="no display .*expected a desktop session"):
+        PyBulletBackend(scenario(), gui=True)
+
+
+def test_wheel_speeds_beyond_the_motors_no_load_speed_and_endless_steps_are_refused():
+    with pytest.raises(ValueError, match=r"robot.max_wheel_speed 40.0 rad/s: expected at most .* 34.5 rad/s"):
+        PyBulletBackend(scenario(robot={"max_wheel_speed": 40.0}))
+    b = PyBulletBackend(scenario())
+    try:
+        with pytest.raises(ValueError, match="step: expected a finite dt > 0 s, got inf"):
+            b.step(math.inf)
     finally:
         b.close()
