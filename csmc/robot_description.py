@@ -66,8 +66,8 @@ def _origin(joint) -> np.ndarray:
 def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
     """A roller's capsule (segment ends and radius, in the link frame) from its collision elements.
 
-    A roller is written either as one cylinder (its segment) and a sphere at each end, or as
-    spheres alone; the hull of both is the capsule.
+    A roller is written as one cylinder (its segment) and a sphere at each end, the capsule's
+    exact decomposition; the capsule is their hull.
     """
     ends, radii = [], []
     for c in link.collisions:
@@ -82,7 +82,9 @@ def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
             radii.append(g.sphere.radius)
         else:
             raise ValueError(f"roller link {link.name!r}: expected cylinder and sphere collisions (a capsule)")
-    if not ends or max(radii) - min(radii) > 1e-9:
+    if not any(c.geometry.cylinder is not None for c in link.collisions):
+        raise ValueError(f"roller link {link.name!r}: expected a cylinder (the capsule's segment) among its collisions")
+    if max(radii) - min(radii) > 1e-9:
         raise ValueError(f"roller link {link.name!r}: expected a capsule of one radius, got radii {radii}")
     pts = np.array(ends)[:, :3]
     gap = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
@@ -106,8 +108,8 @@ def _hulls(robot) -> dict[str, WheelHull]:
     for w in WHEELS:
         hub_joint = joints[f"wheel_{w}_joint"]
         axis = np.asarray(hub_joint.axis, dtype=float)
-        if not np.allclose(np.abs(axis), (0, 1, 0)):
-            raise ValueError(f"wheel_{w}_joint: expected the hub axis along y (0 1 0), got {axis.tolist()}")
+        if not np.allclose(axis, (0, 1, 0)):  # -y would turn every wheel speed's sign
+            raise ValueError(f"wheel_{w}_joint: expected the hub axis along +y (0 1 0), got {axis.tolist()}")
         segs = []
         for rj in children.get(hub_joint.child, []):
             a, b, r = _capsule(links[rj.child])

@@ -21,7 +21,7 @@ from sim.capsules import pybullet_urdf
 from sim.collisions import ContactCounter
 from sim.lidar import Lidar
 from sim.robot import PyBulletRobot
-from sim.world import StartPoseError, build
+from sim.world import StartPoseError, build, mesh_overshoot
 
 # Solver iterations per physics step, from tools/bench_sim.py --sweep (docs/sim.md has the table):
 # the worst twist error falls from 7.0 % (2) to 4.2 % (5) and 3.2 % (8), then slowly (1.9 % at
@@ -30,7 +30,7 @@ from sim.world import StartPoseError, build
 SOLVER_ITERATIONS = 8
 SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
-MESH_MARGIN = 0.01  # m: cylinders are built as circumscribed 48-gons, up to 0.2 % of their radius beyond the map's disc
+FLOAT_MARGIN = 1e-3  # m: Bullet's single-precision geometry against the map's exact distances
 
 
 def _check_options(gui: object, starts: list, lidar: object, solver_iterations: object) -> None:
@@ -93,6 +93,7 @@ class PyBulletBackend:
         self.geometry: MecanumGeometry = load_geometry(urdf_path)
         names = [f"follower{i}" for i in range(len(starts))]
         self.world = WorldMap(scenario.map)
+        self._mesh_margin = mesh_overshoot(scenario.map) + FLOAT_MARGIN
         self.footprint = spec.footprint_radius
         check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
         self.solver_iterations = solver_iterations
@@ -167,8 +168,9 @@ class PyBulletBackend:
 
     def _clearance(self, origins: np.ndarray) -> np.ndarray:
         """A lower bound on each scan centre's (n, 3) distance to what its beams can meet: the map's
-        obstacles (less MESH_MARGIN), and the other robots, none reaching farther than its footprint."""
-        d = self.world.distance(origins[:, :2]) - MESH_MARGIN
+        obstacles (less what their meshes reach beyond them), and the other robots, none reaching
+        farther than its footprint."""
+        d = self.world.distance(origins[:, :2]) - self._mesh_margin
         if len(origins) > 1:
             gaps = np.linalg.norm(origins[:, None, :2] - origins[None, :, :2], axis=-1) - self.footprint
             np.fill_diagonal(gaps, np.inf)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -60,25 +61,39 @@ def _fuse_link(link: ET.Element) -> bool:
     return True
 
 
+def _private_cache() -> Path:
+    """This user's directory in the temp directory, which nobody else can write: no other user can plant a copy."""
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    d = Path(tempfile.gettempdir()) / ("csmc-sim" if uid is None else f"csmc-sim-{uid}")
+    d.mkdir(mode=0o700, exist_ok=True)
+    st = d.lstat()
+    if uid is not None and (not stat.S_ISDIR(st.st_mode) or st.st_uid != uid or st.st_mode & 0o022):
+        raise PermissionError(
+            f"{d}: expected a directory of uid {uid} that only it can write, for the fused URDF copies; "
+            "remove it, or pass cache_dir"
+        )
+    return d
+
+
 def pybullet_urdf(path: str | Path, cache_dir: str | Path | None = None) -> tuple[Path, int]:
     """A copy of the URDF for PyBullet with capsules fused; returns its path and how many were fused.
 
-    The copy lives in cache_dir (the temp directory by default) under a name derived from its
-    own content, so every backend of a process (and of later processes) reuses it, and a change
-    to the source or to the fusing gives a new file.
+    The copy lives in cache_dir (by default this user's own directory in the temp directory)
+    under a name derived from its content, so every backend of a process (and of later
+    processes) reuses it, and a change to the source or to the fusing gives a new file. A copy
+    whose bytes differ (a torn or edited file) is written again.
     """
     src = Path(path)
     root = ET.fromstring(src.read_bytes())
     fused = sum(_fuse_link(link) for link in root.iter("link"))
     data = ET.tostring(root, encoding="utf-8", xml_declaration=True)
     digest = hashlib.sha256(data).hexdigest()[:16]
-    out = Path(cache_dir if cache_dir is not None else tempfile.gettempdir()) / f"csmc-sim-{src.stem}-{digest}.urdf"
-    if not out.is_file():
+    out = Path(cache_dir if cache_dir is not None else _private_cache()) / f"csmc-sim-{src.stem}-{digest}.urdf"
+    if not (out.is_file() and out.read_bytes() == data):
         fd, part = tempfile.mkstemp(suffix=".part", dir=out.parent)
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
-            os.chmod(part, 0o644)  # mkstemp makes it private; other users of the temp directory read it too
             os.replace(part, out)  # atomic: a concurrent process sees the whole file or none
         except BaseException:
             Path(part).unlink(missing_ok=True)

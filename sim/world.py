@@ -1,4 +1,4 @@
-"""The scenario's map in PyBullet: a ground plane, walls, boxes and cylinders; start poses checked against it."""
+"""The scenario's map in PyBullet: a ground plane, walls, boxes and cylinders; the collision groups."""
 
 from __future__ import annotations
 
@@ -66,6 +66,12 @@ def _static(cid: int, polygon: Sequence[tuple[float, float]], x: float, y: float
 
 def _rectangle(hx: float, hy: float) -> list[tuple[float, float]]:
     return [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+
+
+def mesh_overshoot(spec: MapSpec | None) -> float:
+    """How far (m) the built obstacles reach beyond the map's exact shapes: the corners of the cylinders' prisms."""
+    radii = [c.radius for c in spec.cylinders] if spec is not None else []
+    return max(radii, default=0.0) * (1.0 / math.cos(math.pi / CYLINDER_SIDES) - 1.0)
 
 
 def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:

@@ -36,7 +36,7 @@ def test_formation_shrinks_in_the_corridor_and_recovers(backend):
     a = _run("corridor", backend).log.arrays()
     leader_x = a["targets"][:, :, 0].mean(axis=1)
     scale = a["scale"]
-    inside = (leader_x > 6) & (leader_x < 12)  # well inside the 1.4 m corridor (x from 4 to 14)
+    inside = (leader_x > 6) & (leader_x < 12)  # well inside the corridor, 1.2 m between the wall faces (x from 4 to 14)
     assert scale[inside].max() <= 0.7
     assert scale[-1] == pytest.approx(1.0)
     assert np.all(np.abs(np.diff(scale)) <= 0.3 * np.diff(a["t"]) + 1e-9)  # never faster than the rate limit

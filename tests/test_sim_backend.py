@@ -16,7 +16,7 @@ from csmc.scenario import load_scenario, parse_scenario
 from csmc.types import Pose2D, Twist2D
 from csmc.worldmap import StartBlockedError
 from sim.backend import PyBulletBackend
-from sim.world import StartPoseError
+from sim.world import StartPoseError, build, mesh_overshoot
 from tests.conftest import odometry_twists
 
 
@@ -305,3 +305,20 @@ def test_wheel_speeds_beyond_the_motors_no_load_speed_and_endless_steps_are_refu
             b.step(math.inf)
     finally:
         b.close()
+
+
+@pytest.mark.parametrize("radius", [0.05, 0.4, 3.0])
+def test_cylinders_reach_beyond_the_map_disc_by_at_most_the_mesh_overshoot(radius):
+    spec = scenario(cylinders=[{"center": [0.0, 0.0], "radius": radius}]).map
+    cid = p.connect(p.DIRECT)
+    try:
+        build(cid, spec)
+        a = np.linspace(0.0, 2 * math.pi, 3601)
+        far = 2 * radius * np.column_stack((np.cos(a), np.sin(a), np.full_like(a, 0.2 / radius)))
+        hits = p.rayTestBatch(far, far * [0, 0, 1], physicsClientId=cid)  # inward, at the scan plane
+        reach = np.array([math.hypot(*h[3][:2]) for h in hits]) - radius
+    finally:
+        p.disconnect(physicsClientId=cid)
+    assert reach.min() > -1e-5  # circumscribed: never inside the map's disc
+    assert reach.max() <= mesh_overshoot(spec) + 1e-5
+    assert reach.max() > 0.9 * mesh_overshoot(spec)  # the bound is the corners' own reach, not slack

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 import shutil
 import site
+import stat
 import subprocess
 import sys
 import sysconfig
@@ -226,3 +228,48 @@ def test_a_failed_write_leaves_no_partial_copy(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         pybullet_urdf(URDF, cache_dir=tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_default_copy_lives_in_a_private_directory_and_a_changed_copy_is_rewritten(tmp_path, monkeypatch):
+    monkeypatch.setattr("sim.capsules.tempfile.gettempdir", lambda: str(tmp_path))
+    out, _ = pybullet_urdf(URDF)
+    assert out.parent == tmp_path / f"csmc-sim-{os.getuid()}"
+    assert stat.S_IMODE(out.parent.stat().st_mode) == 0o700  # nobody else can plant a copy under the digest's name
+    good = out.read_bytes()
+    out.write_bytes(good.replace(b'radius="0.012"', b'radius="0.5"'))  # edited (or torn) under the same name
+    again, _ = pybullet_urdf(URDF)
+    assert again == out and again.read_bytes() == good
+
+
+def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr("sim.capsules.tempfile.gettempdir", lambda: str(tmp_path))
+    shared = tmp_path / f"csmc-sim-{os.getuid()}"
+    shared.mkdir(mode=0o777)
+    shared.chmod(0o777)
+    with pytest.raises(PermissionError, match="expected a directory of uid .* that only it can write"):
+        pybullet_urdf(URDF)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "match"),
+    [
+        (  # a hub turning the other way would flip every wheel speed the IK sends
+            '<child link="wheel_fl_link"/>\n    <origin xyz="0.1 0.1 0" rpy="0 0 0"/>\n    <axis xyz="0 1 0"/>',
+            '<child link="wheel_fl_link"/>\n    <origin xyz="0.1 0.1 0" rpy="0 0 0"/>\n    <axis xyz="0 -1 0"/>',
+            r"wheel_fl_joint: expected the hub axis along \+y \(0 1 0\), got \[0.0, -1.0, 0.0\]",
+        ),
+        (  # two spheres alone are not the capsule their hull would be
+            '<collision name="capsule_body">\n      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
+            '      <geometry><cylinder radius="0.012" length="0.010426346"/></geometry>\n    </collision>',
+            "",
+            r"roller link 'roller_fl_00_link': expected a cylinder \(the capsule's segment\)",
+        ),
+    ],
+)
+def test_a_description_the_kinematics_would_misread_is_refused(tmp_path, old, new, match):
+    text = URDF.read_text()
+    assert old in text
+    bad = tmp_path / "bad.urdf"
+    bad.write_text(text.replace(old, new, 1))
+    with pytest.raises(ValueError, match=match):
+        load_geometry(bad)
