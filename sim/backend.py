@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pybullet as p
+from scipy.spatial.distance import pdist
 
 from csmc.kinematics import MecanumGeometry
 from csmc.robot import check_step
@@ -126,6 +127,10 @@ class PyBulletBackend:
                 for n, s in zip(names, starts, strict=True)
             ]
             self._refuse_overlaps()
+            self._reach = max(r.reach for r in self.robots)
+            k = self.geometry.lx + self.geometry.ly
+            # twice the fastest any point of the body moves on its wheels: |vx| + |vy| + k |omega| <= r w_max (IK)
+            self._contact_speed = 2.0 * self.geometry.wheel_radius * spec.max_wheel_speed * max(1.0, self._reach / k)
             for _ in range(SETTLE_STEPS):
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
@@ -177,6 +182,19 @@ class PyBulletBackend:
             d = np.minimum(d, gaps.min(axis=1))
         return d
 
+    def _contact_possible(self, dt: float) -> bool:
+        """Whether any robot may touch an obstacle or another robot within the next dt: the map's exact
+        distances and the robots' gaps against their reach plus the farthest they can travel. Contacts are
+        checked after every physics step only then; a contact shorter than a control step still counts."""
+        if self.contacts.touching:
+            return True
+        cid = self._cid
+        xy = np.array([p.getBasePositionAndOrientation(r.body, physicsClientId=cid)[0][:2] for r in self.robots])
+        reach = self._reach + self._contact_speed * dt
+        if np.any(self.world.distance(xy) - self._mesh_margin < reach):
+            return True
+        return len(xy) > 1 and bool(np.any(pdist(xy) < 2 * reach))
+
     def _scan(self) -> None:
         frames = [r.lidar_frame() for r in self.robots]
         scans, hits = self.lidar.scan(self.now(), frames, [r.body for r in self.robots], [r.name for r in self.robots])
@@ -190,18 +208,20 @@ class PyBulletBackend:
         target = round(self._control_time * self.rate)
         n = target - self._steps
         cid = self._cid
+        watch = self._contact_possible(dt)
         for _ in range(n):
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
             if self._steps * self.lidar_rate >= self._lidar_ticks * self.rate:
                 self._scan()
+            if watch:
+                self.contacts.update()
         elapsed = n / self.rate
         stamp = self.now()
         for r in self.robots:
             if elapsed > 0:
                 r.update_odometry(elapsed)
             r.invalidate(stamp)
-        self.contacts.update()
         if self.realtime:
             lag = self._wall + stamp - time.perf_counter()
             if lag > 0:

@@ -27,7 +27,7 @@ class ContactCounter:
         self.onsets: list[frozenset[int]] = []
 
     def update(self) -> None:
-        """Check the current contact points (after a physics step) and count the new onsets."""
+        """Check the contact points of the last physics step and count the new onsets."""
         near: dict[frozenset[int], float] = {}
         robots, bodies = self.robots, self.robots | self.obstacles
         for c in p.getContactPoints(physicsClientId=self._cid):

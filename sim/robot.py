@@ -52,7 +52,7 @@ class PyBulletRobot:
         self.body = p.loadURDF(
             str(urdf),
             (start.x, start.y, spawn_height),
-            p.getQuaternionFromEuler((0.0, 0.0, start.theta)),
+            (0.0, 0.0, 0.0, 1.0),  # yaw 0 until reach() has measured the body; then the start's heading
             # the URDF's inertias; by default pybullet recomputes them from the collision shapes,
             # which gives the shapeless hubs 5e-8 kg m^2 instead of 1.2e-5
             flags=p.URDF_USE_INERTIA_FROM_FILE,
@@ -83,6 +83,13 @@ class PyBulletRobot:
         if max(abs(v) for v in local) > 1e-9:
             raise ValueError(f"{urdf}: expected base_link's inertial origin at the link origin, got {local}")
         self._configure(info)
+        self.reach = self._planar_reach(start)
+        p.resetBasePositionAndOrientation(
+            self.body,
+            (start.x, start.y, spawn_height),
+            p.getQuaternionFromEuler((0.0, 0.0, start.theta)),
+            physicsClientId=cid,
+        )
         self.wheel_targets = (0.0, 0.0, 0.0, 0.0)
         self.odom = start.as_tuple()
         self.odom_twist = Twist2D()
@@ -113,6 +120,19 @@ class PyBulletRobot:
                 p.setCollisionFilterGroupMask(body, j, 0, 0, physicsClientId=cid)
             else:
                 p.setCollisionFilterGroupMask(body, j, BODY, MASKS[BODY], physicsClientId=cid)
+
+    def _planar_reach(self, start: Pose2D) -> float:
+        """How far the body's collision shapes (all but rollers and hubs) reach from its centre in the plane (m),
+        from their bounding boxes at yaw 0, which hold each shape within a millimetre."""
+        cid, out = self._cid, 0.0
+        for j in range(-1, p.getNumJoints(self.body, physicsClientId=cid)):
+            if j in self.rollers or j in self.hubs:
+                continue
+            lo, hi = p.getAABB(self.body, j, physicsClientId=cid)
+            dx = max(abs(lo[0] - start.x), abs(hi[0] - start.x))
+            dy = max(abs(lo[1] - start.y), abs(hi[1] - start.y))
+            out = max(out, math.hypot(dx, dy))
+        return out
 
     def _hub_positions(self) -> list[float]:
         return [s[0] for s in p.getJointStates(self.body, self.hubs, physicsClientId=self._cid)]

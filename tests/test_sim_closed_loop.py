@@ -5,11 +5,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pybullet as p
 import pytest
 
 from csmc.cli import main
 from csmc.runner import run
 from csmc.scenario import load_scenario
+from sim.backend import PyBulletBackend
+from sim.collisions import ContactCounter
 
 
 @pytest.fixture(scope="module")
@@ -65,3 +68,23 @@ def test_benchmark_corridor_variants_start_clear_and_run(n):
     result = run(sc, "pybullet")
     assert len(result.log.poses[0]) == n
     assert result.metrics.collisions == 0
+
+
+def test_every_contact_onset_counts_even_between_control_steps(monkeypatch):
+    """SMC without the obstacle-aware layer chatters against the corridor's walls: the backend watches
+    contacts at every physics step while a robot is within reach of something, and so counts what a
+    counter at every physics step counts, and more than one sampling once per control step would."""
+    sc = load_scenario("corridor").model_copy(update={"controller": "smc", "obstacle_aware": False, "duration": 22.0})
+    world = PyBulletBackend(sc, seed=sc.seed)
+    bodies = [r.body for r in world.robots], [o.body for o in world.obstacles], world.plane
+    every_step, every_tick = ContactCounter(world._cid, *bodies), ContactCounter(world._cid, *bodies)
+    real = p.stepSimulation
+
+    def step(*a, **kw):
+        real(*a, **kw)
+        every_step.update()
+
+    monkeypatch.setattr(p, "stepSimulation", step)
+    result = run(sc, world, on_tick=lambda *_: every_tick.update())
+    assert result.metrics.collisions == every_step.count
+    assert every_step.count > every_tick.count > 0

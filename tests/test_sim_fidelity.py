@@ -25,7 +25,8 @@ DT = 0.02
 
 
 def drive(cmd: tuple[float, float, float], settle: float = 1.0, measure: float = 2.0, heading: float = 0.3):
-    """Mean achieved body twist over `measure` s after `settle` s, and the base height's peak-to-peak."""
+    """Mean achieved body twist over `measure` s after `settle` s, and the base height's peak-to-peak,
+    both sampled at every physics step (the roller ripple is about 24 Hz at 0.5 m/s, too fast for DT)."""
     b = PyBulletBackend(SCENARIO, starts=[Pose2D(0.0, 0.0, heading)])
     try:
         r = b.robots[0]
@@ -33,8 +34,8 @@ def drive(cmd: tuple[float, float, float], settle: float = 1.0, measure: float =
         for _ in range(round(settle / DT)):
             b.step(DT)
         twists, z = [], []
-        for _ in range(round(measure / DT)):
-            b.step(DT)
+        for _ in range(round(measure * b.rate)):
+            b.step(1.0 / b.rate)
             twists.append(r.read().twist.as_tuple())
             z.append(p.getBasePositionAndOrientation(r.body, physicsClientId=b._cid)[0][2])
         return np.mean(twists, axis=0), max(z) - min(z), b.geometry
