@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -10,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pybullet as p
-from scipy.spatial.distance import pdist
 
 from csmc.kinematics import MecanumGeometry
 from csmc.robot import check_step
@@ -144,6 +144,8 @@ class PyBulletBackend:
             p.disconnect(physicsClientId=cid)
             raise
         self._steps = 0
+        self._contact_free_until = -math.inf
+        self._pairs = np.triu_indices(len(self.robots), 1)
         self._control_time = 0.0
         self._lidar_ticks = 0
         self._wall = time.perf_counter()
@@ -182,18 +184,27 @@ class PyBulletBackend:
             d = np.minimum(d, gaps.min(axis=1))
         return d
 
-    def _contact_possible(self, dt: float) -> bool:
-        """Whether any robot may touch an obstacle or another robot within the next dt: the map's exact
-        distances and the robots' gaps against their reach plus the farthest they can travel. Contacts are
-        checked after every physics step only then; a contact shorter than a control step still counts."""
+    def _contact_possible(self, duration: float) -> bool:
+        """Whether any robot may touch an obstacle or another robot in the next `duration` s of physics.
+
+        No robot can before the contact-free horizon: the smallest slack (the map's exact distances,
+        and half the gaps between robots, less their reach) over the fastest any point of a robot
+        moves. The slack is measured again only once the horizon is due. Contacts are checked after
+        every physics step when possible, so a contact shorter than a control step still counts.
+        """
         if self.contacts.touching:
             return True
+        now = self.now()
+        if now + duration <= self._contact_free_until:
+            return False
         cid = self._cid
         xy = np.array([p.getBasePositionAndOrientation(r.body, physicsClientId=cid)[0][:2] for r in self.robots])
-        reach = self._reach + self._contact_speed * dt
-        if np.any(self.world.distance(xy) - self._mesh_margin < reach):
-            return True
-        return len(xy) > 1 and bool(np.any(pdist(xy) < 2 * reach))
+        slack = float(np.min(self.world.distance(xy))) - self._mesh_margin
+        if len(xy) > 1:
+            gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)[self._pairs]
+            slack = min(slack, float(gaps.min()) / 2)
+        self._contact_free_until = now + (slack - self._reach) / self._contact_speed
+        return now + duration > self._contact_free_until
 
     def _scan(self) -> None:
         frames = [r.lidar_frame() for r in self.robots]
@@ -208,7 +219,7 @@ class PyBulletBackend:
         target = round(self._control_time * self.rate)
         n = target - self._steps
         cid = self._cid
-        watch = self._contact_possible(dt)
+        watch = self._contact_possible(n / self.rate)
         for _ in range(n):
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
