@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import pybullet as p
@@ -22,24 +23,26 @@ class ContactCounter:
         self.ground = ground
         self.robots = frozenset(robots)
         self.obstacles = frozenset(obstacles)
-        self.touching: set[frozenset[int]] = set()
+        self._bodies = self.robots | self.obstacles
+        self.touching: set[tuple[int, int]] = set()  # pairs of body ids, the smaller first
         self.count = 0
-        self.onsets: list[frozenset[int]] = []
+        self.onsets: list[tuple[int, int]] = []
 
     def update(self) -> None:
         """Check the contact points of the last physics step and count the new onsets."""
-        near: dict[frozenset[int], float] = {}
-        robots, bodies = self.robots, self.robots | self.obstacles
+        near: dict[tuple[int, int], float] = {}
+        ground, robots, bodies = self.ground, self.robots, self._bodies
         for c in p.getContactPoints(physicsClientId=self._cid):
             a, b = c[1], c[2]
-            if a == self.ground or b == self.ground or a == b:  # most points: rollers on the ground
+            if a == ground or b == ground or a == b:  # most points: rollers on the ground
                 continue
-            if not (a in robots or b in robots) or a not in bodies or b not in bodies:
-                continue
-            key = frozenset((a, b))
-            near[key] = min(near.get(key, c[8]), c[8])
+            if (a in robots or b in robots) and a in bodies and b in bodies:
+                key = (a, b) if a < b else (b, a)
+                d = c[8]
+                if d < near.get(key, math.inf):
+                    near[key] = d
         now = {k for k, d in near.items() if d <= 0.0 or (k in self.touching and d < RELEASE)}
         new = now - self.touching
         self.touching = now
-        self.onsets.extend(sorted(new, key=sorted))
+        self.onsets.extend(sorted(new))
         self.count += len(new)

@@ -211,7 +211,7 @@ def test_robots_driven_into_each_other_count_one_collision():
         for _ in range(150):  # 3 s pushing: resting contact counts once
             b.step(0.02)
         assert b.collisions == 1
-        assert b.contacts.onsets == [frozenset((b.robots[0].body, b.robots[1].body))]
+        assert b.contacts.onsets == [tuple(sorted((b.robots[0].body, b.robots[1].body)))]
     finally:
         b.close()
 
@@ -226,7 +226,7 @@ def test_a_robot_into_a_wall_counts_one_collision_per_onset():
             for _ in range(ticks):
                 b.step(0.02)
         assert b.collisions == 2
-        assert b.contacts.onsets[0] == frozenset((r.body, b.obstacles[0].body))
+        assert b.contacts.onsets[0] == tuple(sorted((r.body, b.obstacles[0].body)))
     finally:
         b.close()
 
