@@ -37,7 +37,7 @@ class KinematicRobot:
             ox, oy, oth = self.odom
             odometry = Pose2D(ox, oy, wrap_angle(oth))
         twist, odom_twist = Twist2D(*self.twist), Twist2D(*self.odom_twist)
-        return RobotState(self.name, self.stamp, pose, twist, self.scan, odometry, odom_twist)
+        return RobotState(self.name, self.stamp, pose, twist, self.scan, odometry, odometry_twist=odom_twist)
 
     def command(self, twist: Twist2D) -> None:
         if not twist.is_finite():

@@ -82,8 +82,12 @@ def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
             radii.append(g.sphere.radius)
         else:
             raise ValueError(f"roller link {link.name!r}: expected cylinder and sphere collisions (a capsule)")
-    if not any(c.geometry.cylinder is not None for c in link.collisions):
-        raise ValueError(f"roller link {link.name!r}: expected a cylinder (the capsule's segment) among its collisions")
+    kinds = [c.geometry.cylinder is not None for c in link.collisions]
+    if kinds.count(True) != 1 or kinds.count(False) < 2:
+        raise ValueError(
+            f"roller link {link.name!r}: expected a cylinder (the capsule's segment) and a sphere at each end, "
+            f"got {kinds.count(True)} cylinder(s) and {kinds.count(False)} sphere(s)"
+        )
     if max(radii) - min(radii) > 1e-9:
         raise ValueError(f"roller link {link.name!r}: expected a capsule of one radius, got radii {radii}")
     pts = np.array(ends)[:, :3]

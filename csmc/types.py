@@ -120,8 +120,8 @@ class RobotState:
     twist: Twist2D
     scan: LaserScan | None = None
     odometry: Pose2D | None = None
-    odometry_twist: Twist2D | None = None
     fault: str | None = None
+    odometry_twist: Twist2D | None = None
 
 
 @dataclass(frozen=True, slots=True)

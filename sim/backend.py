@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import sys
 import time
@@ -31,13 +32,18 @@ from sim.world import StartPoseError, build, mesh_overshoot
 SOLVER_ITERATIONS = 8
 SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
-FLOAT_MARGIN = 1e-3  # m: Bullet's single-precision geometry against the map's exact distances
+# m: Bullet reports a robot's contact with an obstacle's mesh 1.0 mm before the exact shapes touch
+# (the mesh's collision margin, measured); the rest is spare for a tilted body
+CONTACT_MARGIN = 0.005
+TRANSIENT = 1.5  # the body's fastest point over what its wheels at full speed give: motor and roller transients
 
 
-def _check_options(gui: object, starts: list, lidar: object, solver_iterations: object) -> None:
+def _check_options(gui: object, realtime: object, starts: list, lidar: object, solver_iterations: object) -> None:
     """Refuse backend options of the wrong kind before a physics client is opened, saying what was expected."""
     if not isinstance(gui, bool):
         raise TypeError(f"gui: expected True or False, got {gui!r}")
+    if realtime is not None and not isinstance(realtime, bool):
+        raise TypeError(f"realtime: expected True, False or None (as gui), got {realtime!r}")
     if (
         gui
         and sys.platform.startswith("linux")
@@ -48,7 +54,11 @@ def _check_options(gui: object, starts: list, lidar: object, solver_iterations: 
             "pybullet GUI: no display (DISPLAY is unset); expected a desktop session or X forwarding, "
             "or a headless run without --gui"
         )
-    if isinstance(solver_iterations, bool) or not isinstance(solver_iterations, int) or solver_iterations < 1:
+    if (
+        isinstance(solver_iterations, bool)
+        or not isinstance(solver_iterations, numbers.Integral)
+        or solver_iterations < 1
+    ):
         raise ValueError(f"solver_iterations: expected a whole number >= 1, got {solver_iterations!r}")
     if lidar is not None and not isinstance(lidar, LidarSpec):
         raise TypeError(f"lidar: expected a csmc.types.LidarSpec, got {type(lidar).__name__}")
@@ -57,6 +67,13 @@ def _check_options(gui: object, starts: list, lidar: object, solver_iterations: 
     for i, s in enumerate(starts):
         if not isinstance(s, Pose2D):
             raise TypeError(f"starts[{i}]: expected a csmc.types.Pose2D, got {s!r}")
+
+
+def _gaps(xy: np.ndarray) -> np.ndarray:
+    """Distances between the robots' centres (n, n), inf on the diagonal."""
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    np.fill_diagonal(gaps, np.inf)
+    return gaps
 
 
 class PyBulletBackend:
@@ -85,7 +102,7 @@ class PyBulletBackend:
         realtime: bool | None = None,
     ) -> None:
         starts = list(starts) if starts is not None else scenario.follower_starts()
-        _check_options(gui, starts, lidar, solver_iterations)
+        _check_options(gui, realtime, starts, lidar, solver_iterations)
         spec = scenario.robot
         rates = scenario.rates
         self.rate = rates.physics
@@ -94,17 +111,18 @@ class PyBulletBackend:
         self.geometry: MecanumGeometry = load_geometry(urdf_path)
         names = [f"follower{i}" for i in range(len(starts))]
         self.world = WorldMap(scenario.map)
-        self._mesh_margin = mesh_overshoot(scenario.map) + FLOAT_MARGIN
+        self._map_margin = mesh_overshoot(scenario.map) + CONTACT_MARGIN
         self.footprint = spec.footprint_radius
         check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,
             "numSubSteps": 0,
-            "numSolverIterations": solver_iterations,
+            "numSolverIterations": int(solver_iterations),
             "enableConeFriction": 0,
             "deterministicOverlappingPairs": 1,
         }
+        self.gui = gui
         self.realtime = gui if realtime is None else realtime
         self._cid = p.connect(p.GUI if gui else p.DIRECT)
         if self._cid < 0:
@@ -129,8 +147,10 @@ class PyBulletBackend:
             self._refuse_overlaps()
             self._reach = max(r.reach for r in self.robots)
             k = self.geometry.lx + self.geometry.ly
-            # twice the fastest any point of the body moves on its wheels: |vx| + |vy| + k |omega| <= r w_max (IK)
-            self._contact_speed = 2.0 * self.geometry.wheel_radius * spec.max_wheel_speed * max(1.0, self._reach / k)
+            # any point of the body within reach moves at most r w max(1, reach / k) with every wheel at
+            # most w (|vx| + |vy| + k |omega| <= r w, the IK); w is the motors' no-load speed
+            cap = max(r.wheel_cap for r in self.robots)
+            self._contact_speed = TRANSIENT * self.geometry.wheel_radius * cap * max(1.0, self._reach / k)
             for _ in range(SETTLE_STEPS):
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
@@ -145,7 +165,6 @@ class PyBulletBackend:
             raise
         self._steps = 0
         self._contact_free_until = -math.inf
-        self._pairs = np.triu_indices(len(self.robots), 1)
         self._control_time = 0.0
         self._lidar_ticks = 0
         self._wall = time.perf_counter()
@@ -177,34 +196,32 @@ class PyBulletBackend:
         """A lower bound on each scan centre's (n, 3) distance to what its beams can meet: the map's
         obstacles (less what their meshes reach beyond them), and the other robots, none reaching
         farther than its footprint."""
-        d = self.world.distance(origins[:, :2]) - self._mesh_margin
+        d = self.world.distance(origins[:, :2]) - self._map_margin
         if len(origins) > 1:
-            gaps = np.linalg.norm(origins[:, None, :2] - origins[None, :, :2], axis=-1) - self.footprint
-            np.fill_diagonal(gaps, np.inf)
-            d = np.minimum(d, gaps.min(axis=1))
+            d = np.minimum(d, _gaps(origins[:, :2]).min(axis=1) - self.footprint)
         return d
 
     def _contact_possible(self, duration: float) -> bool:
         """Whether any robot may touch an obstacle or another robot in the next `duration` s of physics.
 
-        No robot can before the contact-free horizon: the smallest slack (the map's exact distances,
-        and half the gaps between robots, less their reach) over the fastest any point of a robot
-        moves. The slack is measured again only once the horizon is due. Contacts are checked after
-        every physics step when possible, so a contact shorter than a control step still counts.
+        No robot can before the contact-free horizon: the smallest slack (the map's exact distances
+        less the meshes' overshoot and CONTACT_MARGIN, and half the gaps between robots, each less
+        the robots' reach) over the fastest any point of a robot moves. The slack is measured again
+        only once the horizon is due. Contacts are checked after every physics step when possible,
+        so a contact shorter than a control step still counts.
         """
-        if self.contacts.touching:
+        if self.contacts.touching or self.gui:  # in a window, the mouse can drag a robot at any speed
             return True
         now = self.now()
         if now + duration <= self._contact_free_until:
             return False
         cid = self._cid
         xy = np.array([p.getBasePositionAndOrientation(r.body, physicsClientId=cid)[0][:2] for r in self.robots])
-        slack = float(np.min(self.world.distance(xy))) - self._mesh_margin
+        slack = float(np.min(self.world.distance(xy))) - self._map_margin
         if len(xy) > 1:
-            gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)[self._pairs]
-            slack = min(slack, float(gaps.min()) / 2)
+            slack = min(slack, float(_gaps(xy).min()) / 2)
         self._contact_free_until = now + (slack - self._reach) / self._contact_speed
-        return now + duration > self._contact_free_until
+        return not now + duration <= self._contact_free_until  # a NaN horizon (a blown-up pose) watches
 
     def _scan(self) -> None:
         frames = [r.lidar_frame() for r in self.robots]

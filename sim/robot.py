@@ -52,7 +52,7 @@ class PyBulletRobot:
         self.body = p.loadURDF(
             str(urdf),
             (start.x, start.y, spawn_height),
-            (0.0, 0.0, 0.0, 1.0),  # yaw 0 until reach() has measured the body; then the start's heading
+            (0.0, 0.0, 0.0, 1.0),  # yaw 0 until _planar_reach() has measured the body; then the start's heading
             # the URDF's inertias; by default pybullet recomputes them from the collision shapes,
             # which gives the shapeless hubs 5e-8 kg m^2 instead of 1.2e-5
             flags=p.URDF_USE_INERTIA_FROM_FILE,
@@ -74,7 +74,8 @@ class PyBulletRobot:
         if min(self.wheel_torque) <= 0:
             raise ValueError(f"{urdf}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
         no_load = min(info[j][11] for j in self.hubs)  # URDF <limit velocity>, rad/s: the motor's no-load speed
-        if no_load > 0 and spec.max_wheel_speed > no_load:
+        self.wheel_cap = no_load if no_load > 0 else math.inf  # no hub target goes beyond it, noise included
+        if spec.max_wheel_speed > self.wheel_cap:
             raise ValueError(
                 f"robot.max_wheel_speed {spec.max_wheel_speed} rad/s: expected at most the hub motors' no-load "
                 f"speed, {no_load} rad/s in {urdf}"
@@ -123,7 +124,7 @@ class PyBulletRobot:
 
     def _planar_reach(self, start: Pose2D) -> float:
         """How far the body's collision shapes (all but rollers and hubs) reach from its centre in the plane (m),
-        from their bounding boxes at yaw 0, which hold each shape within a millimetre."""
+        from their bounding boxes at yaw 0, which hold every shape (the base's box within 1 mm)."""
         cid, out = self._cid, 0.0
         for j in range(-1, p.getNumJoints(self.body, physicsClientId=cid)):
             if j in self.rollers or j in self.hubs:
@@ -143,7 +144,8 @@ class PyBulletRobot:
             raise ValueError(f"{self.name}: expected a finite twist, got {twist}")
         _, wheels = self.geometry.limit(twist, self.max_wheel_speed)
         if self.actuator_noise:
-            wheels = tuple((np.asarray(wheels) + self._rng_act.normal(0.0, self.actuator_noise, 4)).tolist())
+            noisy = np.asarray(wheels) + self._rng_act.normal(0.0, self.actuator_noise, 4)
+            wheels = tuple(np.clip(noisy, -self.wheel_cap, self.wheel_cap).tolist())
         self.wheel_targets = tuple(float(w) for w in wheels)
         p.setJointMotorControlArray(
             self.body,
@@ -190,7 +192,9 @@ class PyBulletRobot:
             pose, twist = self.truth()
             ox, oy, oth = self.odom
             odometry = Pose2D(ox, oy, wrap_angle(oth))
-            self._state = RobotState(self.name, self.stamp, pose, twist, self.scan, odometry, self.odom_twist)
+            self._state = RobotState(
+                self.name, self.stamp, pose, twist, self.scan, odometry, odometry_twist=self.odom_twist
+            )
         return self._state
 
     def lidar_offset(self) -> Pose2D:

@@ -61,6 +61,7 @@ def test_odometry_trusts_the_gyro_for_yaw() -> None:
         odo.update((0, 0, 0, 0), k * 10, 1.0)
     assert odo.fused.theta == pytest.approx(0.98, rel=1e-3)
     assert odo.encoders.theta == pytest.approx(0.0)
+    assert odo.twist.omega == pytest.approx(0.98) and odo.encoder_twist.omega == 0.0  # each twist its own pose's
 
 
 # ---- robot over an emulated node -------------------------------------------------------------------
@@ -80,6 +81,7 @@ def test_robot_drives_forward_and_reports_odometry() -> None:
     assert s.pose.x == pytest.approx(truth[0], abs=0.02)
     assert s.twist.vx == pytest.approx(0.3, abs=0.03)
     assert s.odometry is not None and s.odometry.x == pytest.approx(s.pose.x, abs=0.01)
+    assert s.odometry_twist is not None and s.odometry_twist.vx == pytest.approx(0.3, abs=0.03)
 
 
 def test_link_counts_as_up_only_while_status_arrives() -> None:

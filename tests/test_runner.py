@@ -55,7 +55,8 @@ def test_odometry_feedback_drifts_from_truth():
 
 
 def test_controllers_on_odometry_get_the_encoders_pose_and_twist_not_the_truth():
-    s = RobotState("f", 1.0, Pose2D(1, 2, 0.1), Twist2D(0.5, 0, 0), None, Pose2D(1.1, 2, 0.2), Twist2D(0.4, 0.1, 0.2))
+    odometry, twist = Pose2D(1.1, 2, 0.2), Twist2D(0.4, 0.1, 0.2)
+    s = RobotState("f", 1.0, Pose2D(1, 2, 0.1), Twist2D(0.5, 0, 0), None, odometry, odometry_twist=twist)
     seen = _controller_state(s, "odometry")
     assert (seen.pose, seen.twist) == (s.odometry, s.odometry_twist)
     assert seen.odometry is None and seen.odometry_twist is None  # no ground truth left in what they see

@@ -16,6 +16,7 @@ from csmc.scenario import load_scenario, parse_scenario
 from csmc.types import Pose2D, Twist2D
 from csmc.worldmap import StartBlockedError
 from sim.backend import PyBulletBackend
+from sim.collisions import ContactCounter
 from sim.world import StartPoseError, build, mesh_overshoot
 from tests.conftest import odometry_twists
 
@@ -322,3 +323,72 @@ def test_cylinders_reach_beyond_the_map_disc_by_at_most_the_mesh_overshoot(radiu
     assert reach.min() > -1e-5  # circumscribed: never inside the map's disc
     assert reach.max() <= mesh_overshoot(spec) + 1e-5
     assert reach.max() > 0.9 * mesh_overshoot(spec)  # the bound is the corners' own reach, not slack
+
+
+def test_bullet_never_finds_a_body_nearer_than_the_horizon_bound_allows():
+    """The horizon's slack is a lower bound on Bullet's own distances: to each obstacle (the map's exact
+    distance less the margins and the reach) and between robots (the gap less two reaches)."""
+    walls = [{"from": [-1.0, 0.8], "to": [1.0, 0.8], "thickness": 0.1}]
+    boxes = [{"center": [-0.7, -0.6], "size": [0.3, 0.4], "yaw": 30.0}]
+    cylinders = [{"center": [0.7, -0.6], "radius": 0.25}]
+    b = PyBulletBackend(
+        scenario(n=2, walls=walls, boxes=boxes, cylinders=cylinders), starts=[Pose2D(0, 0, 0), Pose2D(0, -0.6, 0)]
+    )
+    rng = np.random.default_rng(5)
+    cid, (r0, r1) = b._cid, b.robots
+    tight = math.inf
+    try:
+        for _ in range(300):
+            x, y, yaw = rng.uniform(-1.2, 1.2), rng.uniform(-1.0, 0.7), rng.uniform(-math.pi, math.pi)
+            p.resetBasePositionAndOrientation(r0.body, (x, y, 0.05), p.getQuaternionFromEuler((0, 0, yaw)), cid)
+            other = r1.truth()[0]
+            for o in b.obstacles:
+                for c in p.getClosestPoints(r0.body, o.body, 0.3, physicsClientId=cid):
+                    bound = b.world.distance(np.array([x, y])) - b._map_margin - b._reach
+                    assert c[8] >= bound, (x, y, yaw, o.key)
+                    tight = min(tight, c[8] - bound)
+            for c in p.getClosestPoints(r0.body, r1.body, 0.3, physicsClientId=cid):
+                assert c[8] >= math.hypot(x - other.x, y - other.y) - 2 * b._reach, (x, y, yaw)
+    finally:
+        b.close()
+    assert tight < 0.01  # and a close one: the margins are not slack for its own sake
+
+
+def test_a_lone_robot_far_from_everything_makes_no_contact_query(monkeypatch):
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
+    calls = []
+    monkeypatch.setattr(b.contacts, "update", lambda: calls.append(b.now()))
+    try:
+        b.robots[0].command(Twist2D(0.3, 0.0, 0.0))
+        for _ in range(50):
+            b.step(0.02)
+    finally:
+        b.close()
+    assert calls == []
+
+
+def test_robots_meeting_corner_first_at_full_wheel_speed_count_every_onset(monkeypatch):
+    """Two robots turned 45 degrees strafe into each other at the motors' no-load speed, and one drives into
+    a wall: the watched count equals a count at every physics step."""
+    walls = [{"from": [-2.0, 1.2], "to": [2.0, 1.2], "thickness": 0.1}]
+    starts = [Pose2D(-0.6, 0, math.pi / 4), Pose2D(0.6, 0, math.pi / 4), Pose2D(0, 0.6, 0)]
+    b = PyBulletBackend(scenario(n=3, walls=walls, robot={"max_wheel_speed": 34.5}), starts=starts)
+    every_step = ContactCounter(b._cid, [r.body for r in b.robots], [o.body for o in b.obstacles], b.plane)
+    real = p.stepSimulation
+
+    def step(*a, **kw):
+        real(*a, **kw)
+        every_step.update()
+
+    monkeypatch.setattr(p, "stepSimulation", step)
+    try:
+        for k in range(60):
+            v = 1.4 if k % 20 < 12 else -1.4  # in, out and in again: several onsets
+            c, s = math.cos(math.pi / 4), math.sin(math.pi / 4)
+            b.robots[0].command(Twist2D(c * v, -s * v, 0.0))  # world +x in the robot's turned frame
+            b.robots[1].command(Twist2D(-c * v, s * v, 0.0))
+            b.robots[2].command(Twist2D(0.0, v, 0.0))
+            b.step(0.02)
+    finally:
+        b.close()
+    assert b.collisions == every_step.count >= 4

@@ -262,7 +262,8 @@ def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
             '<collision name="capsule_body">\n      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
             '      <geometry><cylinder radius="0.012" length="0.010426346"/></geometry>\n    </collision>',
             "",
-            r"roller link 'roller_fl_00_link': expected a cylinder \(the capsule's segment\)",
+            r"roller link 'roller_fl_00_link': expected a cylinder \(the capsule's segment\) and a sphere at each end, "
+            "got 0",
         ),
     ],
 )
