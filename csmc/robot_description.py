@@ -69,7 +69,7 @@ def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
     A roller is written as one cylinder (its segment) and a sphere at each end, the capsule's
     exact decomposition; the capsule is their hull.
     """
-    ends, radii = [], []
+    ends, radii, cylinders = [], [], 0
     for c in link.collisions:
         tf = np.eye(4) if c.origin is None else np.asarray(c.origin, dtype=float)
         g = c.geometry
@@ -77,16 +77,17 @@ def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
             half = g.cylinder.length / 2
             ends += [tf @ (0, 0, half, 1), tf @ (0, 0, -half, 1)]
             radii.append(g.cylinder.radius)
+            cylinders += 1
         elif g.sphere is not None:
             ends.append(tf @ (0, 0, 0, 1))
             radii.append(g.sphere.radius)
         else:
             raise ValueError(f"roller link {link.name!r}: expected cylinder and sphere collisions (a capsule)")
-    kinds = [c.geometry.cylinder is not None for c in link.collisions]
-    if kinds.count(True) != 1 or kinds.count(False) < 2:
+    spheres = len(radii) - cylinders
+    if cylinders != 1 or spheres < 2:
         raise ValueError(
             f"roller link {link.name!r}: expected a cylinder (the capsule's segment) and a sphere at each end, "
-            f"got {kinds.count(True)} cylinder(s) and {kinds.count(False)} sphere(s)"
+            f"got {cylinders} cylinder(s) and {spheres} sphere(s)"
         )
     if max(radii) - min(radii) > 1e-9:
         raise ValueError(f"roller link {link.name!r}: expected a capsule of one radius, got radii {radii}")

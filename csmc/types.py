@@ -25,6 +25,9 @@ class Pose2D:
     def as_tuple(self) -> tuple[float, float, float]:
         return (self.x, self.y, self.theta)
 
+    def is_finite(self) -> bool:
+        return math.isfinite(self.x) and math.isfinite(self.y) and math.isfinite(self.theta)
+
 
 @dataclass(frozen=True, slots=True)
 class Twist2D:

@@ -134,7 +134,7 @@ def check_starts(
     """Refuse start poses whose footprint disc touches an obstacle or another robot's, naming both."""
     names = list(names) if names is not None else [f"follower{i}" for i in range(len(starts))]
     for name, p in zip(names, starts, strict=True):
-        if not all(math.isfinite(v) for v in p.as_tuple()):
+        if not p.is_finite():
             raise StartBlockedError(f"{source}: {name} starts at {p}; expected a finite pose (x, y, theta)")
         d, label = world.nearest((p.x, p.y))
         if d < footprint:

@@ -236,7 +236,8 @@ class PyBulletBackend:
         target = round(self._control_time * self.rate)
         n = target - self._steps
         cid = self._cid
-        watch = self._contact_possible(n / self.rate)
+        elapsed = n / self.rate
+        watch = self._contact_possible(elapsed)
         for _ in range(n):
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
@@ -244,7 +245,6 @@ class PyBulletBackend:
                 self._scan()
             if watch:
                 self.contacts.update()
-        elapsed = n / self.rate
         stamp = self.now()
         for r in self.robots:
             if elapsed > 0:

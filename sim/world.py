@@ -13,6 +13,9 @@ from csmc.worldmap import StartBlockedError
 
 OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.2 m) and the robots
 CYLINDER_SIDES = 48  # prism sides for a cylinder: 0.2 % of the radius off a true circle
+# circumscribed: the faces touch the true circle at their midpoints and never cut inside it; the
+# corners lie this many radii from the centre
+CIRCUMSCRIBED = 1.0 / math.cos(math.pi / CYLINDER_SIDES)
 
 # Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
 # the LiDAR housing) touch each other and obstacles; hubs carry no shape. Bullet's ray tests
@@ -71,7 +74,7 @@ def _rectangle(hx: float, hy: float) -> list[tuple[float, float]]:
 def mesh_overshoot(spec: MapSpec | None) -> float:
     """How far (m) the built obstacles reach beyond the map's exact shapes: the corners of the cylinders' prisms."""
     radii = [c.radius for c in spec.cylinders] if spec is not None else []
-    return max(radii, default=0.0) * (1.0 / math.cos(math.pi / CYLINDER_SIDES) - 1.0)
+    return max(radii, default=0.0) * (CIRCUMSCRIBED - 1.0)
 
 
 def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
@@ -92,8 +95,7 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
         obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
     for i, c in enumerate(spec.cylinders):
         a = [2 * math.pi * k / CYLINDER_SIDES for k in range(CYLINDER_SIDES)]
-        # circumscribed: the faces touch the true circle at their midpoints and never cut inside it
-        r = c.radius / math.cos(math.pi / CYLINDER_SIDES)
+        r = c.radius * CIRCUMSCRIBED
         poly = [(r * math.cos(t), r * math.sin(t)) for t in a]
         obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0), f"map.cylinders[{i}]"))
     return plane, obstacles
