@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 demo: setup
-	$(BIN)/csmc run $(SCENARIO) --controller csmc --backend kinematic --out runs/demo
+	$(BIN)/csmc run $(SCENARIO) --controller csmc --out runs/demo
 
 test: setup
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
