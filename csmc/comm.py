@@ -12,8 +12,13 @@ from csmc.graph import Topology
 
 
 def _per_link(value: float | Sequence[Sequence[float]], n: int, what: str) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (n, n)) if np.ndim(value) in (0, 2) else None
-    if arr is None or arr.shape != (n, n) or not np.all(np.isfinite(arr)):
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):  # ragged rows, or not numbers
+        arr = np.full((0,), np.nan)
+    if arr.ndim == 0:
+        arr = np.broadcast_to(arr, (n, n))
+    if arr.shape != (n, n) or not np.all(np.isfinite(arr)):
         raise ValueError(f"comm {what}: expected a number or a finite {n} x {n} matrix, got {value!r}")
     return arr
 

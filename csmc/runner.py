@@ -106,33 +106,35 @@ def run(
     dt = 1.0 / scenario.rates.control
     path = leader_path(scenario)
     check_starts(WorldMap(scenario.map), scenario.follower_starts(), scenario.robot.footprint_radius, scenario.name)
+    comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
+    log = RunLog()
+    ticks = int(math.ceil(scenario.duration * scenario.rates.control - 1e-9))
+    success = False
     world = (
         backend
         if not isinstance(backend, str)
         else create_backend(backend, scenario, seed=seed, **(backend_options or {}))
     )
     backend_name = backend if isinstance(backend, str) else type(backend).__name__
-    spec = scenario.robot
-    limits = CommandLimits(
-        spec.max_speed,
-        spec.max_omega,
-        spec.max_wheel_speed,
-        getattr(world, "geometry", MecanumGeometry()),
-    )
-    controllers = make_controllers(scenario.controller, topology, limits, dt, scenario.gains.get(scenario.controller))
-    comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
-    lidar_offset = getattr(world, "lidar_offset", Pose2D())
-    leader = VirtualLeader(scenario, formation, path, lidar_offset)
-    scans = ScanRecorder(lidar_offset)
-    apf_config = RepulsionConfig(body_radius=spec.footprint_radius, sensor_offset=lidar_offset)
-    follower_apf = [RepulsionCache(apf_config) for _ in range(formation.n)]
     robots = list(world.robots)
-    log = RunLog()
-    ticks = int(math.ceil(scenario.duration * scenario.rates.control - 1e-9))
-    success = False
-    try:
+    try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
+        spec = scenario.robot
+        limits = CommandLimits(
+            spec.max_speed,
+            spec.max_omega,
+            spec.max_wheel_speed,
+            getattr(world, "geometry", MecanumGeometry()),
+        )
+        controllers = make_controllers(
+            scenario.controller, topology, limits, dt, scenario.gains.get(scenario.controller)
+        )
+        lidar_offset = getattr(world, "lidar_offset", Pose2D())
+        leader = VirtualLeader(scenario, formation, path, lidar_offset)
+        scans = ScanRecorder(lidar_offset)
+        apf_config = RepulsionConfig(body_radius=spec.footprint_radius, sensor_offset=lidar_offset)
+        follower_apf = [RepulsionCache(apf_config) for _ in range(formation.n)]
         for k in range(ticks):
             t = k * dt
             states = [r.read() for r in robots]

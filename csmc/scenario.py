@@ -219,6 +219,13 @@ class Scenario(_Strict):
             self.build_topology(formation.n)
         except TopologyError as exc:
             raise ValueError(f"topology: {exc}") from None
+        for key in ("delay_ticks", "drop_prob"):
+            value = getattr(self.comm, key)
+            if isinstance(value, list) and (len(value) != formation.n or any(len(row) != formation.n for row in value)):
+                raise ValueError(
+                    f"comm.{key}: expected a number or a {formation.n} x {formation.n} matrix (one row and column "
+                    f"per follower), got {len(value)} row(s) of {[len(row) for row in value]} entries"
+                )
         for name, values in self.gains.items():
             gains_cls = CONTROLLERS[name][1]
             known = [f.name for f in fields(gains_cls)]

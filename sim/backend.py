@@ -82,7 +82,7 @@ class PyBulletBackend:
     Physics runs at scenario.rates.physics; a control step of dt runs as many physics steps as
     bring the physics clock nearest to the accumulated control time (5, 5, 4, 5, 5 for 50 Hz
     control at 240 Hz), so the clocks never drift apart. LiDAR scans refresh at
-    scenario.rates.lidar, at the physics step where each scan falls due. Same seed, same run.
+    scenario.rates.lidar, at the physics step nearest each scan's time, as control. Same seed, same run.
 
     Options: gui opens a window (p.GUI) and paces the run to real time unless realtime=False;
     starts replaces the formation's start poses; urdf another robot description; lidar the
@@ -160,15 +160,15 @@ class PyBulletBackend:
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane
             )
+            self._steps = 0
+            self._contact_free_until = -math.inf
+            self._control_time = 0.0
+            self._lidar_ticks = 0
+            self._wall = time.perf_counter()
+            self._scan()
         except BaseException:
             p.disconnect(physicsClientId=cid)
             raise
-        self._steps = 0
-        self._contact_free_until = -math.inf
-        self._control_time = 0.0
-        self._lidar_ticks = 0
-        self._wall = time.perf_counter()
-        self._scan()
 
     def _refuse_overlaps(self) -> None:
         """The exact check after placement: no robot's collision shapes may touch an obstacle or a robot."""
@@ -241,7 +241,7 @@ class PyBulletBackend:
         for _ in range(n):
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
-            if self._steps * self.lidar_rate >= self._lidar_ticks * self.rate:
+            if self._steps >= round(self._lidar_ticks * self.rate / self.lidar_rate):  # nearest, as control
                 self._scan()
             if watch:
                 self.contacts.update()

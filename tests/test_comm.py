@@ -53,7 +53,14 @@ def test_drops_hold_the_last_message_and_are_seeded():
 
 @pytest.mark.parametrize(
     ("kw", "msg"),
-    [({"delay_ticks": -1}, "delay_ticks"), ({"delay_ticks": 0.5}, "whole"), ({"drop_prob": 1.5}, "drop_prob")],
+    [
+        ({"delay_ticks": -1}, "delay_ticks"),
+        ({"delay_ticks": 0.5}, "whole"),
+        ({"drop_prob": 1.5}, "drop_prob"),
+        ({"delay_ticks": [[0, 1], [1, 0]]}, r"delay_ticks: expected a number or a finite 3 x 3 matrix"),
+        ({"drop_prob": [0.1, 0.1, 0.1]}, r"drop_prob: expected a number or a finite 3 x 3 matrix"),
+        ({"drop_prob": [[0, 0.1, 0], [0.1, 0], [0, 0, 0]]}, r"drop_prob: expected a number or a finite 3 x 3"),
+    ],
 )
 def test_bad_comm_parameters(kw, msg):
     with pytest.raises(ValueError, match=msg):

@@ -89,3 +89,24 @@ def test_a_run_collects_garbage_less_often_and_restores_the_collector():
         assert gc.get_threshold() == (700, 10, 10)
     finally:
         gc.set_threshold(*saved)
+
+
+@pytest.mark.parametrize("stage", ["make_controllers", "VirtualLeader", "ScanRecorder"])
+def test_a_failure_after_the_backend_connects_still_stops_the_robots_and_closes_it(monkeypatch, stage):
+    from csmc import runner
+    from csmc.kinematic_backend import KinematicBackend
+
+    scenario = make_scenario(duration=0.2)
+    world = KinematicBackend(scenario)
+    stopped, closed = [], []
+    for r in world.robots:
+        monkeypatch.setattr(r, "stop", lambda r=r: stopped.append(r.name))
+    monkeypatch.setattr(world, "close", lambda: closed.append(True))
+
+    def fail(*_a, **_k):
+        raise RuntimeError(f"{stage} failed")
+
+    monkeypatch.setattr(runner, stage, fail)
+    with pytest.raises(RuntimeError, match=f"{stage} failed"):
+        run(scenario, world)
+    assert closed == [True] and sorted(stopped) == sorted(r.name for r in world.robots)

@@ -65,6 +65,11 @@ seed: 0
         ({"robot": {"lidar_range": [0, 8]}}, r"robot.lidar_range.0: Input should be greater than 0"),
         ({"robot": {"lidar_beams": 0}}, r"robot.lidar_beams: Input should be greater than or equal to 1"),
         ({"robot": {"lidar_beams": 2.5}}, r"robot.lidar_beams: Input should be a valid integer"),
+        ({"comm": {"delay_ticks": [[0, 1], [1, 0]]}}, r"comm.delay_ticks: expected a number or a 3 x 3 matrix"),
+        (
+            {"comm": {"drop_prob": [[0, 0.1, 0], [0.1, 0], [0, 0, 0]]}},
+            r"comm.drop_prob: .*got 3 row\(s\) of \[3, 2, 3\]",
+        ),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path, patch, expect):

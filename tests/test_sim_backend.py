@@ -110,6 +110,24 @@ def test_physics_clock_runs_apart_from_control_and_never_drifts():
         b.close()
 
 
+@pytest.mark.parametrize(("lidar", "every"), [(50, 1), (25, 2), (10, 5)])
+def test_each_scan_is_taken_at_the_physics_step_nearest_its_time_as_control_ticks_are(lidar, every):
+    """A LiDAR at the control rate (or a divisor of it) gives every (or every n-th) control tick a scan taken
+    at that tick's own physics step: none is overwritten unread or read twice."""
+    sc = scenario().model_copy(update={"rates": scenario().rates.model_copy(update={"lidar": lidar})})
+    b = PyBulletBackend(sc)
+    try:
+        fresh = []
+        for k in range(50):
+            b.step(0.02)
+            if b.robots[0].read().scan.stamp == b.now():
+                fresh.append(k)
+        assert fresh == list(range(every - 1, 50, every))
+        assert b._lidar_ticks == 1 + 50 // every
+    finally:
+        b.close()
+
+
 def noisy():
     return scenario(n=3, robot={"actuator_noise": 0.3, "odometry_noise": 0.02})
 
@@ -295,6 +313,22 @@ def test_a_gui_without_a_display_is_refused_instead_of_exiting(monkeypatch):
     monkeypatch.setattr(p, "connect", lambda *_: pytest.fail("pybullet's GUI client would exit the process"))
     with pytest.raises(RuntimeError, match="no display .*expected a desktop session"):
         PyBulletBackend(scenario(), gui=True)
+
+
+@pytest.mark.parametrize("stage", ["sim.backend.PyBulletRobot", "sim.backend.ContactCounter", "sim.lidar.Lidar.scan"])
+def test_a_failure_while_the_world_is_built_disconnects_its_client(monkeypatch, stage):
+    """Whatever fails after p.connect, up to and including the first scan, leaves no physics client behind."""
+    clients = []
+    real = p.connect
+    monkeypatch.setattr(p, "connect", lambda *a, **k: clients.append(real(*a, **k)) or clients[-1])
+
+    def fail(*_a, **_k):
+        raise KeyboardInterrupt(stage)  # BaseException too: a Ctrl-C while the first batch runs
+
+    monkeypatch.setattr(stage, fail)
+    with pytest.raises(KeyboardInterrupt, match=stage):
+        PyBulletBackend(scenario())
+    assert len(clients) == 1 and not p.isConnected(physicsClientId=clients[0])
 
 
 def test_wheel_speeds_beyond_the_motors_no_load_speed_and_endless_steps_are_refused():
