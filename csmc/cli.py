@@ -117,7 +117,7 @@ def _metrics(args: argparse.Namespace) -> int:
 
     data = read_trajectory(args.trajectory)
     m = compute(data["poses"], data["targets"], data.get("commands"), args.robot_radius)
-    print(json.dumps({k: v for k, v in m.to_dict().items() if k != "success"}, indent=2))
+    print(json.dumps({k: v for k, v in m.to_dict().items() if k != "success"}, indent=2, allow_nan=False))
     return 0
 
 

@@ -41,7 +41,8 @@ class Metrics:
     success: bool | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """JSON values: a metric the run cannot give (NaN, where a robot's pose was lost) is None, JSON's null."""
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in asdict(self).items()}
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:

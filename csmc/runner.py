@@ -199,7 +199,7 @@ def _metrics(scenario: Scenario, log: RunLog, success: bool, collisions: int | N
         clearance,
         collisions,
     )
-    return metrics_mod.Metrics(**{**m.to_dict(), "success": success})
+    return replace(m, success=success)
 
 
 def write_run(out: Path, scenario: Scenario, log: RunLog, m: metrics_mod.Metrics, backend: str, faults: int) -> None:
@@ -229,7 +229,7 @@ def write_run(out: Path, scenario: Scenario, log: RunLog, m: metrics_mod.Metrics
         "duration": log.t[-1] if log.t else 0.0,
         "controller_faults": faults,
     }
-    (out / "metrics.json").write_text(json.dumps(info, indent=2) + "\n")
+    (out / "metrics.json").write_text(json.dumps(info, indent=2, allow_nan=False) + "\n")
     (out / "scenario.json").write_text(scenario.model_dump_json(indent=2, by_alias=True) + "\n")
 
 

@@ -195,10 +195,10 @@ class PyBulletBackend:
     def _clearance(self, origins: np.ndarray) -> np.ndarray:
         """A lower bound on each scan centre's (n, 3) distance to what its beams can meet: the map's
         obstacles (less what their meshes reach beyond them), and the other robots, none reaching
-        farther than its footprint."""
+        farther than its footprint. A robot whose pose is lost gets NaN and bounds no other's."""
         d = self.world.distance(origins[:, :2]) - self._map_margin
         if len(origins) > 1:
-            d = np.minimum(d, _gaps(origins[:, :2]).min(axis=1) - self.footprint)
+            d = np.minimum(d, np.fmin.reduce(_gaps(origins[:, :2]), axis=1) - self.footprint)
         return d
 
     def _contact_possible(self, duration: float) -> bool:

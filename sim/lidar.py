@@ -12,7 +12,6 @@ from csmc.types import LaserScan, LidarSpec
 from sim.world import LIDAR_SEES
 
 MAX_BATCH = 16383  # pybullet's MAX_RAY_INTERSECTION_BATCH_SIZE_STREAMING - 1
-OWN_HIT_DEPTH = 8  # hits per beam examined when the first one is the robot itself
 _UID, _FRACTION = itemgetter(0), itemgetter(2)  # of a rayTestBatch hit (uid, link, fraction, position, normal)
 
 
@@ -43,10 +42,11 @@ class Lidar:
 
     A real LiDAR reports nothing nearer than range_min, so starting there loses nothing, and with
     range_min beyond the housing's 0.035 m radius the ray starts outside the robot's own housing.
-    The scan plane lies 0.115 m above the rest of the robot's collision shapes (the footprint
-    box), so on flat ground no beam can reach its own body. For a tilted
-    robot, beams whose nearest hit is its own body are re-cast listing every hit along the beam,
-    and the nearest hit on anything else is kept.
+    The scan plane moves with the body 0.115 m above the rest of its collision shapes (the
+    footprint box), so no beam of the shipped robot can reach its own body, however it tilts. For a
+    description whose shapes cross the scan plane, beams whose nearest hit is the robot itself are
+    re-cast listing every hit along the beam, and the nearest hit on anything else is kept. A
+    robot whose lidar frame is not finite (a blown-up body) reads NaN on every beam (REP-117).
 
     `clearance` gives a lower bound on each scan origin's distance (n, 3) -> (n,) to anything
     else the beams can meet. For a robot nearer than range_min to something, its beams are also
@@ -90,12 +90,14 @@ class Lidar:
             uids[idx], frac[idx] = self._others(start[idx], end[idx], own[idx])
         dist = s.range_min + frac * (s.range_max - s.range_min)
         ranges = np.where(uids >= 0, dist, np.inf)
-        close = np.flatnonzero(self._clearance(origins) < s.range_min)
+        lost = ~(np.isfinite(origins).all(axis=1) & np.isfinite(rot).all(axis=(1, 2)))  # a blown-up body
+        close = np.flatnonzero(~(self._clearance(origins) >= s.range_min) & ~lost)  # an unknown clearance is close
         if len(close):
             beams = (close[:, None] * b + np.arange(b)).ravel()
             inner, _ = self._others(origin[beams], start[beams], own[beams])
             ranges[beams[inner >= 0]] = -np.inf
         ranges = s.with_noise(ranges, self._rng)
+        ranges.reshape(n, b)[lost] = np.nan  # REP-117: invalid, not "nothing within range_max"
         scans = [
             LaserScan(
                 stamp,
@@ -111,13 +113,15 @@ class Lidar:
         return scans, [uids[i * b : (i + 1) * b].copy() for i in range(n)]
 
     def _others(self, start: np.ndarray, end: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest hit on any body but `own` along each beam, from its first OWN_HIT_DEPTH hits."""
+        """Nearest hit on any body but `own` along each beam, from all its hits (Bullet lists them unsorted)."""
         uid = np.full(len(start), -1)
         frac = np.ones(len(start))
-        for k in range(OWN_HIT_DEPTH):
-            u, f = cast(self._cid, start, end, hit=k)
-            better = (u >= 0) & (u != own) & (f < frac)
-            uid[better], frac[better] = u[better], f[better]
-            if np.all(u < 0):
-                break
+        beams = np.arange(len(start))
+        k = 0
+        while len(beams):  # a beam without a k-th hit has no later one
+            u, f = cast(self._cid, start[beams], end[beams], hit=k)
+            better = (u >= 0) & (u != own[beams]) & (f < frac[beams])
+            uid[beams[better]], frac[beams[better]] = u[better], f[better]
+            beams = beams[u >= 0]
+            k += 1
         return uid, frac

@@ -199,10 +199,18 @@ def test_wrong_inputs_name_the_problem():
     scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
     with pytest.raises(ValueError, match="one pose per scan"):
         fuse_scans([scan, scan], [Pose2D()], Pose2D(), 0.0)
-    with pytest.raises(ValueError, match="robot 1 pose must be finite"):
-        fuse_scans([scan, None], [Pose2D(), Pose2D(math.nan)], Pose2D(), 0.0)
     with pytest.raises(ValueError, match="n_bins"):
         FusionConfig(n_bins=0)
+
+
+def test_a_robot_that_lost_its_pose_contributes_no_returns_and_removes_no_points():
+    scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
+    alone = fuse_scans([scan], [Pose2D()], Pose2D(), 0.0)
+    lost = fuse_scans([scan, scan], [Pose2D(), Pose2D(math.nan, 0.0, 0.0)], Pose2D(), 0.0)
+    assert len(lost.robot_points[1]) == 0 and np.array_equal(lost.points, alone.points) and len(alone.points) == 1
+    # a pose with any part lost is no pose: at the return's own position, it still removes nothing
+    beside = fuse_scans([scan, scan], [Pose2D(), Pose2D(1.0, 0.0, math.nan)], Pose2D(), 0.0)
+    assert np.array_equal(beside.points, alone.points)
 
 
 @st.composite

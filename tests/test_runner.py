@@ -110,3 +110,37 @@ def test_a_failure_after_the_backend_connects_still_stops_the_robots_and_closes_
     with pytest.raises(RuntimeError, match=f"{stage} failed"):
         run(scenario, world)
     assert closed == [True] and sorted(stopped) == sorted(r.name for r in world.robots)
+
+
+def test_a_robot_that_loses_its_pose_mid_run_faults_alone_and_the_run_writes_strict_json(tmp_path, monkeypatch):
+    """From t = 1 s one robot reads a NaN pose (a lost localisation): the others go on, fusion and all,
+    nothing non-finite is ever commanded, and metrics.json gives null where a metric cannot be had."""
+    import dataclasses
+    import json
+    import math
+
+    from csmc.kinematic_backend import KinematicBackend
+    from csmc.scenario import load_scenario
+
+    scenario = load_scenario("corridor").model_copy(update={"duration": 3.0})
+    world = KinematicBackend(scenario, seed=scenario.seed)
+    lost = world.robots[1]
+    real_read = lost.read
+    nan = Pose2D(math.nan, math.nan, math.nan)
+
+    def read():
+        s = real_read()
+        return s if s.stamp < 1.0 else dataclasses.replace(s, pose=nan)
+
+    monkeypatch.setattr(lost, "read", read)
+    sent = []
+    for r in world.robots:
+        real = r.command
+        monkeypatch.setattr(r, "command", lambda u, real=real, name=r.name: sent.append((name, u)) or real(u))
+    result = run(scenario, world, tmp_path)
+    assert result.log.t[-1] == pytest.approx(2.98)  # the whole run, not an exception at t = 1 s
+    assert all(u.is_finite() for _, u in sent) and len(sent) == 3 * 150
+    faults = np.array(result.log.faults)
+    assert faults[:, 1].sum() > 0 and faults[:, [0, 2]].sum() == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert metrics["rmse_dist"] is None and metrics["collisions"] == 0

@@ -157,6 +157,29 @@ def test_hits_on_the_own_body_id_are_filtered_and_re_cast():
     assert scans[0].ranges[left] == pytest.approx(HY - frame[0][1], abs=1e-3)
 
 
+def test_a_re_cast_beam_keeps_the_nearest_of_all_its_hits_however_many():
+    """Twelve slabs along the beam, the nearest declared the robot's own body: Bullet lists a beam's hits in
+    no order (here farthest first), so the re-cast must look at every hit to find the second slab."""
+    slabs = [{"center": [0.5 + 0.4 * k, 0.0], "size": [0.05, 3.0]} for k in range(12)]
+    sc = parse_scenario(
+        {
+            "name": "slabs",
+            "map": {"bounds": [[-6, -6], [6, 6]], "boxes": slabs},
+            "leader": {"waypoints": [[-1, 0]]},
+            "formation": {"shape": "custom", "followers": [{"radius": 0.6, "angle_deg": 0}]},
+        }
+    )
+    b = PyBulletBackend(sc, starts=[Pose2D(0.0, 0.0, 0.0)], lidar=LidarSpec(noise=0.0))
+    try:
+        frame = b.robots[0].lidar_frame()
+        scans, hits = b.lidar.scan(0.0, [frame], [b.obstacles[0].body], [b.robots[0].name])
+    finally:
+        b.close()
+    ahead = int(np.argmin(np.abs(scans[0].angles)))
+    assert hits[0][ahead] == b.obstacles[1].body
+    assert scans[0].ranges[ahead] == pytest.approx(0.9 - 0.025 - frame[0][0], abs=1e-3)  # the second slab's face
+
+
 def test_one_batch_per_tick_for_all_robots_in_chunks(monkeypatch):
     calls: list[tuple[int, int]] = []
     real = p.rayTestBatch
@@ -221,3 +244,22 @@ def test_another_robot_nearer_than_range_min_reads_minus_inf():
         assert right.ranges[up] == pytest.approx(HY - 0.35, abs=0.01)
     finally:
         b.close()
+
+
+def test_a_robot_whose_pose_is_lost_reads_nan_and_leaves_the_others_close_check_alone():
+    """A blown-up body (NaN pose) gets an invalid scan (REP-117: NaN), not 'nothing within range_max', and
+    its NaN distance to the others must not switch off their too-close (-inf) check."""
+    sc = scenario(n=3, robot={"lidar_range": [0.3, 8.0], "lidar_noise": 0.05})
+    x = HX - 0.25  # robot 0's wall face 0.25 m ahead, inside range_min
+    starts = [Pose2D(x, 0.0, 0.0), Pose2D(0.0, 0.8, 0.0), Pose2D(-1.0, -0.8, 0.0)]
+    b = PyBulletBackend(sc, starts=starts)
+    try:
+        p.resetBasePositionAndOrientation(b.robots[2].body, (math.nan,) * 3, (0, 0, 0, 1), physicsClientId=b._cid)
+        b._scan()
+        near, other, lost = (r.scan for r in b.robots)
+    finally:
+        b.close()
+    assert np.all(np.isnan(lost.ranges)) and not lost.returns()[0].any()
+    ahead = np.abs(near.angles) < math.acos(0.25 / 0.3) - 0.02
+    assert ahead.sum() > 10 and np.all(near.ranges[ahead] == -np.inf)
+    assert np.all(np.isfinite(other.ranges))  # the closed room, the lost robot nowhere in it

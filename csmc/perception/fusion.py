@@ -103,14 +103,16 @@ def project_scans(
     leader: Pose2D,
     sensor_offset: Pose2D = IDENTITY,
 ) -> list[np.ndarray]:
-    """Each robot's returns (K_i, 2) in the leader frame, from poses sampled at the scans' tick."""
+    """Each robot's returns (K_i, 2) in the leader frame, from poses sampled at the scans' tick.
+
+    A robot whose pose is not finite (its localisation lost, a blown-up simulation) cannot place
+    its returns: it contributes none, and the others' still fuse.
+    """
     if len(scans) != len(poses):
         raise ValueError(f"fusion: expected one pose per scan, got {len(scans)} scans and {len(poses)} poses")
     out = []
-    for i, (scan, pose) in enumerate(zip(scans, poses, strict=True)):
-        if not all(math.isfinite(v) for v in pose.as_tuple()):
-            raise ValueError(f"fusion: robot {i} pose must be finite, got {pose}")
-        if scan is None:
+    for scan, pose in zip(scans, poses, strict=True):
+        if scan is None or not pose.is_finite():
             out.append(np.empty((0, 2)))
             continue
         out.append(to_parent(scan_points(scan), compose(Pose2D(*_relative(pose, leader)), sensor_offset)))
@@ -182,7 +184,7 @@ def fuse_scans(
     each robot's body is removed from every other robot's returns.
     """
     robot_points = tuple(project_scans(scans, poses, leader, config.sensor_offset))
-    robots = np.array([_relative(p, leader)[:2] for p in poses], dtype=float).reshape(-1, 2)
+    robots = np.array([_relative(p, leader)[:2] for p in poses if p.is_finite()], dtype=float).reshape(-1, 2)
     radius = config.footprint_radius + config.self_margin
     points = filter_cloud([remove_robots(np.concatenate(robot_points), robots, radius)], config)
     return FusedScan(synthesize_scan(points, stamp, config.n_bins, config.max_range), points, robot_points)
