@@ -97,6 +97,22 @@ def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
     return pts[i], pts[k], radii[0]
 
 
+CONTACT_ROLLER = {"fl": -1, "fr": 1, "rl": 1, "rr": -1}  # sign of x * y of the ground roller's axis: (1, -1) or (1, 1)
+
+
+def _check_contact_roller(wheel: str, segments: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """The lowest roller's axis (hub angle 0, base_link's axes) must lie as the IK assumes, or the robot strays."""
+    a, b = min(segments, key=lambda ab: ab[0][2] + ab[1][2])
+    d = (b - a)[:2] / max(float(np.linalg.norm((b - a)[:2])), 1e-12)
+    want = CONTACT_ROLLER[wheel]
+    if not d[0] * d[1] * want > 0.25:  # 0.5 at 45 degrees; a plain wheel's roller gives 0
+        expected = "(1, -1)" if want < 0 else "(1, 1)"
+        raise ValueError(
+            f"wheel_{wheel}_joint: expected its ground-contact roller's axis along {expected} in the x-y plane "
+            f"(the Mecanum pattern the IK assumes), got {np.round(d, 3).tolist()}"
+        )
+
+
 def wheel_hulls(urdf_path: str | Path | None = None) -> dict[str, WheelHull]:
     """The roller hull of each wheel (FL, FR, RL, RR), sampled at 0.05 degree steps of the hub angle."""
     return _hulls(_load(urdf_path))
@@ -115,6 +131,12 @@ def _hulls(robot) -> dict[str, WheelHull]:
         axis = np.asarray(hub_joint.axis, dtype=float)
         if not np.allclose(axis, (0, 1, 0)):  # -y would turn every wheel speed's sign
             raise ValueError(f"wheel_{w}_joint: expected the hub axis along +y (0 1 0), got {axis.tolist()}")
+        turn = _origin(hub_joint)[:3, :3]
+        if not np.allclose(turn[:, 1], (0, 1, 0), atol=1e-9):  # the IK's wheel speeds, and the hull below
+            raise ValueError(
+                f"wheel_{w}_joint: expected an origin turned about y only (rpy 0 p 0), so the hub turns about "
+                f"base_link's +y; its axis points along {np.round(turn[:, 1], 6).tolist()} there"
+            )
         segs = []
         for rj in children.get(hub_joint.child, []):
             a, b, r = _capsule(links[rj.child])
@@ -122,6 +144,7 @@ def _hulls(robot) -> dict[str, WheelHull]:
             segs.append(((tf @ np.append(a, 1.0))[:3], (tf @ np.append(b, 1.0))[:3], r))
         if len(segs) < 2:
             raise ValueError(f"wheel_{w}_joint: expected passive rollers on the hub link, found {len(segs)}")
+        _check_contact_roller(w, [(turn @ a, turn @ b) for a, b, _ in segs])
         depth = np.full_like(phi, -np.inf)
         c, s = np.cos(phi), np.sin(phi)
         for lo, hi, r in segs:

@@ -141,7 +141,7 @@ class PyBulletBackend:
             rng_act = np.random.default_rng([seed, 2])
             rng_odo = np.random.default_rng([seed, 3])
             self.robots = [
-                PyBulletRobot(cid, n, model, s, spawn, self.geometry, spec, rng_act, rng_odo)
+                PyBulletRobot(cid, n, model, s, spawn, self.geometry, spec, rng_act, rng_odo, source=urdf_path)
                 for n, s in zip(names, starts, strict=True)
             ]
             self._refuse_overlaps()

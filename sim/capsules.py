@@ -61,6 +61,14 @@ def _fuse_link(link: ET.Element) -> bool:
     return True
 
 
+def _anchor_meshes(root: ET.Element, base: Path) -> None:
+    """Relative mesh filenames resolved against the source's directory: the copy lives elsewhere."""
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename", "")
+        if name and "://" not in name and not Path(name).is_absolute():
+            mesh.set("filename", str((base / name).resolve()))
+
+
 def _private_cache() -> Path:
     """This user's directory in the temp directory, which nobody else can write: no other user can plant a copy."""
     uid = os.getuid() if hasattr(os, "getuid") else None
@@ -81,11 +89,13 @@ def pybullet_urdf(path: str | Path, cache_dir: str | Path | None = None) -> tupl
     The copy lives in cache_dir (by default this user's own directory in the temp directory)
     under a name derived from its content, so every backend of a process (and of later
     processes) reuses it, and a change to the source or to the fusing gives a new file. A copy
-    whose bytes differ (a torn or edited file) is written again.
+    whose bytes differ (a torn or edited file) is written again. Relative mesh filenames in the
+    copy point back to the source's directory.
     """
     src = Path(path)
     root = ET.fromstring(src.read_bytes())
     fused = sum(_fuse_link(link) for link in root.iter("link"))
+    _anchor_meshes(root, src.parent)
     data = ET.tostring(root, encoding="utf-8", xml_declaration=True)
     digest = hashlib.sha256(data).hexdigest()[:16]
     out = Path(cache_dir if cache_dir is not None else _private_cache()) / f"csmc-sim-{src.stem}-{digest}.urdf"

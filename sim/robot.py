@@ -40,7 +40,10 @@ class PyBulletRobot:
         spec: RobotSpec,
         rng_actuator: np.random.Generator,
         rng_odometry: np.random.Generator,
+        source: Path | None = None,
     ) -> None:
+        """`urdf` is the file PyBullet loads (the fused copy); errors name `source`, the user's own file."""
+        source = source or urdf
         self.name = name
         self._cid = cid
         self.geometry = geometry
@@ -49,15 +52,21 @@ class PyBulletRobot:
         self.odometry_noise = spec.odometry_noise
         self._rng_act = rng_actuator
         self._rng_odo = rng_odometry
-        self.body = p.loadURDF(
-            str(urdf),
-            (start.x, start.y, spawn_height),
-            (0.0, 0.0, 0.0, 1.0),  # yaw 0 until _planar_reach() has measured the body; then the start's heading
-            # the URDF's inertias; by default pybullet recomputes them from the collision shapes,
-            # which gives the shapeless hubs 5e-8 kg m^2 instead of 1.2e-5
-            flags=p.URDF_USE_INERTIA_FROM_FILE,
-            physicsClientId=cid,
-        )
+        try:
+            self.body = p.loadURDF(
+                str(urdf),
+                (start.x, start.y, spawn_height),
+                (0.0, 0.0, 0.0, 1.0),  # yaw 0 until _planar_reach() has measured the body; then the start's heading
+                # the URDF's inertias; by default pybullet recomputes them from the collision shapes,
+                # which gives the shapeless hubs 5e-8 kg m^2 instead of 1.2e-5
+                flags=p.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=cid,
+            )
+        except p.error as exc:
+            raise ValueError(
+                f"{source}: pybullet cannot load it ({exc}); expected a URDF whose links, joints and meshes it reads "
+                "(pybullet prints the reason above)"
+            ) from None
         info = [
             p.getJointInfo(self.body, j, physicsClientId=cid)
             for j in range(p.getNumJoints(self.body, physicsClientId=cid))
@@ -66,23 +75,23 @@ class PyBulletRobot:
         links = {i[12].decode(): i[0] for i in info}
         missing = [j for j in HUB_JOINTS if j not in names] + ([LIDAR_LINK] if LIDAR_LINK not in links else [])
         if missing:
-            raise ValueError(f"{urdf}: expected joints/links {', '.join(missing)} in the robot description")
+            raise ValueError(f"{source}: expected joints/links {', '.join(missing)} in the robot description")
         self.hubs = [names[j] for j in HUB_JOINTS]
         self.lidar_link = links[LIDAR_LINK]
         self.rollers = [i[0] for i in info if i[2] == p.JOINT_REVOLUTE and i[0] not in self.hubs]
         self.wheel_torque = [info[j][10] for j in self.hubs]  # URDF <limit effort>, N m
         if min(self.wheel_torque) <= 0:
-            raise ValueError(f"{urdf}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
+            raise ValueError(f"{source}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
         no_load = min(info[j][11] for j in self.hubs)  # URDF <limit velocity>, rad/s: the motor's no-load speed
         self.wheel_cap = no_load if no_load > 0 else math.inf  # no hub target goes beyond it, noise included
         if spec.max_wheel_speed > self.wheel_cap:
             raise ValueError(
                 f"robot.max_wheel_speed {spec.max_wheel_speed} rad/s: expected at most the hub motors' no-load "
-                f"speed, {no_load} rad/s in {urdf}"
+                f"speed, {no_load} rad/s in {source}"
             )
         local = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3]
         if max(abs(v) for v in local) > 1e-9:
-            raise ValueError(f"{urdf}: expected base_link's inertial origin at the link origin, got {local}")
+            raise ValueError(f"{source}: expected base_link's inertial origin at the link origin, got {local}")
         self._configure(info)
         self.reach = self._planar_reach(start)
         p.resetBasePositionAndOrientation(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
+import re
 import shutil
 import site
 import stat
@@ -258,6 +259,16 @@ def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
             '<child link="wheel_fl_link"/>\n    <origin xyz="0.1 0.1 0" rpy="0 0 0"/>\n    <axis xyz="0 -1 0"/>',
             r"wheel_fl_joint: expected the hub axis along \+y \(0 1 0\), got \[0.0, -1.0, 0.0\]",
         ),
+        (  # the same reversed hub, written as the joint origin's turn
+            '<child link="wheel_fl_link"/>\n    <origin xyz="0.1 0.1 0" rpy="0 0 0"/>',
+            '<child link="wheel_fl_link"/>\n    <origin xyz="0.1 0.1 0" rpy="0 0 3.141592654"/>',
+            r"wheel_fl_joint: expected an origin turned about y only .*axis points along \[.*-1.0, 0.0\] there",
+        ),
+        (  # the ground-contact roller mirrored: FL's (1, -1) would become (1, 1)
+            '<child link="roller_fl_00_link"/>\n    <origin xyz="0 0 -0.028" rpy="0 1.570796327 -0.785398163"/>',
+            '<child link="roller_fl_00_link"/>\n    <origin xyz="0 0 -0.028" rpy="0 1.570796327 0.785398163"/>',
+            r"wheel_fl_joint: expected its ground-contact roller's axis along \(1, -1\) .*got \[-0.707, -0.707\]",
+        ),
         (  # two spheres alone are not the capsule their hull would be
             '<collision name="capsule_body">\n      <origin xyz="0 0 0" rpy="0 0 0"/>\n'
             '      <geometry><cylinder radius="0.012" length="0.010426346"/></geometry>\n    </collision>',
@@ -274,3 +285,50 @@ def test_a_description_the_kinematics_would_misread_is_refused(tmp_path, old, ne
     bad.write_text(text.replace(old, new, 1))
     with pytest.raises(ValueError, match=match):
         load_geometry(bad)
+
+
+def _footprint_as_mesh(tmp_path: Path) -> Path:
+    """The robot with its footprint box as an OBJ mesh beside it, named by a relative filename."""
+    (tmp_path / "meshes").mkdir()
+    hx, hy, z0, z1 = 0.145, 0.12, -0.025, 0.045
+    v = [(x, y, z) for z in (z0, z1) for x, y in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
+    faces = [(1, 3, 2), (1, 4, 3), (5, 6, 7), (5, 7, 8), (1, 2, 6), (1, 6, 5)]
+    faces += [(2, 3, 7), (2, 7, 6), (3, 4, 8), (3, 8, 7), (4, 1, 5), (4, 5, 8)]
+    obj = "".join(f"v {x} {y} {z}\n" for x, y, z in v) + "".join(f"f {a} {b} {c}\n" for a, b, c in faces)
+    (tmp_path / "meshes" / "footprint.obj").write_text(obj)
+    box = '<origin xyz="0 0 0.01" rpy="0 0 0"/>\n      <geometry><box size="0.29 0.24 0.07"/></geometry>'
+    text = URDF.read_text()
+    assert box in text
+    mesh = '<origin xyz="0 0 0" rpy="0 0 0"/>\n      <geometry><mesh filename="meshes/footprint.obj"/></geometry>'
+    path = tmp_path / "meshbot.urdf"
+    path.write_text(text.replace(box, mesh, 1))
+    return path
+
+
+def test_relative_mesh_filenames_still_resolve_from_the_fused_copy(tmp_path):
+    src = _footprint_as_mesh(tmp_path)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    copy, _ = pybullet_urdf(src, cache_dir=cache)
+    assert f'filename="{tmp_path / "meshes" / "footprint.obj"}"' in copy.read_text()
+    cid = p.connect(p.DIRECT)
+    try:
+        body = p.loadURDF(str(copy), physicsClientId=cid)
+        (shape,) = p.getCollisionShapeData(body, -1, physicsClientId=cid)
+        assert shape[2] == p.GEOM_MESH
+    finally:
+        p.disconnect(physicsClientId=cid)
+
+
+def test_the_backends_urdf_errors_name_the_users_file_not_the_fused_copy(tmp_path):
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    no_lidar = tmp_path / "no_lidar.urdf"
+    no_lidar.write_text(URDF.read_text().replace('lidar_link"', 'sensor_link"'))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(no_lidar))}: expected joints/links lidar_link"):
+        PyBulletBackend(scenario(), urdf=no_lidar)
+    unreadable = _footprint_as_mesh(tmp_path)
+    (tmp_path / "meshes" / "footprint.obj").unlink()
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(unreadable))}: pybullet cannot load it"):
+        PyBulletBackend(scenario(), urdf=unreadable)
