@@ -86,3 +86,22 @@ def test_default_frame_is_the_tightest_and_errors_are_clear(run_dir, tmp_path, c
         assert "needs a display" in capsys.readouterr().err
     finally:
         os.environ.update({k: v for k, v in old.items() if v is not None})
+
+
+def test_a_frame_with_a_robot_whose_pose_was_lost_still_renders_the_others(tmp_path):
+    """A run goes on when one robot's pose turns NaN (docs/perception.md); its frames show the rest."""
+    sc = insp.SceneCloud(
+        1.0,
+        0.8,
+        [np.array([[1.0, 0.85], [1.2, -0.85]]), np.empty((0, 2))],
+        np.array([[1.1, 0.85]]),
+        np.array([[0.5, 0.0], [np.nan, np.nan]]),
+    )
+    centre, half = insp._extent(sc)
+    assert np.isfinite(centre).all() and np.isfinite(half) and half < 2.0
+    names = [n for n, _ in insp.geometries(sc)]
+    assert "robot1_body" in names and "robot2_body" not in names and "robot2" in names
+    png = tmp_path / "lost.png"
+    insp.render_matplotlib(sc, png)
+    pixels = _colour_pixels(png)
+    assert pixels["blue"] > 20 and pixels["white"] > 20, pixels
