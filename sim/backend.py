@@ -8,6 +8,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,14 @@ SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
 # (the mesh's collision margin, measured); the rest is spare for a tilted body
 CONTACT_MARGIN = 0.005
 TRANSIENT = 1.5  # the body's fastest point over what its wheels at full speed give: motor and roller transients
+# physics steps: a clock time this near a half step counts as the tie, which goes up. Control time is an exact sum
+# of the float dt (off 1/control by ~1e-18 s a tick), so control and LiDAR round alike however long the run
+TIE = Fraction(1, 10**6)
+
+
+def nearest_step(t: Fraction, rate: Fraction) -> int:
+    """The physics step nearest clock time t (s): control deadlines and LiDAR ticks both fall on it."""
+    return math.floor(t * rate + Fraction(1, 2) + TIE)
 
 
 def _check_options(gui: object, realtime: object, starts: list, lidar: object, solver_iterations: object) -> None:
@@ -162,8 +171,10 @@ class PyBulletBackend:
             )
             self._steps = 0
             self._contact_free_until = -math.inf
-            self._control_time = 0.0
+            self._control_time = Fraction(0)
+            self._rate = Fraction(self.rate)
             self._lidar_ticks = 0
+            self._next_scan = 0
             self._wall = time.perf_counter()
             self._scan()
         except BaseException:
@@ -229,19 +240,23 @@ class PyBulletBackend:
         for r, s, h in zip(self.robots, scans, hits, strict=True):
             r.scan, r.scan_hits = s, h
         self._lidar_ticks += 1
+        self._next_scan = nearest_step(self._lidar_ticks / Fraction(self.lidar_rate), self._rate)
+
+    def control_deadline(self, dt: float) -> int:
+        """Advance the control clock by dt; the physics step count that brings the physics clock nearest to it."""
+        self._control_time += Fraction(dt)
+        return nearest_step(self._control_time, self._rate)
 
     def step(self, dt: float) -> None:
         check_step(dt)
-        self._control_time += dt
-        target = round(self._control_time * self.rate)
-        n = target - self._steps
+        n = self.control_deadline(dt) - self._steps
         cid = self._cid
         elapsed = n / self.rate
         watch = self._contact_possible(elapsed)
         for _ in range(n):
             p.stepSimulation(physicsClientId=cid)
             self._steps += 1
-            if self._steps >= round(self._lidar_ticks * self.rate / self.lidar_rate):  # nearest, as control
+            if self._steps >= self._next_scan:
                 self._scan()
             if watch:
                 self.contacts.update()

@@ -110,20 +110,26 @@ def test_physics_clock_runs_apart_from_control_and_never_drifts():
         b.close()
 
 
-@pytest.mark.parametrize(("lidar", "every"), [(50, 1), (25, 2), (10, 5)])
-def test_each_scan_is_taken_at_the_physics_step_nearest_its_time_as_control_ticks_are(lidar, every):
+@pytest.mark.parametrize(
+    ("physics", "control", "lidar", "every"),
+    [(240, 50, 50, 1), (240, 50, 25, 2), (240, 50, 10, 5), (100, 40, 40, 1), (100, 40, 8, 5), (240, 96, 96, 1)],
+)
+def test_each_scan_is_taken_at_the_physics_step_nearest_its_time_as_control_ticks_are(physics, control, lidar, every):
     """A LiDAR at the control rate (or a divisor of it) gives every (or every n-th) control tick a scan taken
-    at that tick's own physics step: none is overwritten unread or read twice."""
-    sc = scenario().model_copy(update={"rates": scenario().rates.model_copy(update={"lidar": lidar})})
+    at that tick's own physics step: none is overwritten unread or read twice, also where a control tick
+    is a half-integer number of physics steps (2.5 at 100/40 Hz) and the two clocks meet at ties."""
+    rates = {"physics": physics, "control": control, "lidar": lidar}
+    sc = scenario().model_copy(update={"rates": scenario().rates.model_copy(update=rates)})
     b = PyBulletBackend(sc)
+    ticks = 10 * control
     try:
         fresh = []
-        for k in range(50):
-            b.step(0.02)
+        for k in range(ticks):
+            b.step(1.0 / control)
             if b.robots[0].read().scan.stamp == b.now():
                 fresh.append(k)
-        assert fresh == list(range(every - 1, 50, every))
-        assert b._lidar_ticks == 1 + 50 // every
+        assert fresh == list(range(every - 1, ticks, every))
+        assert b._lidar_ticks == 1 + ticks // every and b.now() == pytest.approx(10.0, abs=1e-12)
     finally:
         b.close()
 

@@ -107,7 +107,7 @@ def bare_physics(sc: Scenario, commands: list) -> tuple[np.ndarray, list]:
     """
     world = PyBulletBackend(sc, seed=sc.seed)
     try:
-        cid, rate, dt = world._cid, sc.rates.physics, 1.0 / sc.rates.control
+        cid, dt = world._cid, 1.0 / sc.rates.control
         times = np.zeros((len(commands), 2))
         done = 0
         poses = []
@@ -115,7 +115,7 @@ def bare_physics(sc: Scenario, commands: list) -> tuple[np.ndarray, list]:
             poses.append([r.truth()[0].as_tuple() for r in world.robots])
             for r, u in zip(world.robots, tick, strict=True):
                 r.command(Twist2D(*u))
-            n = round((k + 1) * dt * rate) - done
+            n = world.control_deadline(dt) - done
             done += n
             t, c = time.perf_counter(), time.process_time()
             for _ in range(n):
