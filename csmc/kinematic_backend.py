@@ -12,7 +12,7 @@ from csmc.kinematics import MecanumGeometry, encoder_twist, integrate_twist
 from csmc.robot import check_step
 from csmc.scenario import Scenario
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
-from csmc.worldmap import WorldMap, synthetic_scan
+from csmc.worldmap import WorldMap, check_starts, synthetic_scan
 
 
 class KinematicRobot:
@@ -74,11 +74,12 @@ class KinematicBackend:
         self.actuator_noise = spec.actuator_noise
         self.odometry_noise = spec.odometry_noise
         starts = list(starts) if starts is not None else scenario.follower_starts()
+        self.world = WorldMap(scenario.map)
+        check_starts(self.world, starts, spec.footprint_radius, scenario.name)
         self.robots = [KinematicRobot(f"follower{i}", p) for i, p in enumerate(starts)]
         self._rng = np.random.default_rng([seed, 2])
         self._scan_rng = np.random.default_rng([seed, 3])
         self._t = 0.0
-        self.world = WorldMap(scenario.map)
         self.lidar = (not self.world.empty) if lidar is None else lidar
         self.lidar_period = 1.0 / scenario.rates.lidar
         self.lidar_spec = spec.lidar()

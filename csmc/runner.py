@@ -6,6 +6,7 @@ import csv
 import gc
 import json
 import math
+import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -24,7 +25,7 @@ from csmc.robot import Backend, create_backend
 from csmc.scanlog import ScanFrame, ScanRecorder
 from csmc.scenario import Scenario
 from csmc.types import Pose2D, RobotState
-from csmc.worldmap import WorldMap, check_starts
+from csmc.worldmap import WorldMap
 
 COLUMNS = (
     "t", "robot", "x", "y", "theta", "x_d", "y_d", "theta_d", "scale",
@@ -105,8 +106,8 @@ def run(
     topology = scenario.build_topology(formation.n)
     dt = 1.0 / scenario.rates.control
     path = leader_path(scenario)
-    check_starts(WorldMap(scenario.map), scenario.follower_starts(), scenario.robot.footprint_radius, scenario.name)
     comm = Comm(topology, scenario.comm.delay_ticks, scenario.comm.drop_prob, seed=seed)
+    out = _run_directory(out_dir)
     log = RunLog()
     ticks = int(math.ceil(scenario.duration * scenario.rates.control - 1e-9))
     success = False
@@ -174,11 +175,26 @@ def run(
         world.close()
     result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
     faults = sum(c.fault_count for c in controllers)
-    out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         write_run(out, scenario, log, result_metrics, backend_name, faults)
         scans.save(out)
     return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
+
+
+def _run_directory(out_dir: str | Path | None) -> Path | None:
+    """The run directory, made before the run: a path that cannot hold the files is refused before any work."""
+    if out_dir is None:
+        return None
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(
+            f"run directory {out}: {exc.strerror or exc}; expected a directory that can be created and written"
+        ) from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"run directory {out}: not writable; expected a directory that can be created and written")
+    return out
 
 
 def _settled(states: list[RobotState], desired: list, tolerance: float) -> bool:

@@ -40,7 +40,9 @@ class ScanRecorder:
         self.frames.append(frame)
 
     def save(self, out_dir: Path) -> Path | None:
+        """Write the frames; without any, remove an earlier run's file, which would pass for this run's."""
         if not self.frames:
+            (Path(out_dir) / FILE).unlink(missing_ok=True)
             return None
         f0 = self.frames[0]
         n = len(f0.poses)

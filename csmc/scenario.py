@@ -47,10 +47,22 @@ class Rates(_Strict):
         return self
 
 
+MIN_WALL = 1e-3  # m: a shorter wall has no direction to speak of, and its thickness would lie across at random
+
+
 class Wall(_Strict):
     start: Point = Field(alias="from")
     to: Point
     thickness: Positive = 0.1
+
+    @model_validator(mode="after")
+    def _length(self) -> Wall:
+        if math.dist(self.start, self.to) < MIN_WALL:
+            raise ValueError(
+                f"expected from and to at least {MIN_WALL * 1e3:g} mm apart (a wall's length), got {list(self.start)} "
+                f"and {list(self.to)}; a post is a box or a cylinder"
+            )
+        return self
 
 
 class Box(_Strict):
@@ -190,6 +202,9 @@ class StartSpec(_Strict):
     heading_noise_deg: NonNegative = 0.0
 
 
+MAX_TICKS = 10**9  # control ticks of one run (231 days at 50 Hz); its log keeps every tick in memory, ~1 kB each
+
+
 class Scenario(_Strict):
     name: str
     description: str = ""
@@ -211,6 +226,13 @@ class Scenario(_Strict):
 
     @model_validator(mode="after")
     def _geometry(self) -> Scenario:
+        ticks = self.duration * self.rates.control
+        if not (math.isfinite(ticks) and ticks >= 1 - 1e-9 and ticks <= MAX_TICKS):
+            raise ValueError(
+                f"duration: expected at least one control tick and at most {MAX_TICKS:.0e}, from "
+                f"{1 / self.rates.control:g} s to {MAX_TICKS / self.rates.control:g} s at {self.rates.control:g} Hz, "
+                f"got {self.duration:g} s"
+            )
         try:
             formation = self.build_formation()
         except FormationError as exc:

@@ -13,6 +13,7 @@ from csmc.kinematics import MecanumGeometry
 from csmc.robot import check_step
 from csmc.robot_description import load_geometry
 from csmc.scenario import Scenario
+from csmc.worldmap import WorldMap, check_starts
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import CanEmulator, EmulatorLink, UartPtyEmulator
@@ -61,6 +62,13 @@ class BridgeBackend:
             raise ValueError(
                 f"the robots file lists {len(specs)} robots; scenario {scenario.name!r} has {len(starts)} followers"
             )
+        check_starts(
+            WorldMap(scenario.map),
+            [r.start or s for r, s in zip(specs, starts, strict=True)],
+            scenario.robot.footprint_radius,
+            scenario.name,
+            [r.name for r in specs],
+        )
         if spec.emulate if emulate is None else emulate:
             specs = self._start_emulators(specs)
         self.robots: list[BridgeRobot] = []

@@ -118,3 +118,14 @@ def test_default_backend_is_pybullet_and_a_wrong_option_is_an_error(tmp_path, ca
     robots.write_text("robots: []\n")
     assert main(["run", "open-field", "--backend", "kinematic", "--robots", str(robots), "--out", str(tmp_path)]) == 2
     assert "does not take option(s) robots" in capsys.readouterr().err
+
+
+def test_an_out_path_that_cannot_be_a_directory_is_refused_before_the_run(tmp_path, capsys, monkeypatch):
+    import csmc.runner
+
+    taken = tmp_path / "notadir"
+    taken.write_text("a file")
+    monkeypatch.setattr(csmc.runner, "create_backend", lambda *a, **k: pytest.fail("built a backend first"))
+    assert main(["run", "open-field", "--backend", "kinematic", "--out", str(taken), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"run directory {taken}: File exists; expected a directory that can be created and written" in err

@@ -461,3 +461,32 @@ def test_backend_refuses_a_robots_file_that_does_not_fit_the_formation(tmp_path:
         create(load_scenario("open-field"), robots=p)
     with pytest.raises(ValueError, match="needs a robots file"):
         create(load_scenario("open-field"))
+
+
+def test_the_robots_files_start_poses_are_checked_against_the_map_before_any_link_opens(tmp_path: Path) -> None:
+    from csmc.scenario import parse_scenario
+    from csmc.worldmap import StartBlockedError
+    from firmware_bridge.backend import create
+
+    sc = parse_scenario(
+        {
+            "name": "moved",
+            "map": {"bounds": [[-2, -4], [8, 4]], "boxes": [{"center": [-0.3, 0.52], "size": [0.2, 0.2]}]},
+            "leader": {"start": [0, 0, 0], "waypoints": [[5, 0]]},
+        }
+    )
+    p = tmp_path / "robots.yaml"
+    p.write_text(
+        "emulate: true\nrobots:\n"
+        "  - {name: r0, transport: 'can:virtual:starts', node: 1}\n"
+        "  - {name: r1, transport: 'can:virtual:starts', node: 2, start: [-0.3, 0.52, 0]}\n"
+        "  - {name: r2, transport: 'can:virtual:starts', node: 3}\n"
+    )
+    with pytest.raises(StartBlockedError, match=r"moved: r1 starts at \(-0.30, 0.52\).*map.boxes\[0\]"):
+        create(sc, robots=p)
+    p.write_text(p.read_text().replace("start: [-0.3, 0.52, 0]", "start: [-1.0, 0.8, 0]"))
+    world = create(sc, robots=p)  # r1's slot is under the box, but r1 stands elsewhere
+    try:
+        assert [r.read().pose.as_tuple()[:2] for r in world.robots][1] == (-1.0, 0.8)
+    finally:
+        world.close()

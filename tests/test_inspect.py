@@ -105,3 +105,14 @@ def test_a_frame_with_a_robot_whose_pose_was_lost_still_renders_the_others(tmp_p
     insp.render_matplotlib(sc, png)
     pixels = _colour_pixels(png)
     assert pixels["blue"] > 20 and pixels["white"] > 20, pixels
+
+
+def test_a_run_without_scans_into_a_used_directory_leaves_no_earlier_scans_behind(run_dir, tmp_path):
+    import shutil
+
+    out = tmp_path / "reused"
+    shutil.copytree(run_dir, out)
+    run(make_scenario(duration=0.2), "kinematic", out)  # open ground: no LiDAR, no scans
+    assert not (out / "scans.npz").exists()
+    with pytest.raises(FileNotFoundError, match="scans"):
+        load_frames(out)

@@ -10,6 +10,7 @@ from csmc.planning import PlanningError
 from csmc.robot import available_backends
 from csmc.runner import run
 from csmc.scenario import load_scenario, parse_scenario
+from csmc.types import Pose2D
 from csmc.worldmap import StartBlockedError
 
 TURN = Path(__file__).parent / "scenarios" / "corridor-turn.yaml"
@@ -89,3 +90,20 @@ def test_the_corridor_needs_the_obstacle_aware_layer():
     m = run(load_scenario("corridor", obstacle_aware=False), "kinematic").metrics
     assert m.collisions > 0 and m.min_clearance < 0
     assert _run("corridor", "kinematic").metrics.min_clearance > 0.1
+
+
+@pytest.mark.parametrize("backend", ["kinematic", "pybullet"])
+def test_the_starts_a_backend_is_given_are_the_ones_checked(backend):
+    """A box on follower0's formation slot: refused with the slots, run with clear starts of the backend's own."""
+    sc = parse_scenario(
+        {
+            "name": "moved",
+            "duration": 0.2,
+            "map": {"bounds": [[-2, -4], [8, 4]], "boxes": [{"center": [0.6, 0.0], "size": [0.2, 0.2]}]},
+            "leader": {"start": [0, 0, 0], "waypoints": [[5, 0]]},
+        }
+    )
+    with pytest.raises(StartBlockedError, match=r"follower0 starts at \(0.60, 0.00\).*map.boxes\[0\]"):
+        run(sc, backend)
+    clear = [Pose2D(-0.6, 0.0, 0.0), *sc.follower_starts()[1:]]
+    assert len(run(sc, backend, backend_options={"starts": clear}).log.t) == 10

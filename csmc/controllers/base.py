@@ -54,6 +54,16 @@ class CommandLimits:
         return self.geometry.limit(Twist2D(vx, vy, w), self.max_wheel_speed)[0]
 
 
+def check_gains(gains: object, positive: tuple[str, ...], non_negative: tuple[str, ...] = ()) -> None:
+    """Refuse a gain that is NaN, infinite or out of its range (a NaN compares False: `v <= 0` lets it through)."""
+    for key in positive + non_negative:
+        v = getattr(gains, key)
+        low_ok = v > 0 if key in positive else v >= 0
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and low_ok):
+            want = "a finite number > 0" if key in positive else "a finite number >= 0"
+            raise ValueError(f"gains.{key}: expected {want}, got {v!r}")
+
+
 def _finite(*values: float) -> bool:
     return all(map(math.isfinite, values))
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from csmc.controllers.base import CommandLimits, FollowerController, NeighbourMessage, Vec3
+from csmc.controllers.base import CommandLimits, FollowerController, NeighbourMessage, Vec3, check_gains
 from csmc.graph import Topology
 
 
@@ -27,13 +28,9 @@ class SlidingModeGains:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "c", tuple(self.c))  # YAML gives a list
-        if len(self.c) != 3 or min(self.c) <= 0:
-            raise ValueError(f"gains.c: expected three positive weights (c_x, c_y, c_theta), got {self.c}")
-        for key in ("k", "delta", "i_max"):
-            if getattr(self, key) <= 0:
-                raise ValueError(f"gains.{key}: expected a positive number, got {getattr(self, key)}")
-        if self.epsilon < 0:
-            raise ValueError(f"gains.epsilon: expected >= 0, got {self.epsilon}")
+        if len(self.c) != 3 or not all(isinstance(v, int | float) and math.isfinite(v) and v > 0 for v in self.c):
+            raise ValueError(f"gains.c: expected three finite positive weights (c_x, c_y, c_theta), got {self.c}")
+        check_gains(self, ("k", "delta", "i_max"), ("epsilon",))
 
 
 def g_term(m: NeighbourMessage, c: Vec3) -> Vec3:

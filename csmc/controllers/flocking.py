@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from csmc.controllers.base import CommandLimits, FollowerController, NeighbourMessage, Vec3
+from csmc.controllers.base import CommandLimits, FollowerController, NeighbourMessage, Vec3, check_gains
 from csmc.graph import Topology
 from csmc.types import LeaderState, Pose2D, RobotState, Twist2D, wrap_angle
 
@@ -37,6 +37,13 @@ class FlockingGains:
     c1_gamma: float = 4.0
     c2_gamma: float = 4.0
     k_theta: float = 2.0
+
+    def __post_init__(self) -> None:
+        positive = ("epsilon", "a", "b", "kappa", "d_beta", "c1_alpha", "c2_alpha", "c1_beta", "c2_beta")
+        check_gains(self, (*positive, "c1_gamma", "c2_gamma"), ("k_theta",))
+        for key in ("h_alpha", "h_beta"):  # the bump's cosine falls over (h, 1)
+            if not 0 < getattr(self, key) < 1:
+                raise ValueError(f"gains.{key}: expected a number in (0, 1), got {getattr(self, key)!r}")
 
 
 def sigma_norm(z, eps: float):
