@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import numbers
 import os
@@ -53,16 +55,8 @@ def _check_options(gui: object, realtime: object, starts: list, lidar: object, s
         raise TypeError(f"gui: expected True or False, got {gui!r}")
     if realtime is not None and not isinstance(realtime, bool):
         raise TypeError(f"realtime: expected True, False or None (as gui), got {realtime!r}")
-    if (
-        gui
-        and sys.platform.startswith("linux")
-        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    ):
-        # pybullet's GUI client exits the process when it cannot reach an X server, with no exception
-        raise RuntimeError(
-            "pybullet GUI: no display (DISPLAY is unset); expected a desktop session or X forwarding, "
-            "or a headless run without --gui"
-        )
+    if gui and sys.platform.startswith("linux"):
+        _check_x_display()
     if (
         isinstance(solver_iterations, bool)
         or not isinstance(solver_iterations, numbers.Integral)
@@ -76,6 +70,26 @@ def _check_options(gui: object, realtime: object, starts: list, lidar: object, s
     for i, s in enumerate(starts):
         if not isinstance(s, Pose2D):
             raise TypeError(f"starts[{i}]: expected a csmc.types.Pose2D, got {s!r}")
+
+
+def _check_x_display() -> None:
+    """pybullet's GUI is X11 (Wayland only through XWayland's DISPLAY), and its client exits the whole process,
+    with no exception, when it cannot open the display: so open it here first, with libX11, and say why not."""
+    display = os.environ.get("DISPLAY")
+    expected = "expected a desktop session or X forwarding (ssh -X), or a headless run without --gui"
+    if not display:
+        raise RuntimeError(f"pybullet GUI: no X display (DISPLAY is unset); {expected}")
+    lib = ctypes.util.find_library("X11")
+    if lib is None:
+        raise RuntimeError(f"pybullet GUI: libX11 is not installed to open DISPLAY={display!r}; {expected}")
+    x11 = ctypes.CDLL(lib)
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    handle = x11.XOpenDisplay(display.encode())
+    if not handle:
+        raise RuntimeError(f"pybullet GUI: cannot open the X display DISPLAY={display!r}; {expected}")
+    x11.XCloseDisplay(handle)
 
 
 def _gaps(xy: np.ndarray) -> np.ndarray:

@@ -313,11 +313,21 @@ def test_bad_options_are_refused_before_any_physics_saying_what_was_expected(mon
         PyBulletBackend(scenario(), **options)
 
 
-def test_a_gui_without_a_display_is_refused_instead_of_exiting(monkeypatch):
+@pytest.mark.parametrize(
+    ("env", "match"),
+    [
+        ({}, r"no X display \(DISPLAY is unset\); expected a desktop session"),
+        ({"WAYLAND_DISPLAY": "wayland-0"}, r"no X display \(DISPLAY is unset\)"),  # the GUI is X11 only
+        ({"DISPLAY": ":99"}, r"(cannot open the X display|libX11 is not installed to open) DISPLAY=':99'"),  # no server
+    ],
+)
+def test_a_gui_without_a_reachable_x_display_is_refused_instead_of_exiting(monkeypatch, env, match):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
     monkeypatch.setattr(p, "connect", lambda *_: pytest.fail("pybullet's GUI client would exit the process"))
-    with pytest.raises(RuntimeError, match="no display .*expected a desktop session"):
+    with pytest.raises(RuntimeError, match=match):
         PyBulletBackend(scenario(), gui=True)
 
 
