@@ -64,7 +64,7 @@ def test_engine_settings_of_the_issue(monkeypatch):
         assert sent["deterministicOverlappingPairs"] == 1
         params = p.getPhysicsEngineParameters(physicsClientId=b._cid)  # what pybullet reports back
         assert params["fixedTimeStep"] == pytest.approx(1 / 240)
-        assert params["numSolverIterations"] == b.solver_iterations
+        assert params["numSolverIterations"] == b.solver_iterations == 8
         r = b.robots[0]
         assert len(r.rollers) == 48
         for j in r.rollers:  # passive: the default velocity motor has no force left
@@ -72,6 +72,71 @@ def test_engine_settings_of_the_issue(monkeypatch):
         assert r.wheel_torque == [pytest.approx(0.4)] * 4
     finally:
         b.close()
+    other = PyBulletBackend(scenario(), solver_iterations=3)  # the option, not the constant, reaches the engine
+    try:
+        assert p.getPhysicsEngineParameters(physicsClientId=other._cid)["numSolverIterations"] == 3
+    finally:
+        other.close()
+
+
+def _suspended(b: PyBulletBackend):
+    """The backend's first robot held 0.5 m up by a fixed constraint: wheels and rollers turn freely in the air."""
+    r, cid = b.robots[0], b._cid
+    pos, orn = p.getBasePositionAndOrientation(r.body, physicsClientId=cid)
+    p.createConstraint(
+        r.body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), (pos[0], pos[1], 0.5), physicsClientId=cid
+    )
+    for _ in range(240):
+        p.stepSimulation(physicsClientId=cid)
+    return r, cid
+
+
+def test_the_hub_motors_torque_limit_binds_on_a_wheel_in_the_air():
+    """On the ground traction caps the torque below the motor's 0.4 N m; a free wheel told to jump to speed gets
+    exactly the limit, and its first step's speed change is that torque over the wheel's inertia."""
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
+    try:
+        r, cid = _suspended(b)
+        before = [s[1] for s in p.getJointStates(r.body, r.hubs, physicsClientId=cid)]
+        r.command(Twist2D(0.6, 0.0, 0.0))  # 15 rad/s at every hub
+        p.stepSimulation(physicsClientId=cid)
+        after = p.getJointStates(r.body, r.hubs, physicsClientId=cid)
+    finally:
+        b.close()
+    assert [abs(s[3]) for s in after] == [pytest.approx(0.4, rel=1e-6)] * 4
+    # hub 1.2e-5 plus 12 rollers at 0.028 m: about 1.3e-4 kg m^2 about the axle, so ~12 rad/s in 1/240 s
+    gained = [abs(s[1] - w) for s, w in zip(after, before, strict=True)]
+    assert all(8.0 < g < 14.0 for g in gained), gained
+
+
+def test_passive_rollers_spin_freely():
+    """No motor and no damping brakes a roller: one set spinning at 60 rad/s in the air keeps its speed."""
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
+    try:
+        r, cid = _suspended(b)
+        roller = r.rollers[0]
+        p.resetJointState(r.body, roller, 0.0, 60.0, physicsClientId=cid)
+        for _ in range(240):
+            p.stepSimulation(physicsClientId=cid)
+        speed = p.getJointState(r.body, roller, physicsClientId=cid)[1]
+    finally:
+        b.close()
+    assert 0.98 * 60.0 <= speed <= 60.0 + 1e-6
+
+
+def test_robots_stand_settled_at_t0_and_odometry_starts_at_the_true_pose():
+    b = PyBulletBackend(scenario(robot={"odometry_noise": 0.05}), starts=[Pose2D(0.3, -0.2, 0.7)])
+    try:
+        r = b.robots[0]
+        s = r.read()
+        z0 = p.getBasePositionAndOrientation(r.body, physicsClientId=b._cid)[0][2]
+        for _ in range(50):
+            b.step(0.02)
+        z1 = p.getBasePositionAndOrientation(r.body, physicsClientId=b._cid)[0][2]
+    finally:
+        b.close()
+    assert s.odometry.as_tuple() == pytest.approx(s.pose.as_tuple(), abs=1e-9)
+    assert abs(z1 - z0) < 20e-6  # on its rollers already, not still dropping from the spawn height
 
 
 def test_pybullet_uses_the_urdf_masses_and_inertias():
@@ -204,6 +269,20 @@ def test_wheel_speed_limit_scales_the_whole_command():
             r.command(Twist2D(math.nan, 0.0, 0.0))
     finally:
         b.close()
+
+
+def test_noisy_wheel_targets_never_exceed_the_motors_no_load_speed():
+    b = PyBulletBackend(scenario(robot={"max_wheel_speed": 34.5, "actuator_noise": 1.0}), seed=4)
+    try:
+        r = b.robots[0]
+        targets = []
+        for k in range(50):
+            r.command(Twist2D(2.0 * math.cos(k), 2.0 * math.sin(k), 0.0))  # every command at the wheel limit
+            targets.append(r.wheel_targets)
+    finally:
+        b.close()
+    assert np.abs(targets).max() == pytest.approx(r.wheel_cap)  # the noise pushes past it, the clip holds
+    assert np.all(np.abs(targets) <= r.wheel_cap)
 
 
 def test_hub_torque_never_exceeds_the_motor_limit():
@@ -442,3 +521,26 @@ def test_robots_meeting_corner_first_at_full_wheel_speed_count_every_onset(monke
     finally:
         b.close()
     assert b.collisions == every_step.count >= 4
+
+
+def test_a_contact_that_chatters_within_the_release_gap_counts_once(monkeypatch):
+    """Resting contact flickers around zero distance; only a gap beyond RELEASE ends it, so a new onset is a new
+    collision. Ground points, and a robot's own links, never count."""
+    import sim.collisions as collisions
+
+    robot, wall, ground = 1, 7, 0
+    frames = iter([-1e-3, 5e-4, -2e-4, 1e-3, 3e-3, None, -1e-3, 1.5e-3, -1e-4])
+
+    def points(physicsClientId):
+        d = next(frames)
+        rest = [(0, robot, ground, 3, -1, None, None, None, -1e-4), (0, robot, robot, 2, 5, None, None, None, -1e-3)]
+        return rest if d is None else [*rest, (0, wall, robot, -1, -1, None, None, None, d)]
+
+    monkeypatch.setattr(collisions.p, "getContactPoints", points)
+    counter = ContactCounter(0, [robot], [wall], ground)
+    counts = []
+    for _ in range(9):
+        counter.update()
+        counts.append(counter.count)
+    assert counts == [1, 1, 1, 1, 1, 1, 2, 2, 2] and counter.onsets == [(1, 7), (1, 7)]
+    assert collisions.RELEASE > 1.5e-3

@@ -88,3 +88,23 @@ def test_a_robot_left_alone_stays_put():
     assert np.hypot(achieved[0], achieved[1]) < 1e-3
     assert abs(achieved[2]) < math.radians(0.3)
     assert ripple < 1e-4
+
+
+def test_a_full_speed_start_is_traction_limited_by_the_rollers_friction():
+    """From rest to 1.2 m/s the hub motors could spin the wheels up faster than the ground lets the body follow:
+    the body then accelerates at most at Coulomb's mu g, mu = roller 0.8 x ground 1.0, and not far below it."""
+    from sim.robot import ROLLER_FRICTION
+
+    fast = SCENARIO.model_copy(update={"robot": SCENARIO.robot.model_copy(update={"max_wheel_speed": 34.5})})
+    b = PyBulletBackend(fast, starts=[Pose2D(0.0, 0.0, 0.0)])
+    try:
+        r = b.robots[0]
+        r.command(Twist2D(1.2, 0.0, 0.0))
+        for _ in range(12):  # 0.05 s
+            b.step(1.0 / b.rate)
+        v = r.read().twist.vx
+        ground = p.getDynamicsInfo(b.plane, -1, physicsClientId=b._cid)[1]
+    finally:
+        b.close()
+    mu_g = ROLLER_FRICTION * ground * 9.81
+    assert 0.75 * mu_g < v / 0.05 < mu_g, (v / 0.05, mu_g)

@@ -233,15 +233,19 @@ def test_a_wall_nearer_than_range_min_reads_minus_inf_not_its_far_face():
         b.close()
 
 
-def test_another_robot_nearer_than_range_min_reads_minus_inf():
+@pytest.mark.parametrize("gap", [0.35, 0.42])
+def test_another_robot_nearer_than_range_min_reads_minus_inf(gap):
+    """Side by side: each housing's near face (gap - 0.035 m) lies inside range_min (0.4 m). At 0.42 m the centres
+    are farther apart than range_min, so only the other's footprint in the clearance bound sends the beams
+    in from the centre."""
     sc = scenario(n=2, robot={"lidar_range": [0.4, 8.0], "lidar_noise": 0.0})
-    b = PyBulletBackend(sc, starts=[Pose2D(0.0, 0.0, 0.0), Pose2D(0.0, 0.35, 0.0)])  # side by side, 0.35 m apart
+    b = PyBulletBackend(sc, starts=[Pose2D(0.0, 0.0, 0.0), Pose2D(0.0, gap, 0.0)])
     try:
         left, right = (r.read().scan for r in b.robots)
-        up, down = 270, 90  # beams at +pi/2 and -pi/2: towards each other's housing, 0.315 m away
+        up, down = 270, 90  # beams at +pi/2 and -pi/2: towards each other's housing
         assert left.ranges[up] == -np.inf and right.ranges[down] == -np.inf
         assert left.ranges[down] == pytest.approx(HY, abs=0.01)  # and the walls away from each other
-        assert right.ranges[up] == pytest.approx(HY - 0.35, abs=0.01)
+        assert right.ranges[up] == pytest.approx(HY - gap, abs=0.01)
     finally:
         b.close()
 

@@ -174,6 +174,8 @@ def test_hull_is_round_and_its_mean_is_the_wheel_radius():
     for h in hulls.values():
         assert h.radius.min() <= g.wheel_radius <= h.radius.max()
         assert h.ripple < 0.5e-3  # the capsule span is chosen to keep out-of-roundness small
+    # the rolling radius is the hull's mean over a turn (what a hub angle rolls out), not its peak or trough
+    assert g.wheel_radius == pytest.approx(np.mean([h.radius.mean() for h in hulls.values()]), rel=1e-12)
 
 
 def test_loads_in_pybullet_raw_and_with_fused_capsules():
