@@ -285,11 +285,13 @@ def test_noisy_wheel_targets_never_exceed_the_motors_no_load_speed():
     assert np.all(np.abs(targets) <= r.wheel_cap)
 
 
-def test_hub_torque_never_exceeds_the_motor_limit():
+def test_a_speed_step_on_the_ground_is_traction_limited_within_the_motor_limit():
+    """On the ground the rollers' grip, not the motor, limits a 0 -> 0.6 m/s step (peak torque about 0.24 N m):
+    the body takes a few ticks to follow, then holds the commanded speed."""
     b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
     try:
         r = b.robots[0]
-        r.command(Twist2D(0.6, 0.0, 0.0))  # a step: the motors saturate while accelerating
+        r.command(Twist2D(0.6, 0.0, 0.0))
         peak = 0.0
         speeds = []
         for _ in range(25):
