@@ -187,6 +187,7 @@ class PyBulletBackend:
             self._contact_free_until = -math.inf
             self._control_time = Fraction(0)
             self._rate = Fraction(self.rate)
+            self._scan_period = 1 / Fraction(self.lidar_rate)
             self._lidar_ticks = 0
             self._next_scan = 0
             self._wall = time.perf_counter()
@@ -254,7 +255,7 @@ class PyBulletBackend:
         for r, s, h in zip(self.robots, scans, hits, strict=True):
             r.scan, r.scan_hits = s, h
         self._lidar_ticks += 1
-        self._next_scan = nearest_step(self._lidar_ticks / Fraction(self.lidar_rate), self._rate)
+        self._next_scan = nearest_step(self._lidar_ticks * self._scan_period, self._rate)
 
     def control_deadline(self, dt: float) -> int:
         """Advance the control clock by dt; the physics step count that brings the physics clock nearest to it."""

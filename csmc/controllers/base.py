@@ -54,12 +54,18 @@ class CommandLimits:
         return self.geometry.limit(Twist2D(vx, vy, w), self.max_wheel_speed)[0]
 
 
+def valid_gain(v: object, positive: bool = True) -> bool:
+    """A finite number, > 0 (or >= 0); NaN fails every comparison, so `v <= 0` alone would let it through."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        return False
+    return v > 0 if positive else v >= 0
+
+
 def check_gains(gains: object, positive: tuple[str, ...], non_negative: tuple[str, ...] = ()) -> None:
-    """Refuse a gain that is NaN, infinite or out of its range (a NaN compares False: `v <= 0` lets it through)."""
+    """Refuse a gain that is NaN, infinite or out of its range, naming it."""
     for key in positive + non_negative:
         v = getattr(gains, key)
-        low_ok = v > 0 if key in positive else v >= 0
-        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and low_ok):
+        if not valid_gain(v, key in positive):
             want = "a finite number > 0" if key in positive else "a finite number >= 0"
             raise ValueError(f"gains.{key}: expected {want}, got {v!r}")
 

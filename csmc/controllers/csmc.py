@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from csmc.controllers.base import CommandLimits, FollowerController, NeighbourMessage, Vec3, check_gains
+from csmc.controllers.base import CommandLimits, FollowerController, NeighbourMessage, Vec3, check_gains, valid_gain
 from csmc.graph import Topology
 
 
@@ -28,7 +27,7 @@ class SlidingModeGains:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "c", tuple(self.c))  # YAML gives a list
-        if len(self.c) != 3 or not all(isinstance(v, int | float) and math.isfinite(v) and v > 0 for v in self.c):
+        if len(self.c) != 3 or not all(map(valid_gain, self.c)):
             raise ValueError(f"gains.c: expected three finite positive weights (c_x, c_y, c_theta), got {self.c}")
         check_gains(self, ("k", "delta", "i_max"), ("epsilon",))
 

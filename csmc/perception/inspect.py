@@ -37,6 +37,11 @@ class SceneCloud:
     fused_points: np.ndarray
     robots: np.ndarray
 
+    @property
+    def placed(self) -> np.ndarray:
+        """Which robots have a position (n,): one whose pose was lost has no place in the picture."""
+        return np.isfinite(self.robots).all(axis=1)
+
 
 def pick_frame(frames: list[ScanFrame], time: float | None) -> ScanFrame:
     """The frame nearest `time`, or without one the tightest moment of the run (smallest s)."""
@@ -76,7 +81,7 @@ def geometries(sc: SceneCloud) -> list[tuple[str, o3d.geometry.Geometry]]:
     for i, pts in enumerate(sc.robot_points):
         colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
         out.append((f"robot{i + 1}", _cloud(pts, colour, -0.01)))
-        if np.isfinite(sc.robots[i]).all():
+        if sc.placed[i]:
             out.append((f"robot{i + 1}_body", _marker(sc.robots[i], colour)))
     out.append(("fused", _cloud(sc.fused_points, FUSED_COLOUR, 0.01)))
     out.append(("leader", _marker(np.zeros(2), (0.6, 0.6, 0.6), 0.08)))
@@ -93,8 +98,7 @@ def offscreen_available() -> bool:
 
 
 def _extent(sc: SceneCloud) -> tuple[np.ndarray, float]:
-    pts = np.vstack([*sc.robot_points, sc.fused_points, sc.robots, np.zeros((1, 2))])
-    pts = pts[np.isfinite(pts).all(axis=1)]  # a robot whose pose was lost has no place in the picture
+    pts = np.vstack([*sc.robot_points, sc.fused_points, sc.robots[sc.placed], np.zeros((1, 2))])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     return (lo + hi) / 2, float(max(hi - lo) / 2 + 0.5)
 
@@ -132,7 +136,7 @@ def render_matplotlib(sc: SceneCloud, png: Path) -> None:
     for i, pts in enumerate(sc.robot_points):
         colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
         ax.scatter(pts[:, 1], pts[:, 0], s=14, color=colour, label=f"robot {i + 1}")
-        if np.isfinite(sc.robots[i]).all():
+        if sc.placed[i]:
             ax.add_patch(plt.Circle((sc.robots[i, 1], sc.robots[i, 0]), 0.15, fill=False, color=colour))
     ax.scatter(sc.fused_points[:, 1], sc.fused_points[:, 0], s=2, color=FUSED_COLOUR, label="fused")
     ax.set_aspect("equal")
