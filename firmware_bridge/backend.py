@@ -62,20 +62,16 @@ class BridgeBackend:
             raise ValueError(
                 f"the robots file lists {len(specs)} robots; scenario {scenario.name!r} has {len(starts)} followers"
             )
+        poses = [r.start or s for r, s in zip(specs, starts, strict=True)]  # the robots file's, else the slots
         check_starts(
-            WorldMap(scenario.map),
-            [r.start or s for r, s in zip(specs, starts, strict=True)],
-            scenario.robot.footprint_radius,
-            scenario.name,
-            [r.name for r in specs],
+            WorldMap(scenario.map), poses, scenario.robot.footprint_radius, scenario.name, [r.name for r in specs]
         )
         if spec.emulate if emulate is None else emulate:
             specs = self._start_emulators(specs)
         self.robots: list[BridgeRobot] = []
         try:
-            for i, r in enumerate(specs):
+            for r, start in zip(specs, poses, strict=True):
                 link = self.links.get(r.transport) or self.links.setdefault(r.transport, HostLink(r.transport))
-                start = r.start or starts[i]
                 robot = BridgeRobot(
                     r.name, link, r.node, self.geometry, start, scenario.robot.max_wheel_speed, self.now
                 )
