@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from csmc.kinematics import WHEELS, MecanumGeometry
+from csmc.types import Pose2D
 
 URDF_NAME = "mecanum.urdf"
+LIDAR_LINK = "lidar_link"  # the scan centre's frame
 SHARE_DIR = "csmc-formation"  # the distribution's name: <prefix>/share/csmc-formation/urdf/
 
 
@@ -63,38 +65,45 @@ def _origin(joint) -> np.ndarray:
     return np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
 
 
+CAPSULE_TOL = 1e-6  # m: how far a cap's centre may sit from its cylinder's end (URDFs round to 1e-6 or finer)
+
+
 def _capsule(link) -> tuple[np.ndarray, np.ndarray, float]:
     """A roller's capsule (segment ends and radius, in the link frame) from its collision elements.
 
-    A roller is written as one cylinder (its segment) and a sphere at each end, the capsule's
-    exact decomposition; the capsule is their hull.
+    A roller is written as one cylinder (its segment) and a sphere centred on each of its ends,
+    the capsule's exact decomposition; any other set of shapes is some other solid.
     """
-    ends, radii, cylinders = [], [], 0
+    cylinders, spheres = [], []
     for c in link.collisions:
         tf = np.eye(4) if c.origin is None else np.asarray(c.origin, dtype=float)
         g = c.geometry
         if g.cylinder is not None:
             half = g.cylinder.length / 2
-            ends += [tf @ (0, 0, half, 1), tf @ (0, 0, -half, 1)]
-            radii.append(g.cylinder.radius)
-            cylinders += 1
+            cylinders.append(((tf @ (0, 0, half, 1))[:3], (tf @ (0, 0, -half, 1))[:3], g.cylinder.radius))
         elif g.sphere is not None:
-            ends.append(tf @ (0, 0, 0, 1))
-            radii.append(g.sphere.radius)
+            spheres.append(((tf @ (0, 0, 0, 1))[:3], g.sphere.radius))
         else:
             raise ValueError(f"roller link {link.name!r}: expected cylinder and sphere collisions (a capsule)")
-    spheres = len(radii) - cylinders
-    if cylinders != 1 or spheres < 2:
+    if len(cylinders) != 1 or len(spheres) != 2:
         raise ValueError(
             f"roller link {link.name!r}: expected a cylinder (the capsule's segment) and a sphere at each end, "
-            f"got {cylinders} cylinder(s) and {spheres} sphere(s)"
+            f"got {len(cylinders)} cylinder(s) and {len(spheres)} sphere(s)"
         )
+    (a, b, r), (c0, r0), (c1, r1) = cylinders[0], *spheres
+    radii = [r, r0, r1]
     if max(radii) - min(radii) > 1e-9:
         raise ValueError(f"roller link {link.name!r}: expected a capsule of one radius, got radii {radii}")
-    pts = np.array(ends)[:, :3]
-    gap = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-    i, k = np.unravel_index(int(gap.argmax()), gap.shape)
-    return pts[i], pts[k], radii[0]
+    off = min(
+        max(np.linalg.norm(c0 - a), np.linalg.norm(c1 - b)),
+        max(np.linalg.norm(c0 - b), np.linalg.norm(c1 - a)),
+    )
+    if off > CAPSULE_TOL:
+        raise ValueError(
+            f"roller link {link.name!r}: expected a sphere centred on each end of the cylinder (a capsule), "
+            f"got a sphere {off:.3g} m off its end"
+        )
+    return a, b, r
 
 
 CONTACT_ROLLER = {"fl": -1, "fr": 1, "rl": 1, "rr": -1}  # sign of x * y of the ground roller's axis: (1, -1) or (1, 1)
@@ -162,15 +171,59 @@ def _load(urdf_path: str | Path | None):
     return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False).robot
 
 
-def hull_peak(urdf_path: str | Path | None = None) -> float:
-    """Largest roller-hull radius of any wheel (m): the axle height at which the robot just touches the ground."""
+def touch_height(urdf_path: str | Path | None = None) -> float:
+    """Height of base_link's origin (m) at which the lowest roller of any wheel just touches level ground:
+    the largest hull radius less the hubs' height on base_link."""
     path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
-    return _hull_peak(str(path.resolve()), path.stat().st_mtime_ns)
+    return _touch_height(str(path.resolve()), path.stat().st_mtime_ns)
 
 
 @functools.lru_cache(maxsize=8)
-def _hull_peak(path: str, _mtime_ns: int) -> float:
-    return max(float(h.radius.max()) for h in _hulls(_load(path)).values())
+def _touch_height(path: str, _mtime_ns: int) -> float:
+    robot = _load(path)
+    hub_z = float(_hub_origins(robot, path)[0, 2])
+    return max(float(h.radius.max()) for h in _hulls(robot).values()) - hub_z
+
+
+def _hub_origins(robot, path: str) -> np.ndarray:
+    """The hubs' positions on base_link (FL, FR, RL, RR), all at one height, where the kinematics read them."""
+    joints = {j.name: j for j in robot.joints}
+    missing = [f"wheel_{w}_joint" for w in WHEELS if f"wheel_{w}_joint" not in joints]
+    if missing:
+        raise ValueError(f"{path}: expected hub joints {', '.join(missing)}")
+    for w in WHEELS:
+        parent = joints[f"wheel_{w}_joint"].parent
+        if parent != "base_link":
+            raise ValueError(f"wheel_{w}_joint: expected its parent link to be base_link, got {parent!r}")
+    xyz = np.array([_origin(joints[f"wheel_{w}_joint"])[:3, 3] for w in WHEELS])
+    if np.ptp(xyz[:, 2]) > 1e-6:
+        raise ValueError(f"hub joints: expected all four hubs at one height on base_link, got z {xyz[:, 2].tolist()}")
+    return xyz
+
+
+def lidar_mount(urdf_path: str | Path | None = None) -> Pose2D:
+    """Planar pose of the lidar_link frame on base_link, through the fixed joints between them (a mast):
+    where the fusion and the APF place each scan."""
+    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
+    return _lidar_mount(str(path.resolve()), path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _lidar_mount(path: str, _mtime_ns: int) -> Pose2D:
+    by_child = {j.child: j for j in _load(path).joints}
+    tf, link = np.eye(4), LIDAR_LINK
+    while link != "base_link":
+        joint = by_child.get(link)
+        if joint is None:
+            raise ValueError(f"{path}: expected {LIDAR_LINK} below base_link, but {link!r} has no parent joint")
+        if joint.type != "fixed":
+            raise ValueError(
+                f"{path}: expected {LIDAR_LINK} fixed to base_link (fixed joints only), but joint {joint.name!r} "
+                f"between them is {joint.type}"
+            )
+        tf = _origin(joint) @ tf
+        link = joint.parent
+    return Pose2D(float(tf[0, 3]), float(tf[1, 3]), math.atan2(tf[1, 0], tf[0, 0]))
 
 
 def load_geometry(urdf_path: str | Path | None = None) -> MecanumGeometry:
@@ -183,11 +236,7 @@ def load_geometry(urdf_path: str | Path | None = None) -> MecanumGeometry:
 def _geometry(path: str, _mtime_ns: int) -> MecanumGeometry:
     """load_geometry, parsed once per file version (yourdfpy takes most of a second)."""
     robot = _load(path)
-    joints = {j.name: j for j in robot.joints}
-    missing = [f"wheel_{w}_joint" for w in WHEELS if f"wheel_{w}_joint" not in joints]
-    if missing:
-        raise ValueError(f"{path}: expected hub joints {', '.join(missing)}")
-    xy = np.array([_origin(joints[f"wheel_{w}_joint"])[:2, 3] for w in WHEELS])
+    xy = _hub_origins(robot, path)[:, :2]
     signs = np.sign(xy)
     if not np.array_equal(signs, [[1, 1], [1, -1], [-1, 1], [-1, -1]]):
         raise ValueError(

@@ -18,7 +18,7 @@ import pybullet as p
 
 from csmc.kinematics import MecanumGeometry
 from csmc.robot import check_step
-from csmc.robot_description import default_urdf_path, hull_peak, load_geometry
+from csmc.robot_description import default_urdf_path, lidar_mount, load_geometry, touch_height
 from csmc.scenario import Scenario
 from csmc.types import LidarSpec, Pose2D
 from csmc.worldmap import WorldMap, check_starts
@@ -33,7 +33,7 @@ from sim.world import StartPoseError, build, mesh_overshoot
 # 20), while the step cost is flat up to 8 (contact set-up, not iterations, dominates it) and
 # rises beyond 10. 8 keeps a 1.8 point margin to the 5 % fidelity bound.
 SOLVER_ITERATIONS = 8
-SETTLE_STEPS = 48  # physics steps (0.2 s) to let the robots settle on their rollers before t = 0
+SETTLE_TIME = 0.2  # s of physics to let the robots settle on their rollers before t = 0 (48 steps at 240 Hz)
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
 # m: Bullet reports a robot's contact with an obstacle's mesh 1.0 mm before the exact shapes touch
 # (the mesh's collision margin, measured); the rest is spare for a tilted body
@@ -160,7 +160,7 @@ class PyBulletBackend:
                 p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)
             self.plane, self.obstacles = build(cid, scenario.map)
             model, _ = pybullet_urdf(urdf_path)
-            spawn = hull_peak(urdf_path) + SPAWN_CLEARANCE
+            spawn = touch_height(urdf_path) + SPAWN_CLEARANCE
             rng_act = np.random.default_rng([seed, 2])
             rng_odo = np.random.default_rng([seed, 3])
             self.robots = [
@@ -174,12 +174,12 @@ class PyBulletBackend:
             # most w (|vx| + |vy| + k |omega| <= r w, the IK); w is the motors' no-load speed
             cap = max(r.wheel_cap for r in self.robots)
             self._contact_speed = TRANSIENT * self.geometry.wheel_radius * cap * max(1.0, self._reach / k)
-            for _ in range(SETTLE_STEPS):
+            for _ in range(round(SETTLE_TIME * self.rate)):
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
             self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), self._clearance)
-            self.lidar_offset = self.robots[0].lidar_offset() if self.robots else Pose2D()
+            self.lidar_offset = lidar_mount(urdf_path)
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane
             )

@@ -9,6 +9,7 @@ import numpy as np
 import pybullet as p
 
 from csmc.kinematics import WHEELS, MecanumGeometry, encoder_twist, integrate_twist
+from csmc.robot_description import LIDAR_LINK
 from csmc.scenario import RobotSpec
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
 from sim.world import BODY, MASKS, ROLLER
@@ -17,7 +18,6 @@ HUB_JOINTS = tuple(f"wheel_{w}_joint" for w in WHEELS)
 # Polyurethane rollers; Bullet multiplies the two bodies' coefficients, and the ground has 1.0,
 # so 0.8 is the tyre-floor friction of a PU roller on sealed concrete.
 ROLLER_FRICTION = 0.8
-LIDAR_LINK = "lidar_link"
 
 
 def yaw_of(q: tuple[float, float, float, float]) -> float:
@@ -89,9 +89,16 @@ class PyBulletRobot:
                 f"robot.max_wheel_speed {spec.max_wheel_speed} rad/s: expected at most the hub motors' no-load "
                 f"speed, {no_load} rad/s in {source}"
             )
-        local = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3]
+        # pybullet reads and places the base by its inertial frame (a non-diagonal <inertia> turns it to the
+        # principal axes): only where that frame is base_link's own are poses, twists and yaw base_link's
+        local, turn = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3:5]
         if max(abs(v) for v in local) > 1e-9:
             raise ValueError(f"{source}: expected base_link's inertial origin at the link origin, got {local}")
+        if 2.0 * math.acos(min(1.0, abs(turn[3]))) > 1e-6:
+            raise ValueError(
+                f"{source}: expected base_link's principal axes along its link axes (a diagonal <inertia> and "
+                f"<inertial><origin rpy='0 0 0'>), got them turned by the quaternion {tuple(round(q, 6) for q in turn)}"
+            )
         self._configure(info)
         self.reach = self._planar_reach(start)
         p.resetBasePositionAndOrientation(
@@ -205,12 +212,6 @@ class PyBulletRobot:
                 self.name, self.stamp, pose, twist, self.scan, odometry, odometry_twist=self.odom_twist
             )
         return self._state
-
-    def lidar_offset(self) -> Pose2D:
-        """Planar pose of the lidar_link frame on base_link, from the URDF's fixed joint."""
-        info = p.getJointInfo(self.body, self.lidar_link, physicsClientId=self._cid)
-        (x, y, _), orn = info[14], info[15]  # relative to the base's inertial frame, its link origin here
-        return Pose2D(x, y, yaw_of(orn))
 
     def lidar_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Origin and rotation matrix of the lidar_link frame (the URDF frame, not the link's COM)."""

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from csmc import robot_description
 from csmc.kinematics import WHEELS
 from csmc.robot_description import SHARE_DIR, default_urdf_path, load_geometry, wheel_hulls
-from csmc.types import Twist2D
+from csmc.types import Pose2D, Twist2D
 from sim.capsules import pybullet_urdf
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -278,6 +278,28 @@ def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
             r"roller link 'roller_fl_00_link': expected a cylinder \(the capsule's segment\) and a sphere at each end, "
             "got 0",
         ),
+        (  # a cap pulled 0.8 mm off the cylinder's end: the solid is no capsule, and its hull another wheel
+            '<origin xyz="0 0 0.005213173" rpy="0 0 0"/>\n      <geometry><sphere radius="0.012"/></geometry>',
+            '<origin xyz="0 0 0.006" rpy="0 0 0"/>\n      <geometry><sphere radius="0.012"/></geometry>',
+            r"roller link 'roller_fl_00_link': expected a sphere centred on each end of the cylinder \(a capsule\), "
+            r"got a sphere 0.000787 m off its end",
+        ),
+        (  # a third sphere
+            '<collision name="capsule_cap_top">',
+            '<collision name="extra"><geometry><sphere radius="0.012"/></geometry></collision>\n'
+            '    <collision name="capsule_cap_top">',
+            r"roller link 'roller_fl_00_link': expected a cylinder .* got 1 cylinder\(s\) and 3 sphere\(s\)",
+        ),
+        (  # one hub higher than the others: the robot would stand tilted
+            '<origin xyz="0.1 0.1 0" rpy="0 0 0"/>',
+            '<origin xyz="0.1 0.1 0.01" rpy="0 0 0"/>',
+            r"hub joints: expected all four hubs at one height on base_link, got z \[0.01, 0.0, 0.0, 0.0\]",
+        ),
+        (  # a hub on another link: its origin would not be its place on base_link
+            '<parent link="base_link"/>\n    <child link="wheel_fl_link"/>',
+            '<parent link="lidar_link"/>\n    <child link="wheel_fl_link"/>',
+            r"wheel_fl_joint: expected its parent link to be base_link, got 'lidar_link'",
+        ),
     ],
 )
 def test_a_description_the_kinematics_would_misread_is_refused(tmp_path, old, new, match):
@@ -334,3 +356,106 @@ def test_the_backends_urdf_errors_name_the_users_file_not_the_fused_copy(tmp_pat
     (tmp_path / "meshes" / "footprint.obj").unlink()
     with pytest.raises(ValueError, match=rf"^{re.escape(str(unreadable))}: pybullet cannot load it"):
         PyBulletBackend(scenario(), urdf=unreadable)
+
+
+def _edited(tmp_path: Path, name: str, *edits: tuple[str, str]) -> Path:
+    """The shipped URDF with each (old, new) replaced once; each old text must be there."""
+    text = URDF.read_text()
+    for old, new in edits:
+        assert old in text
+        text = text.replace(old, new, 1)
+    path = tmp_path / f"{name}.urdf"
+    path.write_text(text)
+    return path
+
+
+HUBS = ("0.1 0.1 0", "0.1 -0.1 0", "-0.1 0.1 0", "-0.1 -0.1 0")
+
+
+def test_hubs_above_the_base_origin_spawn_the_robot_on_its_rollers(tmp_path):
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    raised = _edited(tmp_path, "raised", *((f'xyz="{h}"', f'xyz="{h[:-1]}0.01"') for h in HUBS))
+    assert robot_description.touch_height(raised) == pytest.approx(robot_description.touch_height() - 0.01, abs=1e-12)
+    heights = []
+    for urdf in (None, raised):
+        b = PyBulletBackend(scenario(), urdf=urdf, starts=[Pose2D(0, 0, 0)])
+        try:
+            body, cid = b.robots[0].body, b._cid
+            z0 = p.getBasePositionAndOrientation(body, physicsClientId=cid)[0][2]
+            for _ in range(25):
+                b.step(0.02)
+            heights.append((z0, p.getBasePositionAndOrientation(body, physicsClientId=cid)[0][2]))
+        finally:
+            b.close()
+    (ship0, ship1), (up0, up1) = heights
+    assert abs(up1 - up0) < 20e-6  # settled on its rollers at t = 0, not dropping onto them or pushed up
+    assert up1 == pytest.approx(ship1 - 0.01, abs=1e-4)  # the same wheels on the ground, base_link 1 cm lower
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ('ixx="0.004571689" ixy="0"', 'ixx="0.004571689" ixy="0.001"'),  # products of inertia, as CAD exports them
+        (
+            '<origin xyz="0 0 0" rpy="0 0 0"/>\n      <mass value="1.878776147"/>',
+            '<origin xyz="0 0 0" rpy="0 0 0.3"/>\n      <mass value="1.878776147"/>',
+        ),
+    ],
+)
+def test_a_base_whose_principal_axes_are_turned_is_refused(tmp_path, old, new):
+    """pybullet reports the base by its principal axes: the yaw would be theirs, not base_link's."""
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    bad = _edited(tmp_path, "turned", (old, new))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(bad))}: expected base_link's principal axes along"):
+        PyBulletBackend(scenario(), urdf=bad)
+
+
+LIDAR_JOINT = (
+    '<joint name="lidar_joint" type="fixed">\n    <parent link="base_link"/>\n    <child link="lidar_link"/>\n'
+    '    <origin xyz="0 0 0.16" rpy="0 0 0"/>\n  </joint>'
+)
+MAST = (
+    '<joint name="mast_joint" type="fixed">\n    <parent link="base_link"/>\n    <child link="mast_link"/>\n'
+    '    <origin xyz="0.05 0 0.1" rpy="0 0 0.3"/>\n  </joint>\n'
+    '  <link name="mast_link"><inertial><origin xyz="0.01 0.02 0.03" rpy="0 0 0"/><mass value="0.05"/>'
+    '<inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>\n'
+    '  <joint name="lidar_joint" type="fixed">\n    <parent link="mast_link"/>\n    <child link="lidar_link"/>\n'
+    '    <origin xyz="0.02 0 0.06" rpy="0 0 0.2"/>\n  </joint>'
+)
+
+
+def test_a_lidar_on_a_mast_of_fixed_links_is_placed_through_the_whole_chain(tmp_path):
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    mast = _edited(tmp_path, "mast", (LIDAR_JOINT, MAST))
+    want = Pose2D(0.05 + 0.02 * math.cos(0.3), 0.02 * math.sin(0.3), 0.5)
+    b = PyBulletBackend(scenario(), urdf=mast, starts=[Pose2D(1.0, -0.5, 0.0)])
+    try:
+        assert b.lidar_offset.as_tuple() == pytest.approx(want.as_tuple(), abs=1e-9)
+        origin, rot = b.robots[0].lidar_frame()
+    finally:
+        b.close()
+    assert origin[:2] == pytest.approx((1.0 + want.x, -0.5 + want.y), abs=1e-3)  # settled, tilted by a few mrad
+    assert math.atan2(rot[1, 0], rot[0, 0]) == pytest.approx(want.theta, abs=2e-3)
+
+
+def test_a_lidar_on_a_joint_that_can_move_is_refused(tmp_path):
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    spinning = _edited(
+        tmp_path,
+        "spinning",
+        ('<joint name="lidar_joint" type="fixed">', '<joint name="lidar_joint" type="continuous">'),
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"expected lidar_link fixed to base_link \(fixed joints only\), but joint "
+        r"'lidar_joint' between them is continuous",
+    ):
+        PyBulletBackend(scenario(), urdf=spinning)
