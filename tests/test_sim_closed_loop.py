@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pybullet as p
@@ -13,6 +15,10 @@ from csmc.runner import run
 from csmc.scenario import load_scenario
 from sim.backend import PyBulletBackend
 from sim.collisions import ContactCounter
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+
+import bench_sim  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -55,16 +61,7 @@ def test_csmc_run_writes_the_run_files_headless_under_pybullet(tmp_path, name, c
 
 @pytest.mark.parametrize("n", [5, 10])
 def test_benchmark_corridor_variants_start_clear_and_run(n):
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parent.parent / "tools" / "bench_sim.py"
-    spec = importlib.util.spec_from_file_location("bench_sim", path)
-    bench = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = bench
-    spec.loader.exec_module(bench)
-    sc = bench.corridor(n).model_copy(update={"duration": 1.0})
+    sc = bench_sim.corridor(n).model_copy(update={"duration": 1.0})
     result = run(sc, "pybullet")
     assert len(result.log.poses[0]) == n
     assert result.metrics.collisions == 0

@@ -130,16 +130,35 @@ def test_a_robot_beside_another_sees_it():
 @settings(max_examples=5, deadline=None, derandomize=True)
 @given(st.floats(-1.0, 1.0), st.floats(-0.6, 0.6), st.floats(-math.pi, math.pi))
 def test_no_beam_ever_hits_its_own_body(x, y, yaw):
+    """The first pass of every tick, before any own-body filter: no beam of the shipped robot meets its own body."""
     starts = [Pose2D(x, y, yaw), Pose2D(x + 0.45 * math.cos(yaw), y + 0.45 * math.sin(yaw), -yaw)]
-    b = PyBulletBackend(scenario(n=2), starts=starts)
+    first_pass = []
+    cast = lidar_mod.cast
+
+    def spy(cid, origins, targets, hit=None):
+        uids, frac = cast(cid, origins, targets, hit)
+        if hit is None and len(origins) == 2 * 360:  # the tick's batch of both robots, not a short cast
+            first_pass.append(uids.copy())
+        return uids, frac
+
+    lidar_mod.cast = spy  # hypothesis reruns the body, so no function-scoped monkeypatch
     try:
-        for _ in range(10):
-            b.step(0.02)
-        for r in b.robots:
-            assert not np.any(r.scan_hits == r.body)
-            assert np.all(np.isfinite(r.read().scan.ranges))  # the room is closed
+        b = PyBulletBackend(scenario(n=2), starts=starts)
+        try:
+            for _ in range(10):
+                b.step(0.02)
+            bodies = [r.body for r in b.robots]
+            ranges = [r.read().scan.ranges for r in b.robots]
+        finally:
+            b.close()
     finally:
-        b.close()
+        lidar_mod.cast = cast
+    assert len(first_pass) == 3  # the scan at t = 0 and the 10 Hz ticks at 0.1 and 0.2 s
+    own = np.repeat(bodies, 360)
+    for uids in first_pass:
+        assert not np.any(uids == own)
+        assert np.any(uids == own[::-1])  # each robot's beams do meet the other robot, 0.45 m away
+    assert all(np.all(np.isfinite(r)) for r in ranges)  # the room is closed
 
 
 def test_hits_on_the_own_body_id_are_filtered_and_re_cast():

@@ -127,13 +127,13 @@ def bare_physics(sc: Scenario, commands: list) -> tuple[np.ndarray, list]:
 
 
 def scan_cost(n: int, repeat: int = 40) -> dict[str, float]:
-    """ms per LiDAR tick (all n robots' beams) at the corridor's start, under CPython's default
-    collector threshold and under the runner's LOOP_GC_THRESHOLD; best of 5 batches."""
+    """ms per LiDAR tick (all n robots' beams) at the corridor's start, under the process's own
+    collector threshold (CPython's default) and under the runner's LOOP_GC_THRESHOLD; best of 5 batches."""
     world = PyBulletBackend(corridor(n), seed=0)
     saved = gc.get_threshold()
     out = {}
     try:
-        for name, first in (("default_gc", 700), ("run_gc", LOOP_GC_THRESHOLD)):
+        for name, first in (("default_gc", saved[0]), ("run_gc", LOOP_GC_THRESHOLD)):
             gc.set_threshold(first, *saved[1:])
             best = math.inf
             for _ in range(5):
@@ -204,8 +204,9 @@ def _figures() -> dict[str, dict]:
         note = (
             f"{m['sim_time']:.0f} s of corridor, solver iterations {SOLVER_ITERATIONS}; wall time: physics "
             f"{100 * m['physics_share']:.0f} %, LiDAR rays {100 * m['lidar_share']:.0f} %, contact queries "
-            f"{100 * m['contacts_share']:.0f} %, control/leader/logging/state reads {100 * rest:.0f} %; "
-            f"each tick at its fastest of {REPEATS} runs; the best whole run {m['best_run_rtf']:.2f}x"
+            f"{100 * m['contacts_share']:.0f} %, everything else (the scans from the rays, the contacts loop, "
+            f"odometry, state reads, control, leader, fusion, logging) {100 * rest:.0f} %; "
+            f"each tick at its fastest of {REPEATS} runs"
         )
         figures[f"rtf_{n}_robots"] = {
             "value": m["rtf"],
@@ -226,6 +227,12 @@ def _figures() -> dict[str, dict]:
             "note": f"bare stepSimulation replaying the pipeline's commands runs at {m['bare_rtf']:.1f}x real time; "
             f"the pipeline's own stepSimulation calls took {m['physics_over_replay']:.3f}x the replay's time; "
             f"best whole run over best whole replay {m['best_run_ratio']:.3f}",
+        }
+        figures[f"rtf_{n}_robots_best_run"] = {
+            "value": m["best_run_rtf"],
+            "unit": "x real time",
+            "target": "",
+            "note": f"the fastest whole run of {REPEATS}, which the host's slow spells can reach into",
         }
         scan = scan_cost(n)
         figures[f"lidar_tick_{n}_robots_ms"] = {
