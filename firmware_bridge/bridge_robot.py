@@ -10,7 +10,7 @@ from csmc.kinematics import MecanumGeometry
 from csmc.types import Pose2D, RobotState, Twist2D
 from firmware_bridge.host import HostLink, NodeView
 from firmware_bridge.odometry import Odometry
-from firmware_bridge.protocol import choice, label
+from firmware_bridge.protocol import choice, label, message
 
 ACTION = {a: choice("CONTROL", "Action", a) for a in ("CLEAR_FAULTS", "ARM", "DISARM")}
 STATE_ARMED = choice("STATUS", "State", "ARMED")
@@ -31,9 +31,16 @@ class BridgeRobot:
         node: int,
         geometry: MecanumGeometry,
         start: Pose2D,
-        max_wheel_speed: float,
+        max_wheel_speed: float | None,
         clock=time.monotonic,
     ) -> None:
+        """max_wheel_speed (rad/s) None takes the node's own MAX_WHEEL_SPEED at connect()."""
+        wire = message("WHEEL_CMD").get_signal_by_name("WheelFL").maximum
+        if max_wheel_speed is not None and not 0 < max_wheel_speed <= wire:
+            raise ValueError(
+                f"{name}: max_wheel_speed {max_wheel_speed} rad/s: expected more than 0 and at most {wire} rad/s, "
+                "the most a WHEEL_CMD carries"
+            )
         self.name = name
         self.link = link
         self.node = node
@@ -56,6 +63,16 @@ class BridgeRobot:
     def connect(self, timeout: float = 2.0) -> None:
         """Handshake (refusing a protocol mismatch), clear a stale TIMEOUT, arm; an e-stop is never cleared here."""
         self.version = self.link.handshake(self.node, timeout)
+        firmware_cap = self.link.read_param(self.node, "MAX_WHEEL_SPEED")
+        if self.max_wheel_speed is None:
+            self.max_wheel_speed = firmware_cap
+        elif self.max_wheel_speed > firmware_cap:
+            raise ValueError(
+                f"{self.name}: robot.max_wheel_speed {self.max_wheel_speed} rad/s: expected at most node {self.node}'s "
+                f"MAX_WHEEL_SPEED, {firmware_cap:g} rad/s (the firmware clamps each wheel beyond it alone, which turns "
+                f"the robot off its course); lower the scenario's limit or raise the node's with `fwbridge info "
+                f"--transport {self.link.url} --node {self.node} --set MAX_WHEEL_SPEED=...`"
+            )
         if not self.link.wait_for(self.node, lambda v: v.status is not None, timeout):
             raise TimeoutError(
                 f"{self.name}: node {self.node} answered FW_VERSION but sent no STATUS within {timeout:.1f} s;"
@@ -142,7 +159,11 @@ class BridgeRobot:
         v = self._view
         if not self.link.link_up(self.node):
             age = time.monotonic() - v.status_time if v.status_time >= 0 else math.inf
-            return f"link stale: no STATUS from node {self.node} for {age * 1000:.0f} ms"
+            # fail safe: the node's watchdog may allow seconds of driving on the last setpoint, so stop it now
+            # (zero setpoints and DISARM, best effort) and latch, as a link error does, until clear_fault()
+            self.fault = f"link stale: no STATUS from node {self.node} for {age * 1000:.0f} ms"
+            self.stop()
+            return self.fault
         names = fault_names(int(v.status["Faults"]))
         if names:
             return "firmware fault " + "+".join(names)

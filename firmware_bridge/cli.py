@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections import Counter
@@ -22,6 +23,30 @@ def positive_speed(text: str) -> float:
     return value
 
 
+def time_scale(text: str) -> float:
+    """argparse type of `replay --speed`: a finite factor >= 0 (0 = as fast as possible)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 <= value < math.inf:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected a time scale >= 0 (1 = as recorded, 0 = as fast as possible)"
+        )
+    return value
+
+
+def node_number(text: str) -> int:
+    """argparse type of `--node`: a node address 1-15 (0 is the broadcast, which no node answers)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 15:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a node number 1-15 (0 is the broadcast address)")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fwbridge", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -29,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     def link(sp: argparse.ArgumentParser, node: bool = True) -> None:
         sp.add_argument("--transport", "-t", required=True, help=TRANSPORT_HELP)
         if node:
-            sp.add_argument("--node", "-n", type=int, default=1, help="node 1-15 (default 1)")
+            sp.add_argument("--node", "-n", type=node_number, default=1, help="node 1-15 (default 1)")
 
     s = sub.add_parser("info", help="firmware version, status and parameters of one node")
     link(s)
@@ -49,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("replay", help="send the frames of a recording")
     link(s, node=False)
     s.add_argument("log", type=Path)
-    s.add_argument("--speed", type=float, default=1.0, help="time scale; 0 = as fast as possible")
+    s.add_argument("--speed", type=time_scale, default=1.0, help="time scale >= 0; 0 = as fast as possible")
     s = sub.add_parser("busload", help="CAN bus load with worst-case bit stuffing")
     s.add_argument("--robots", type=int, default=5)
     s.add_argument("--command-rate", type=float, default=100.0, help="WHEEL_CMD Hz per robot")
@@ -58,7 +83,7 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("emulate", help="run emulated wheel controllers (prints the pty paths)")
     s.add_argument("--can", help="virtual:NAME (in-process bus) or slcan-pty (an SLCAN adapter on a pty)")
     s.add_argument("--uart", choices=["pty"], help="a framed UART on a pty (AN3155 bootloader on the same pty)")
-    s.add_argument("--node", "-n", type=int, action="append", help="node 1-15, repeatable for CAN (default 1)")
+    s.add_argument("--node", "-n", type=node_number, action="append", help="node 1-15, repeatable for CAN (default 1)")
     s.add_argument("--firmware-version", default="1.0.0", help="version of the preloaded image (default 1.0.0)")
     s.add_argument("--blank", action="store_true", help="start with erased flash (ROM bootloader only)")
     s.add_argument("--duration", type=float, help="exit after this many seconds (default: until Ctrl-C)")
@@ -71,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
         help="CAN: the bus URL at the ROM bootloader's bit rate (125 kbit/s on STM32), if it differs from --can",
     )
     s.add_argument("firmware", type=Path)
-    s.add_argument("--node", "-n", type=int, default=1)
+    s.add_argument("--node", "-n", type=node_number, default=1, help="node 1-15 (default 1)")
     s.add_argument("--reset", choices=["dtr", "rts"], help="UART: line wired to NRST (default: none, a no-op)")
     s.add_argument("--boot0", choices=["dtr", "rts"], help="UART: line wired to BOOT0 (default: none, a no-op)")
     return p
@@ -160,7 +185,9 @@ def _drive(a: argparse.Namespace) -> int:
     from firmware_bridge.protocol import choice
 
     link = HostLink(a.transport)
-    robot = BridgeRobot(f"node{a.node}", link, a.node, default_geometry(), Pose2D(), 20.0)
+    robot = BridgeRobot(
+        f"node{a.node}", link, a.node, default_geometry(), Pose2D(), None
+    )  # the node's own MAX_WHEEL_SPEED
     try:
         if a.clear_faults:
             link.send("CONTROL", a.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))

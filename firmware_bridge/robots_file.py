@@ -57,7 +57,7 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
     entries = data.get("robots")
     if not isinstance(entries, list) or not entries:
         raise fail("robots", "expected a non-empty list of robots")
-    robots, seen = [], set()
+    robots, seen, names = [], set(), set()
     for i, e in enumerate(entries):
         where = f"robots[{i}]"
         if not isinstance(e, dict):
@@ -68,6 +68,9 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
         name, transport, node = e.get("name"), e.get("transport"), e.get("node")
         if not isinstance(name, str) or not name:
             raise fail(f"{where}.name", f"expected a robot name, got {name!r}")
+        if name in names:
+            raise fail(f"{where}.name", f"{name!r} appears twice; expected one name per robot")
+        names.add(name)
         if not isinstance(transport, str):
             raise fail(f"{where}.transport", f"expected a transport URL string, got {transport!r}")
         if transport != "uart:pty":
@@ -90,10 +93,15 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
                 raise fail(f"{where}.start", f"expected [x, y, yaw_deg] in m and degrees, got {start!r}")
             pose = Pose2D(float(start[0]), float(start[1]), math.radians(float(start[2])))
         robots.append(RobotSpec(name, transport, node, pose))
-    if emulate:
-        for r in robots:
-            if not (r.transport.startswith("can:virtual:") or r.transport == "uart:pty"):
-                raise fail(r.name, f"emulate: true needs can:virtual:NAME or uart:pty, got {r.transport!r}")
+    for i, r in enumerate(robots):
+        if emulate and not (r.transport.startswith("can:virtual:") or r.transport == "uart:pty"):
+            raise fail(r.name, f"emulate: true needs can:virtual:NAME or uart:pty, got {r.transport!r}")
+        if not emulate and r.transport == "uart:pty":
+            raise fail(
+                f"robots[{i}].transport",
+                "uart:pty is an emulated robot's port; expected emulate: true at the top, or a real port "
+                "(uart:/dev/...)",
+            )
     return RobotsFile(tuple(robots), emulate)
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import can
 import pytest
-from fw_helpers import Spy, emulated_bus
+from fw_helpers import Spy, bus_name, emulated_bus
 
 from csmc.kinematics import MecanumGeometry
 from csmc.types import Pose2D, Twist2D
@@ -96,6 +96,72 @@ def test_link_counts_as_up_only_while_status_arrives() -> None:
         r.link.close()
     assert fault is not None and fault.startswith("link stale") and "node 1" in fault
     assert r.commands_dropped == 1, "no setpoint goes out on a stale link"
+
+
+def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
+    """STATUS lost one way: the host stops the node at once (its watchdog would allow 2 s) and latches."""
+    with emulated_bus((1,)) as (url, emu):
+        fw = emu.devices[0].firmware
+        fw.params["WATCHDOG_MS"] = 2000
+        spy = Spy(url)
+        r = robot(url)
+        r.connect()
+        drive(r, Twist2D(0.2, 0, 0), 0.2)
+        spy.drain()
+        feedback = fw._feedback
+        fw._feedback = lambda t: []  # the node still hears the host; the host hears nothing
+        time.sleep(0.15)
+        fault = r.read().fault
+        time.sleep(0.05)
+        sent = [d for d in spy.drain() if d.node == 1]
+        state_after_stop = fw.state
+        fw._feedback = feedback
+        assert r.link.wait_for(1, lambda v: r.link.link_up(1), 1.0)
+        still = r.read().fault
+        r.command(Twist2D(0.2, 0, 0))
+        dropped = r.commands_dropped
+        r.clear_fault()
+        armed = r.link.wait_for(1, lambda v: v.status["State"] == choice("STATUS", "State", "ARMED"), 1.0)
+        cleared = r.read().fault
+        r.stop()
+        r.link.close()
+        spy.close()
+    assert fault is not None and fault.startswith("link stale")
+    assert [d.name for d in sent] == ["WHEEL_CMD", "CONTROL"]
+    assert [sent[0].signals[k] for k in ("WheelFL", "WheelFR", "WheelRL", "WheelRR")] == [0, 0, 0, 0]
+    assert sent[1].signals["Action"] == choice("CONTROL", "Action", "DISARM")
+    assert state_after_stop == choice("STATUS", "State", "IDLE"), "disarmed long before its 2 s watchdog"
+    assert still == fault and dropped == 1, "STATUS back is not enough: the fault stays latched"
+    assert armed and cleared is None
+
+
+@pytest.mark.parametrize("limit", [100.0, 0.0, math.nan])
+def test_a_wheel_limit_no_wheel_cmd_can_carry_is_refused(limit) -> None:
+    link = HostLink(f"can:virtual:{bus_name('limit')}")
+    try:
+        with pytest.raises(ValueError, match=r"max_wheel_speed .* expected more than 0 and at most 81.91 rad/s"):
+            BridgeRobot("r1", link, 1, GEOM, Pose2D(), limit)
+    finally:
+        link.close()
+
+
+def test_a_wheel_limit_beyond_the_firmwares_is_refused_before_arming() -> None:
+    """The firmware would clamp each wheel alone beyond its MAX_WHEEL_SPEED, bending the twist."""
+    with emulated_bus((1,)) as (url, emu):
+        link = HostLink(url)
+        r = BridgeRobot("r1", link, 1, GEOM, Pose2D(), 30.0)
+        with pytest.raises(
+            ValueError, match=r"max_wheel_speed 30.0 rad/s: expected at most node 1's MAX_WHEEL_SPEED, 25"
+        ):
+            r.connect()
+        state = emu.devices[0].firmware.state
+        emu.devices[0].firmware.params["MAX_WHEEL_SPEED"] = 12.5
+        own = BridgeRobot("r1", link, 1, GEOM, Pose2D(), None)  # as `fwbridge drive` makes it
+        own.connect()
+        own.stop()
+        link.close()
+    assert state == choice("STATUS", "State", "IDLE"), "refused before it was armed"
+    assert own.max_wheel_speed == 12.5, "None takes the node's own MAX_WHEEL_SPEED"
 
 
 def test_handshake_refuses_a_protocol_mismatch() -> None:
@@ -308,6 +374,11 @@ def test_robots_file_validation_names_entry_and_key() -> None:
         (one(speed=1), r"unknown key\(s\) \['speed'\]"),
         ({"emulate": True, **one(transport="can:socketcan:can0")}, "emulate: true needs"),
         (twice, "appears twice"),
+        (
+            {"robots": one()["robots"] + [{"name": "a", "transport": "can:virtual:x", "node": 2}]},
+            r"robots\[1\].name: 'a' appears twice; expected one name per robot",
+        ),
+        (one(transport="uart:pty"), r"robots\[0\].transport: uart:pty is an emulated robot's port; expected emulate"),
     ]
     for data, match in cases:
         with pytest.raises(RobotsFileError, match=match):

@@ -204,6 +204,23 @@ def test_bad_input_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path
     assert "expected MAJOR.MINOR.PATCH" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["replay", "-t", "can:virtual:x", "f.log", "--speed", "-1"], "expected a time scale >= 0"),
+        (["replay", "-t", "can:virtual:x", "f.log", "--speed", "nan"], "expected a time scale >= 0"),
+        (["info", "-t", "can:virtual:x", "--node", "0"], "expected a node number 1-15 (0 is the broadcast address)"),
+        (["drive", "-t", "can:virtual:x", "-n", "16"], "expected a node number 1-15"),
+        (["flash", "--can", "virtual:x", "fw.bin", "-n", "x"], "expected a node number 1-15"),
+    ],
+)
+def test_out_of_range_arguments_are_refused_before_anything_opens(argv, expected, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    assert expected in capsys.readouterr().err
+
+
 def test_monitor_shows_rates_and_errors(capsys: pytest.CaptureFixture[str]) -> None:
     import threading
 

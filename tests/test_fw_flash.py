@@ -23,8 +23,8 @@ from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
 from firmware_bridge.flash import FlashError, request_bootloader
 from firmware_bridge.flash.can import An3154Host, flash_can
 from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
-from firmware_bridge.image import FLASH_BASE, ImageError, build_image, load_image
-from firmware_bridge.protocol import Frame, choice, encode
+from firmware_bridge.image import DESCRIPTOR_OFFSET, FLASH_BASE, Descriptor, ImageError, build_image, load_image
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, encode
 from firmware_bridge.transport import Transport, open_transport
 
 IMAGE = build_image((2, 5, 7), size=3000)
@@ -187,6 +187,31 @@ def test_images_without_descriptor_or_of_another_protocol_are_refused(tmp_path: 
     with pytest.raises(ImageError, match="expected a .bin or .hex"):
         (tmp_path / "fw.elf").write_bytes(b"x")
         load_image(tmp_path / "fw.elf")
+
+
+def test_another_protocol_major_with_the_same_hash_is_refused_before_anything_is_sent() -> None:
+    image = bytearray(IMAGE)
+    desc = Descriptor(PROTO_MAJOR + 1, 0, (1, 0, 0), PROTOCOL_HASH).pack()
+    image[DESCRIPTOR_OFFSET : DESCRIPTOR_OFFSET + len(desc)] = desc
+    with pytest.raises(ImageError, match=rf"image speaks protocol {PROTO_MAJOR + 1}.0, this host major version"):
+        flash_can("can:virtual:unused", FLASH_BASE, bytes(image), 1)
+
+
+def test_an_image_off_the_flash_base_or_beyond_the_erase_commands_is_refused(tmp_path: Path) -> None:
+    lines = []  # no type-04 record: the image lands at 0x00000000
+    for off in range(0, len(IMAGE), 16):
+        chunk = IMAGE[off : off + 16]
+        rec = bytes([len(chunk)]) + off.to_bytes(2, "big") + b"\x00" + chunk
+        lines.append(":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper())
+    (tmp_path / "fw.hex").write_text("\n".join([*lines, ":00000001FF"]) + "\n")
+    address, data = load_image(tmp_path / "fw.hex")
+    with emulated_bus((1,)) as (url, emu):
+        with pytest.raises(ImageError, match=r"image starts at 0x00000000; expected 0x08000000, the start of flash"):
+            flash_can(url, address, data, 1)
+        with pytest.raises(ImageError, match=r"image of 263168 bytes; expected at most 262144"):
+            flash_can(url, FLASH_BASE, IMAGE + bytes(257 * 1024 - len(IMAGE)), 1)
+        mode = emu.devices[0].mode
+    assert mode == "app", "refused before ENTER_BOOTLOADER"
 
 
 def test_intel_hex_loads_like_the_bin(tmp_path: Path) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from firmware_bridge import protocol
@@ -56,6 +58,9 @@ def test_wheel_cmd_extremes_and_scale() -> None:
 def test_errors_name_what_was_wrong() -> None:
     with pytest.raises(ProtocolError, match="WHEEL_CMD"):
         encode("WHEEL_CMD", 1, WheelFL=100.0, WheelFR=0, WheelRL=0, WheelRR=0, Seq=0)
+    for bad in (math.inf, -math.inf, math.nan):
+        with pytest.raises(ProtocolError, match="WHEEL_CMD: cannot encode"):
+            encode("WHEEL_CMD", 1, WheelFL=bad, WheelFR=0, WheelRL=0, WheelRR=0, Seq=0)
     with pytest.raises(ProtocolError, match="unknown message 'NOPE'"):
         encode("NOPE", 1)
     with pytest.raises(ProtocolError, match="node 16"):

@@ -33,6 +33,20 @@ def test_unknown_interface_is_a_transport_error() -> None:
         open_transport("uart:/dev/does-not-exist")
 
 
+def test_uart_url_options_reach_the_port_and_unknown_ones_are_refused() -> None:
+    t = open_transport("uart:loop://?baudrate=230400&parity=E&stopbits=2")
+    try:
+        assert (t.port.baudrate, t.port.parity, t.port.stopbits) == (230400, "E", 2)
+    finally:
+        t.close()
+    with pytest.raises(TransportError, match=r"unexpected keyword arguments: \{'baud': 230400\}; expected options"):
+        open_transport("uart:loop://?baud=230400")
+    with pytest.raises(TransportError, match=r"Not a valid parity: 'X'"):
+        open_transport("uart:loop://?parity=X")
+    with pytest.raises(TransportError, match="expected no timeout option"):
+        open_transport("uart:loop://?timeout=1")
+
+
 def test_uart_loopback_counts_bad_frames_and_keeps_good_ones() -> None:
     t = open_transport("uart:loop://")
     good = encode("HEARTBEAT", 0, Counter=7, ProtoMajor=1)

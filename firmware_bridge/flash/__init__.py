@@ -5,8 +5,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from firmware_bridge.image import Descriptor, ImageError, read_descriptor
-from firmware_bridge.protocol import PROTOCOL_HASH, ProtocolError, decode, encode
+from firmware_bridge.image import FLASH_BASE, Descriptor, ImageError, read_descriptor
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, ProtocolError, decode, encode
 from firmware_bridge.protocol.params import BOOTLOADER_MAGIC
 from firmware_bridge.transport import Transport
 
@@ -26,13 +26,32 @@ class FlashResult:
     version: dict
 
 
+MAX_PAGES = 256  # the erase commands name a page by one byte
+
+
 def check_image(address: int, data: bytes) -> Descriptor:
-    """Refuse an image the host could not talk to after flashing (no descriptor, other protocol hash)."""
+    """Refuse, before anything is sent, an image that would not boot where it goes or fit the erase
+    commands, or that the host could not talk to after flashing (no descriptor, another protocol)."""
+    if address != FLASH_BASE:
+        raise ImageError(
+            f"image starts at 0x{address:08X}; expected 0x{FLASH_BASE:08X}, the start of flash, where the vector "
+            "table and the descriptor (offset 0x200) must sit (a .hex without its type-04 address record starts at 0)"
+        )
+    if len(data) > MAX_PAGES * PAGE_SIZE:
+        raise ImageError(
+            f"image of {len(data)} bytes; expected at most {MAX_PAGES * PAGE_SIZE} ({MAX_PAGES} pages of "
+            f"{PAGE_SIZE} bytes, the most the bootloader's erase command can name)"
+        )
     desc = read_descriptor(data)
     if desc is None:
         raise ImageError(
             f"image at 0x{address:08X} ({len(data)} bytes) has no valid CSMC descriptor at offset 0x200;"
             " expected firmware built for this protocol (see docs/protocol.md, Flashing)"
+        )
+    if desc.proto_major != PROTO_MAJOR:
+        raise ImageError(
+            f"image speaks protocol {desc.proto_major}.{desc.proto_minor}, this host major version {PROTO_MAJOR};"
+            " build the firmware for this protocol or update the host"
         )
     if desc.proto_hash != PROTOCOL_HASH:
         raise ImageError(
@@ -42,7 +61,7 @@ def check_image(address: int, data: bytes) -> Descriptor:
     return desc
 
 
-def pages_for(address: int, size: int, base: int = 0x08000000) -> tuple[int, ...]:
+def pages_for(address: int, size: int, base: int = FLASH_BASE) -> tuple[int, ...]:
     first = (address - base) // PAGE_SIZE
     last = (address - base + size - 1) // PAGE_SIZE
     return tuple(range(first, last + 1))

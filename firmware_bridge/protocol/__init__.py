@@ -89,7 +89,7 @@ def encode(name: str, node: int, **signals: Any) -> Frame:
     msg = message(name)
     try:
         data = msg.encode(signals, scaling=True, strict=True) if msg.signals else b""
-    except (cantools.database.EncodeError, KeyError, TypeError, ValueError) as exc:
+    except (cantools.database.EncodeError, KeyError, TypeError, ValueError, OverflowError) as exc:
         raise ProtocolError(f"{name}: cannot encode {signals}: {exc}") from None
     return Frame(frame_id(name, node), bytes(data))
 

@@ -24,12 +24,20 @@ class UartTransport(Transport):
         if port is not None:
             self.port = port
             return
-        try:
-            self.port = serial.serial_for_url(
-                url.channel, baudrate=int(url.options.get("baudrate", DEFAULT_BAUDRATE)), timeout=0
+        if "timeout" in url.options:
+            raise TransportError(
+                f"{url.text}: the transport sets the port's timeout itself; expected no timeout option"
             )
-        except (serial.SerialException, OSError, ValueError) as exc:
+        options = {"baudrate": DEFAULT_BAUDRATE, **url.options}
+        try:
+            self.port = serial.serial_for_url(url.channel, timeout=0, **options)
+        except (serial.SerialException, OSError) as exc:
             raise TransportError(f"{url.text}: cannot open serial port {url.channel!r}: {exc}") from exc
+        except ValueError as exc:  # pyserial's word for an option it does not know or a value it refuses
+            raise TransportError(
+                f"{url.text}: {exc}; expected options among pyserial's (baudrate, bytesize, parity, stopbits, "
+                "xonxoff, rtscts, dsrdtr, exclusive) with values it accepts"
+            ) from exc
 
     def send(self, frame: Frame) -> None:
         try:

@@ -63,7 +63,9 @@ def target(pytestconfig: pytest.Config) -> Iterator[Target]:
 def robot(target: Target) -> Iterator[BridgeRobot]:
     """A connected, armed robot at the odometry origin; stopped and disconnected afterwards."""
     link = HostLink(target.url)
-    r = BridgeRobot(f"node{target.node}", link, target.node, default_geometry(), Pose2D(), 20.0)
+    r = BridgeRobot(
+        f"node{target.node}", link, target.node, default_geometry(), Pose2D(), None
+    )  # the node's own MAX_WHEEL_SPEED
     try:
         r.connect()
         yield r
