@@ -8,14 +8,16 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from csmc.types import LeaderState, Pose2D, Twist2D
 
 SHAPES = ("triangle", "line", "column", "v", "polygon", "custom")
+MIN_SLOT_GAP = 1e-3  # m: slots closer than this are one place
 
 
 class FormationError(ValueError):
-    """A shape that cannot be built (unknown name, wrong follower count, bad radius)."""
+    """A shape that cannot be built (unknown name, wrong follower count, bad radius, coincident slots)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -24,6 +26,17 @@ class Shape:
 
     radius: np.ndarray
     angle: np.ndarray
+
+    def __post_init__(self) -> None:
+        """Refuse coincident slots: two robots cannot hold one place, and t_ij (Eq. 32) and the lattice divide by it."""
+        pairs = cKDTree(self.offsets).query_pairs(MIN_SLOT_GAP, output_type="ndarray")
+        if len(pairs):
+            i, j = min(pairs.tolist())
+            gap = float(np.hypot(*(self.offsets[i] - self.offsets[j])))
+            raise FormationError(
+                f"the slots of followers {i} and {j} are {gap * 1e3:.3f} mm apart; expected every follower its own "
+                f"place, at least {MIN_SLOT_GAP * 1e3:g} mm from the others"
+            )
 
     @property
     def n(self) -> int:

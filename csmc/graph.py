@@ -34,7 +34,10 @@ class Topology:
             raise TopologyError("adjacency: expected finite, non-negative weights")
         if np.any(np.diag(a) != 0):
             raise TopologyError("adjacency: expected a zero diagonal (a_ii = 0, no self-loops)")
-        b = np.broadcast_to(np.asarray(self.leader_links, dtype=float), (n,)).copy()
+        b = np.asarray(self.leader_links, dtype=float)
+        if b.shape not in ((), (n,)):
+            raise TopologyError(f"leader: expected one link weight or {n} values (one per follower), got {b.tolist()}")
+        b = np.broadcast_to(b, (n,)).copy()
         if not np.all(np.isfinite(b)) or np.any(b < 0):
             raise TopologyError("leader links: expected finite, non-negative weights")
         object.__setattr__(self, "adjacency", a)
@@ -126,6 +129,9 @@ def build_topology(
     if isinstance(spec, str):
         adjacency = named_adjacency(spec, n)
     else:
+        rows = [np.size(row) for row in spec]
+        if rows != [n] * n:
+            raise TopologyError(f"adjacency: expected a {n} x {n} matrix for {n} followers, got rows of {rows} entries")
         adjacency = np.asarray(spec, dtype=float)
         if adjacency.shape != (n, n):
             raise TopologyError(

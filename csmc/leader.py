@@ -22,7 +22,7 @@ from csmc.perception import (
     scaled_correction,
 )
 from csmc.planning import plan_for_scenario
-from csmc.scenario import Scenario
+from csmc.scenario import MIN_PATH_STEP, Scenario
 from csmc.types import LeaderState, Pose2D, RobotState, Twist2D, wrap_angle
 
 
@@ -45,7 +45,9 @@ class PathLeader:
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ValueError(f"leader path: expected at least two (x, y) points, got {path!r}")
         seg = np.diff(pts, axis=0)
-        keep = np.concatenate(([True], np.hypot(seg[:, 0], seg[:, 1]) > 1e-9))
+        keep = np.concatenate(([True], np.hypot(seg[:, 0], seg[:, 1]) > MIN_PATH_STEP))
+        if keep.sum() < 2:
+            raise ValueError(f"leader path: expected a point away from the start, got {path!r}")
         # plain floats: the follower below does scalar work at 50 Hz, where numpy scalars cost 10x
         self.path: list[tuple[float, float]] = [(float(x), float(y)) for x, y in pts[keep]]
         self._cum: list[float] = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts[keep], axis=0).T)))).tolist()

@@ -250,44 +250,52 @@ def write_run(out: Path, scenario: Scenario, log: RunLog, m: metrics_mod.Metrics
 
 
 def read_trajectory(path: str | Path) -> dict[str, np.ndarray]:
-    """Load a trajectory.csv back into (T, N, 3) poses, targets and commands."""
+    """Load a trajectory.csv back into (T, N, 3) poses, targets and commands; a lost pose stays NaN, as written."""
     path = Path(path)
     with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        missing = [c for c in COLUMNS[:9] if c not in (reader.fieldnames or [])]
+        reader = csv.reader(f)
+        header = next(reader, [])
+        missing = [c for c in COLUMNS[:9] if c not in header]
         if missing:
             raise ValueError(
                 f"{path}: expected trajectory columns {', '.join(COLUMNS[:9])}; missing {', '.join(missing)}"
             )
-        rows = list(reader)
+        groups = [COLUMNS[2:5], COLUMNS[5:8], *([COLUMNS[9:12]] if set(COLUMNS[9:12]) <= set(header) else [])]
+        names = ("poses", "targets", "commands")[: len(groups)]
+        cols = [header.index(c) for g in groups for c in g]
+        it, ir = header.index("t"), header.index("robot")
+        rows: dict[tuple[float, int], tuple[int, list[float]]] = {}
+        for r in reader:
+            if not r:
+                continue
+            line = reader.line_num
+            if len(r) != len(header):
+                raise ValueError(f"{path}:{line}: expected {len(header)} fields, as the header has; got {len(r)}")
+            try:
+                key, values = (float(r[it]), int(r[ir])), [float(r[c]) for c in cols]
+            except ValueError as exc:
+                raise ValueError(f"{path}:{line}: expected numbers and an integer robot index ({exc})") from None
+            if not math.isfinite(key[0]):
+                raise ValueError(f"{path}:{line}: expected a finite time t, got {r[it]}")
+            if key in rows:
+                raise ValueError(
+                    f"{path}:{line}: expected one row per (t, robot); t={r[it]}, robot {key[1]} is on line "
+                    f"{rows[key][0]} too"
+                )
+            rows[key] = (line, values)
     if not rows:
         raise ValueError(f"{path}: expected at least one data row")
-    try:
-        robots = sorted({int(r["robot"]) for r in rows})
-        times = sorted({float(r["t"]) for r in rows})
-    except ValueError as exc:
-        raise ValueError(f"{path}: expected numeric t and robot columns ({exc})") from None
-    ti = {t: k for k, t in enumerate(times)}
-    ri = {r: k for k, r in enumerate(robots)}
-    shape = (len(times), len(robots), 3)
-    out = {"poses": np.full(shape, np.nan), "targets": np.full(shape, np.nan)}
-    has_cmd = all(c in rows[0] for c in ("vx_cmd", "vy_cmd", "omega_cmd"))
-    if has_cmd:
-        out["commands"] = np.full(shape, np.nan)
-    for line, r in enumerate(rows, start=2):
-        k, i = ti[float(r["t"])], ri[int(r["robot"])]
-        try:
-            out["poses"][k, i] = (float(r["x"]), float(r["y"]), float(r["theta"]))
-            out["targets"][k, i] = (float(r["x_d"]), float(r["y_d"]), float(r["theta_d"]))
-            if has_cmd:
-                out["commands"][k, i] = (
-                    float(r["vx_cmd"]),
-                    float(r["vy_cmd"]),
-                    float(r["omega_cmd"]),
-                )
-        except ValueError as exc:
-            raise ValueError(f"{path}:{line}: expected numbers in the pose columns ({exc})") from None
-    if np.isnan(out["poses"]).any():
-        raise ValueError(f"{path}: expected one row per robot per tick; some (t, robot) rows are missing")
-    out["t"] = np.asarray(times)
-    return out
+    times, robots = sorted({t for t, _ in rows}), sorted({i for _, i in rows})
+    ti, ri = {t: k for k, t in enumerate(times)}, {i: k for k, i in enumerate(robots)}
+    data = np.full((len(times), len(robots), len(names), 3), np.nan)
+    filled = np.zeros((len(times), len(robots)), dtype=bool)
+    for (t, i), (_, values) in rows.items():
+        data[ti[t], ri[i]] = np.reshape(values, (-1, 3))
+        filled[ti[t], ri[i]] = True
+    if not filled.all():
+        k, i = np.argwhere(~filled)[0]
+        raise ValueError(
+            f"{path}: expected one row per robot per tick; {int((~filled).sum())} (t, robot) row(s) missing, "
+            f"the first at t={times[k]:g}, robot {robots[i]}"
+        )
+    return {"t": np.asarray(times), **{name: data[:, :, g] for g, name in enumerate(names)}}

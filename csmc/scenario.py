@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import fields
 from importlib import resources
 from pathlib import Path
@@ -13,9 +14,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from csmc.controllers import CONTROLLERS
-from csmc.formation import SHAPES, Formation, FormationError, make_shape
+from csmc.formation import SHAPES, Formation, FormationError, Shape, make_shape
 from csmc.graph import Topology, TopologyError, build_topology
-from csmc.types import LeaderState, LidarSpec, Pose2D, Twist2D
+from csmc.types import LeaderState, LidarSpec, Pose2D, Twist2D, wrap_angle
 
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -96,11 +97,34 @@ class Slot(_Strict):
     angle_deg: Finite
 
 
+NAMED_SHAPE_DEFAULTS = {"radius": 0.6, "count": 3}
+
+
 class ShapeSpec(_Strict):
+    """A named shape of `count` followers at `radius`, or the custom slots `followers` (radius and count then null)."""
+
     shape: str = "triangle"
-    radius: Positive = 0.6
-    count: Annotated[int, Field(ge=1)] = 3
+    radius: Positive | None = None
+    count: Annotated[int, Field(ge=1)] | None = None
     followers: list[Slot] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _custom(cls, data: Any) -> Any:
+        """Slots make the shape custom and give the radii and the count, so other values of those keys would be lost."""
+        if not isinstance(data, dict):
+            return data
+        if data.get("followers") is None:
+            return {**data, **{k: v for k, v in NAMED_SHAPE_DEFAULTS.items() if data.get(k) is None}}
+        given = [k for k in NAMED_SHAPE_DEFAULTS if data.get(k) is not None]
+        if given:
+            raise ValueError(
+                f"expected no {' or '.join(given)} with followers (each slot has its radius, the slots are the "
+                f"count), got {', '.join(f'{k}: {data[k]!r}' for k in given)}"
+            )
+        if data.get("shape", "custom") != "custom":
+            raise ValueError(f"expected shape: custom or no shape with followers, got shape: {data['shape']!r}")
+        return {**data, "shape": "custom"}
 
     @field_validator("shape")
     @classmethod
@@ -109,10 +133,19 @@ class ShapeSpec(_Strict):
             raise ValueError(f"expected one of {', '.join(SHAPES)}, got {s!r}")
         return s
 
-    def build(self):
-        slots = [(f.radius, math.radians(f.angle_deg)) for f in self.followers or ()]
-        n = len(slots) if slots else self.count
-        return make_shape(self.shape, n, self.radius, slots)
+    @model_validator(mode="after")
+    def _buildable(self) -> ShapeSpec:
+        """Build the shape here, so a bad one is an error at its own key (formation or formation.switch.to)."""
+        try:
+            self.build()
+        except FormationError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    def build(self) -> Shape:
+        if self.followers is None:
+            return make_shape(self.shape, self.count, self.radius)
+        return make_shape("custom", followers=[(f.radius, math.radians(f.angle_deg)) for f in self.followers])
 
 
 class SwitchSpec(_Strict):
@@ -130,6 +163,9 @@ class TopologySpec(_Strict):
     leader: list[NonNegative] | NonNegative = 1.0
 
 
+MIN_PATH_STEP = 1e-9  # m: csmc.leader.PathLeader drops path segments this short
+
+
 class LeaderSpec(_Strict):
     start: tuple[Finite, Finite, Finite] = (0.0, 0.0, 0.0)  # x, y (m), yaw (degrees)
     goal: Point | None = None
@@ -143,6 +179,12 @@ class LeaderSpec(_Strict):
     def _path(self) -> LeaderSpec:
         if self.goal is None and not self.waypoints:
             raise ValueError("expected leader.goal or leader.waypoints")
+        ahead = self.waypoints or [self.goal]
+        if all(math.dist(self.start[:2], p) <= MIN_PATH_STEP for p in ahead):
+            raise ValueError(
+                f"expected a goal or waypoints away from the start, got {[list(p) for p in ahead]} "
+                f"at the start {list(self.start[:2])}"
+            )
         return self
 
 
@@ -205,6 +247,9 @@ class StartSpec(_Strict):
 MAX_TICKS = 10**9  # control ticks of one run (231 days at 50 Hz); its log keeps every tick in memory, ~1 kB each
 
 
+RUN_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
 class Scenario(_Strict):
     name: str
     description: str = ""
@@ -224,6 +269,16 @@ class Scenario(_Strict):
     obstacle_aware: bool = True  # false: no adaptive scaling and no APF (s = s_max), for ablations
     seed: Annotated[int, Field(ge=0)] = 0
 
+    @field_validator("name")
+    @classmethod
+    def _run_name(cls, name: str) -> str:
+        """The name becomes the run directory runs/<name>-..., so it must stay one path component inside runs/."""
+        if not RUN_NAME.fullmatch(name) or ".." in name:
+            raise ValueError(
+                f"expected a run directory name of letters, digits, '-', '_' and '.' (no '..'), got {name!r}"
+            )
+        return name
+
     @model_validator(mode="after")
     def _geometry(self) -> Scenario:
         ticks = self.duration * self.rates.control
@@ -237,6 +292,11 @@ class Scenario(_Strict):
             formation = self.build_formation()
         except FormationError as exc:
             raise ValueError(f"formation: {exc}") from None
+        if self.obstacle_aware and not formation.nominal_radius > 0:  # scans come even without a map (PyBullet)
+            raise ValueError(
+                "formation: expected a slot away from the leader (nominal radius R > 0, which the adaptive scaling "
+                "of Eq. 28 divides by), or obstacle_aware: false; got every slot at the leader"
+            )
         try:
             self.build_topology(formation.n)
         except TopologyError as exc:
@@ -288,7 +348,7 @@ class Scenario(_Strict):
     @property
     def leader_start(self) -> Pose2D:
         x, y, yaw = self.leader.start
-        return Pose2D(x, y, math.radians(yaw))
+        return Pose2D(x, y, wrap_angle(math.radians(yaw)))
 
     def given_path(self) -> list[tuple[float, float]]:
         """The leader's polyline: the start, then the waypoints or, without them, the goal."""

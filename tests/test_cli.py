@@ -129,3 +129,56 @@ def test_an_out_path_that_cannot_be_a_directory_is_refused_before_the_run(tmp_pa
     assert main(["run", "open-field", "--backend", "kinematic", "--out", str(taken), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert f"run directory {taken}: File exists; expected a directory that can be created and written" in err
+
+
+HEADER = "t,robot,x,y,theta,x_d,y_d,theta_d,scale\n"
+
+
+@pytest.mark.parametrize(
+    ("rows", "expect"),
+    [
+        ("0.0,1,1,0\n", "t.csv:2: expected 9 fields, as the header has; got 4"),
+        ("0,0,1,0,0,0,0,0,1,7\n", "t.csv:2: expected 9 fields, as the header has; got 10"),
+        ("0,0,1,0,0,0,0,0,1\nnan,1,1,0,0,0,0,0,1\n", "t.csv:3: expected a finite time t, got nan"),
+        ("0,0,1,0,0,0,0,0,1\n0,x,1,0,0,0,0,0,1\n", "t.csv:3: expected numbers and an integer robot index"),
+        (
+            "0,0,1,0,0,0,0,0,1\n0.000000,0,2,0,0,0,0,0,1\n",
+            "t.csv:3: expected one row per (t, robot); t=0.000000, robot 0 is on line 2 too",
+        ),
+        (
+            "0,0,1,0,0,0,0,0,1\n0,1,2,0,0,0,0,0,1\n0.02,0,1,0,0,0,0,0,1\n",
+            "1 (t, robot) row(s) missing, the first at t=0.02, robot 1",
+        ),
+    ],
+)
+def test_metrics_refuses_a_malformed_trajectory_naming_the_line(tmp_path, capsys, rows, expect):
+    bad = tmp_path / "t.csv"
+    bad.write_text(HEADER + rows)
+    assert main(["metrics", str(bad)]) == 2
+    assert expect in capsys.readouterr().err
+
+
+def test_metrics_of_a_lost_pose_are_null(tmp_path, capsys):
+    lost = tmp_path / "t.csv"
+    lost.write_text(HEADER + "0,0,1,0,0,1,0,0,1\n0,1,nan,nan,nan,0,1,0,1\n")
+    assert main(["metrics", str(lost)]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["rmse_dist"] is None and m["collisions"] == 0
+
+
+@pytest.mark.parametrize(
+    ("text", "expect"),
+    [
+        (
+            "name: w\nleader: {start: [1, 2, 0], goal: [1, 2]}\n",
+            "leader: expected a goal or waypoints away from the start",
+        ),
+        ("name: ../x\nleader: {goal: [1, 0]}\n", "name: expected a run directory name of letters, digits"),
+    ],
+)
+def test_run_refuses_a_scenario_before_writing_anything(tmp_path, capsys, monkeypatch, text, expect):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "w.yaml").write_text(text)
+    assert main(["run", "w.yaml", "--backend", "kinematic", "--duration", "0.1", "--quiet"]) == 2
+    assert expect in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.yaml"]

@@ -86,3 +86,17 @@ def test_bad_shapes():
         make_shape("line", 3, -1.0)
     with pytest.raises(FormationError, match="expected 3 followers in the target"):
         Formation(make_shape("triangle"), make_shape("line", 4))
+
+
+@pytest.mark.parametrize(
+    ("slots", "pair"),
+    [
+        ([(1.0, 0.0), (1.0, 2.0), (1.0, 0.0)], "0 and 2"),
+        ([(0.5, 0.0), (1.0, math.pi), (1.0, -math.pi)], "1 and 2"),  # one place, angles a turn apart
+        ([(0.0, 0.0), (0.0, 1.0)], "0 and 1"),  # both at the leader
+        ([(1.0, 0.0), (1.0, 0.0005)], "0 and 1"),  # 0.5 mm apart
+    ],
+)
+def test_coincident_slots_are_refused(slots, pair):
+    with pytest.raises(FormationError, match=f"the slots of followers {pair} are .* mm apart; expected every follower"):
+        make_shape("custom", followers=slots)

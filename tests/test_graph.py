@@ -51,11 +51,18 @@ def test_spanning_tree_through_neighbours_is_accepted():
         ([[0, 1], [1, 0], [0, 0]], "3 x 3|2 x 2"),
         ([[1, 0], [0, 0]], "zero diagonal"),
         ([[0, -1], [1, 0]], "non-negative"),
+        ([[0, 1], [1]], r"expected a 2 x 2 matrix for 2 followers, got rows of \[2, 1\] entries"),
     ],
 )
 def test_malformed_adjacency(adjacency, message):
     with pytest.raises(TopologyError, match=message):
         build_topology(adjacency, 2)
+
+
+@pytest.mark.parametrize("links", [[1, 0], [1, 1, 1, 1], [[1, 1, 1]]])
+def test_leader_links_of_the_wrong_length_are_refused(links):
+    with pytest.raises(TopologyError, match=r"leader: expected one link weight or 3 values \(one per follower\)"):
+        build_topology("complete", 3, leader_links=links)
 
 
 def test_unknown_name():

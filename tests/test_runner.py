@@ -1,12 +1,13 @@
 """The runner: formation switching, comm impairments and odometry feedback in closed loop."""
 
+import csv
 import gc
 
 import numpy as np
 import pytest
 
 from csmc.formation import make_shape
-from csmc.runner import LOOP_GC_THRESHOLD, _controller_state, run
+from csmc.runner import LOOP_GC_THRESHOLD, _controller_state, read_trajectory, run
 from csmc.types import Pose2D, RobotState, Twist2D
 from tests.conftest import make_scenario
 
@@ -144,3 +145,14 @@ def test_a_robot_that_loses_its_pose_mid_run_faults_alone_and_the_run_writes_str
     assert faults[:, 1].sum() > 0 and faults[:, [0, 2]].sum() == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(c))
     assert metrics["rmse_dist"] is None and metrics["collisions"] == 0
+    back = read_trajectory(tmp_path / "trajectory.csv")  # what `csmc metrics` reads: the run's own file
+    lost_rows = np.isnan(back["poses"]).any(axis=2)
+    assert lost_rows[:, 1].any() and not lost_rows[:, [0, 2]].any() and not lost_rows[back["t"] < 1.0].any()
+    np.testing.assert_allclose(back["poses"][:50], result.log.arrays()["poses"][:50], atol=1e-6)
+
+
+def test_the_leader_start_yaw_is_written_wrapped(tmp_path):
+    scenario = make_scenario(leader={"start": [0, 0, 270], "waypoints": [[0, -5]]}, duration=0.02)
+    run(scenario, "kinematic", tmp_path)
+    with (tmp_path / "trajectory.csv").open() as f:
+        assert {r["theta_d"] for r in csv.DictReader(f)} == {"-1.570796"}

@@ -1,11 +1,17 @@
 """Scenario files: the schema of DESIGN.md, and errors that name the file, the key and the expectation."""
 
+import json
+import math
+
+import numpy as np
 import pytest
 import yaml
 
 from csmc.scenario import ScenarioError, builtin_scenarios, load_scenario, parse_scenario
 
 BASE = {"name": "t", "leader": {"start": [0, 0, 0], "goal": [5, 0]}}
+ROOM = {"bounds": [[-2, -2], [6, 2]]}
+SLOTS = [{"radius": 1, "angle_deg": 0}, {"radius": 1, "angle_deg": 120}, {"radius": 1, "angle_deg": 240}]
 
 
 def _write(tmp_path, data):
@@ -83,6 +89,55 @@ seed: 0
             {"comm": {"drop_prob": [[0, 0.1, 0], [0.1, 0], [0, 0, 0]]}},
             r"comm.drop_prob: .*got 3 row\(s\) of \[3, 2, 3\]",
         ),
+        (
+            {"formation": {"shape": "polygon", "count": 4, "followers": SLOTS[:2]}},
+            r"formation: expected no count with followers .*got count: 4",
+        ),
+        (
+            {"formation": {"shape": "polygon", "followers": SLOTS}},
+            r"formation: expected shape: custom or no shape with followers, got shape: 'polygon'",
+        ),
+        ({"formation": {"radius": 2, "followers": SLOTS}}, r"formation: expected no radius with followers"),
+        (
+            {"formation": {"followers": [SLOTS[0], SLOTS[1], {"radius": 1, "angle_deg": 360}]}},
+            r"formation: the slots of followers 0 and 2 are 0.000 mm apart; expected every follower its own place",
+        ),
+        (
+            {"formation": {"switch": {"to": {"followers": [SLOTS[0], SLOTS[1], SLOTS[1]]}, "at": 5}}},
+            r"formation.switch.to: the slots of followers 1 and 2 are 0.000 mm apart",
+        ),
+        (
+            {"formation": {"shape": "line", "count": 1}, "map": ROOM},
+            r"formation: expected a slot away from the leader \(nominal radius R > 0.*or obstacle_aware: false",
+        ),
+        (
+            {"formation": {"followers": [{"radius": 0, "angle_deg": 90}]}, "map": ROOM},
+            r"formation: expected a slot away from the leader",
+        ),
+        (
+            {"formation": {"followers": [{"radius": 0, "angle_deg": 90}]}},
+            r"formation: expected a slot away from the leader",
+        ),
+        (
+            {"leader": {"start": [1, 2, 0], "goal": [1, 2]}},
+            r"leader: expected a goal or waypoints away from the start, got \[\[1.0, 2.0\]\] at the start",
+        ),
+        (
+            {"leader": {"start": [1, 2, 0], "waypoints": [[1, 2], [1, 2]]}},
+            r"leader: expected a goal or waypoints away from the start",
+        ),
+        (
+            {"topology": {"adjacency": "complete", "leader": [1, 0]}},
+            r"topology: leader: expected one link weight or 3 values \(one per follower\), got \[1.0, 0.0\]",
+        ),
+        (
+            {"topology": [[0, 1, 1], [1, 0], [1, 1, 0]]},
+            r"topology: adjacency: expected a 3 x 3 matrix for 3 followers, got rows of \[3, 2, 3\] entries",
+        ),
+        ({"name": "../../x"}, r"name: expected a run directory name of letters, digits.*got '../../x'"),
+        ({"name": "runs/x"}, r"name: expected a run directory name"),
+        ({"name": ".."}, r"name: expected a run directory name"),
+        ({"name": ""}, r"name: expected a run directory name"),
     ],
 )
 def test_errors_name_file_key_and_expectation(tmp_path, patch, expect):
@@ -111,6 +166,29 @@ def test_overrides_and_degrees():
     assert (s.controller, s.seed, s.duration) == ("smc", 7, 3.0)
     s = parse_scenario({**BASE, "leader": {"start": [1, 2, 90], "goal": [5, 0]}})
     assert s.leader_start.theta == pytest.approx(1.5707963267948966)
+
+
+@pytest.mark.parametrize(("yaw", "theta"), [(270, -math.pi / 2), (-180, math.pi), (540, math.pi), (450, math.pi / 2)])
+def test_the_leader_start_yaw_is_wrapped_to_minus_pi_pi(yaw, theta):
+    s = parse_scenario({**BASE, "leader": {"start": [0, 0, yaw], "goal": [5, 0]}})
+    assert s.leader_start.theta == pytest.approx(theta)
+    assert all(p.theta == pytest.approx(theta) for p in s.follower_starts())
+
+
+def test_followers_alone_make_a_custom_formation_of_those_slots():
+    s = parse_scenario({**BASE, "formation": {"followers": SLOTS}})
+    assert s.formation.shape == "custom"
+    np.testing.assert_allclose(s.build_formation().shape.radius, [1, 1, 1])
+    np.testing.assert_allclose(s.build_formation().shape.angle, np.radians([0, 120, 240]))
+    again = parse_scenario(json.loads(s.model_dump_json(by_alias=True)))  # scenario.json loads back
+    assert again.formation == s.formation and (s.formation.radius, s.formation.count) == (None, None)
+
+
+def test_a_single_slot_at_the_leader_is_refused_where_scaling_divides_by_r():
+    one = {**BASE, "formation": {"shape": "line", "count": 1}}
+    with pytest.raises(ScenarioError, match="expected a slot away from the leader"):
+        parse_scenario({**one, "map": ROOM})
+    assert parse_scenario({**one, "map": ROOM, "obstacle_aware": False}).build_formation().nominal_radius == 0
 
 
 def test_start_poses_seeded():

@@ -19,6 +19,7 @@ SCENARIO = parse_scenario(
         "name": "flat",
         "leader": {"waypoints": [[1, 0]]},
         "formation": {"shape": "custom", "followers": [{"radius": 0, "angle_deg": 0}]},
+        "obstacle_aware": False,  # one robot on its own: no formation to scale
     }
 )
 DT = 0.02

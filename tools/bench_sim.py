@@ -268,6 +268,7 @@ def _fidelity(iterations: int) -> float:
             "name": "flat",
             "leader": {"waypoints": [[1, 0]]},
             "formation": {"shape": "custom", "followers": [{"radius": 0, "angle_deg": 0}]},
+            "obstacle_aware": False,  # one robot on its own: no formation to scale
         }
     )
     worst = 0.0

@@ -19,9 +19,9 @@ ZERO3: Vec3 = (0.0, 0.0, 0.0)
 class NeighbourMessage:
     """What a follower broadcasts each tick; the comm layer delivers it to its neighbours.
 
-    e_f (Eq. 7), omega_f and v'_d (Eq. 9) feed CSMC's consensus terms, u is the command the
-    sender applied last tick (Eq. 14-16 use it), and pose, world velocity and desired position
-    feed flocking. `valid` is False when the sender's own inputs were bad this tick.
+    e_f (Eq. 7), omega_f and v'_d (Eq. 9) feed CSMC's consensus terms, u is the sender's controller
+    output of last tick, before the runner's APF push (Eq. 14-16 use it), and pose, world velocity
+    and desired position feed flocking. `valid` is False when the sender's own inputs were bad this tick.
     """
 
     sender: int

@@ -71,7 +71,7 @@ class CSMC(FollowerController):
         return (ex, ey, eth)
 
     def _neighbour_sum(self, peers: Mapping[int, NeighbourMessage]) -> Vec3:
-        """sum_j a_ij (g_j - u_j) of Eq. 14-16, with u_j the neighbour's last applied command."""
+        """sum_j a_ij (g_j - u_j) of Eq. 14-16, with u_j the neighbour's last controller output."""
         c = self.gains.c
         sx = sy = sw = 0.0
         for j, m in peers.items():
