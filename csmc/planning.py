@@ -15,6 +15,7 @@ from csmc.worldmap import WorldMap
 
 Point = tuple[float, float]
 
+MAX_CELLS = 1_200_000  # grid cells; planning peaks at ~600 bytes a cell (measured): 50 m x 50 m at 5 cm is 1.0 M
 # 8-connected moves (row, col).
 MOVES = ((0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
 
@@ -75,8 +76,15 @@ def occupancy_grid(spec: MapSpec, inflation: float, resolution: float = 0.05) ->
     if not (math.isfinite(inflation) and inflation >= 0):
         raise PlanningError(f"planning: expected an inflation radius >= 0 m, got {inflation!r}")
     (x0, y0), (x1, y1) = spec.bounds
-    nx = int(math.floor((x1 - x0) / resolution + 1e-9)) + 1
-    ny = int(math.floor((y1 - y0) / resolution + 1e-9)) + 1
+    # cells up to the first centre at or past the far bound, so every point within the bounds has its cell
+    nx = int(math.ceil((x1 - x0) / resolution - 1e-9)) + 1
+    ny = int(math.ceil((y1 - y0) / resolution - 1e-9)) + 1
+    if nx * ny > MAX_CELLS:
+        raise PlanningError(
+            f"planning: map.bounds {[list(b) for b in spec.bounds]} at {resolution:g} m cells is {nx * ny:,} cells; "
+            f"expected at most {MAX_CELLS:,} (planning takes about 600 bytes a cell): give "
+            "leader.waypoints instead of planning, or smaller bounds"
+        )
     gx, gy = np.meshgrid(x0 + resolution * np.arange(nx), y0 + resolution * np.arange(ny))
     clearance = WorldMap(spec).distance(np.stack((gx, gy), axis=-1))
     return OccupancyGrid((x0, y0), resolution, clearance, inflation)
@@ -190,7 +198,7 @@ def _is_clear(grid: OccupancyGrid, pts: np.ndarray) -> bool:
 def spline(grid: OccupancyGrid, path: np.ndarray, spacing: float, tolerance: float = 0.2) -> np.ndarray:
     """A cubic smoothing B-spline within ~`tolerance` m of the polyline, sampled every `spacing` m.
 
-    The tolerance halves until the spline stays in free space; after four tries the polyline is kept.
+    The tolerance halves until the spline stays in free space; after five tries the polyline is kept.
     """
     if len(path) < 3:
         return path

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,6 +13,20 @@ import numpy as np
 from csmc.types import LaserScan, Pose2D
 
 FILE = "scans.npz"
+# what save() writes, by dimension: T frames, n robots, B beams, F fused bins, C cloud points
+SHAPES = {
+    "stamp": ("T",),
+    "scale": ("T",),
+    "leader": ("T", "3"),
+    "poses": ("T", "n", "3"),
+    "ranges": ("T", "n", "B"),
+    "scan_meta": ("T", "n", "4"),
+    "fused": ("T", "F"),
+    "fused_meta": ("4",),
+    "cloud": ("C", "2"),
+    "cloud_index": ("T+1",),
+    "sensor_offset": ("3",),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,9 +71,20 @@ class ScanRecorder:
                     ranges[k, i, : len(s.ranges)] = s.ranges
                     meta[k, i] = (s.angle_min, s.angle_increment, s.range_min, s.range_max)
         fused = f0.fused
-        path = out_dir / FILE
+        path = Path(out_dir) / FILE
+        part = path.with_name(f"{FILE}.{os.getpid()}.part")  # renamed into place whole: never a torn file
+        try:
+            with part.open("wb") as out:
+                self._write(out, fused, ranges, meta)
+            os.replace(part, path)
+        except BaseException:
+            part.unlink(missing_ok=True)
+            raise
+        return path
+
+    def _write(self, out, fused: LaserScan, ranges: np.ndarray, meta: np.ndarray) -> None:
         np.savez_compressed(
-            path,
+            out,
             stamp=np.array([fr.stamp for fr in self.frames]),
             scale=np.array([fr.scale for fr in self.frames]),
             leader=np.array([fr.leader.as_tuple() for fr in self.frames]),
@@ -70,7 +97,6 @@ class ScanRecorder:
             cloud_index=np.cumsum([0] + [len(fr.cloud) for fr in self.frames]),
             sensor_offset=np.array(self.sensor_offset.as_tuple()),
         )
-        return path
 
 
 def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
@@ -80,8 +106,14 @@ def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
         raise FileNotFoundError(
             f"{path}: no recorded scans; expected a run directory written by `csmc run` with a backend that has LiDAR"
         )
-    with np.load(path) as npz:
-        d = {k: npz[k] for k in npz.files}  # an NpzFile decompresses on every access
+    try:
+        with np.load(path) as npz:
+            d = {k: npz[k] for k in npz.files}  # an NpzFile decompresses on every access
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        raise ValueError(
+            f"{path}: not a readable scans file ({exc}); expected the .npz that `csmc run` writes"
+        ) from None
+    _check_arrays(path, d)
     fa, fi, fmin, fmax = d["fused_meta"].tolist()
     frames = []
     for k, stamp in enumerate(d["stamp"].tolist()):
@@ -105,3 +137,23 @@ def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
             )
         )
     return frames, Pose2D(*d["sensor_offset"].tolist())
+
+
+def _check_arrays(path: Path, d: dict[str, np.ndarray]) -> None:
+    """Every array load_frames reads, in the shape save() writes: T frames of n robots with B beams."""
+    missing = [k for k in SHAPES if k not in d]
+    if missing:
+        raise ValueError(f"{path}: missing {', '.join(missing)}; expected the arrays {', '.join(SHAPES)}")
+    sizes = {"2": 2, "3": 3, "4": 4}
+    for key, dims in SHAPES.items():
+        shape = d[key].shape
+        if "T" in sizes:
+            sizes["T+1"] = sizes["T"] + 1
+        if len(shape) != len(dims) or any(sizes.setdefault(dim, n) != n for dim, n in zip(dims, shape, strict=False)):
+            known = {k: v for k, v in sizes.items() if not k[0].isdigit()}
+            raise ValueError(f"{path}: {key} has shape {shape}; expected ({', '.join(dims)}) with {known}")
+    index = d["cloud_index"]
+    if index[0] != 0 or index[-1] != len(d["cloud"]) or np.any(np.diff(index) < 0):
+        raise ValueError(
+            f"{path}: cloud_index: expected offsets rising from 0 to {len(d['cloud'])}, the cloud's length"
+        )

@@ -70,6 +70,33 @@ def test_ply_holds_the_fused_cloud_in_the_leader_frame(run_dir, tmp_path):
     assert np.all(np.abs(lateral - 0.85) < 0.05)  # both walls' faces, 0.85 m either side of the leader
 
 
+def test_a_frame_with_no_fused_points_is_written_as_an_empty_ply_open3d_reads(tmp_path):
+    out = tmp_path / "open"
+    far = {"bounds": [[-2, -30], [22, 30]], "walls": [{"from": [-1, 25], "to": [21, 25]}]}  # beyond the 8 m range
+    run(make_scenario(map=far, duration=1, start={}), "kinematic", out)
+    ply = tmp_path / "empty.ply"
+    said = insp.inspect(out, None, None, ply, False)
+    assert "0 fused points" in said[0] and "0 points: nothing but the robots within range" in said[1]
+    cloud = o3d.io.read_point_cloud(str(ply))
+    assert len(cloud.points) == 0 and ply.read_text().startswith("ply\n")
+
+
+def test_a_torn_or_foreign_scans_file_is_a_clear_error(run_dir, tmp_path, capsys):
+    good = (run_dir / "scans.npz").read_bytes()
+    (tmp_path / "scans.npz").write_bytes(good[: len(good) // 2])  # a run killed while saving, before the rename
+    assert main(["inspect-scan", str(tmp_path), "--ply", str(tmp_path / "x.ply")]) == 2
+    assert "not a readable scans file" in capsys.readouterr().err
+    with np.load(run_dir / "scans.npz") as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    np.savez(tmp_path / "scans.npz", **{k: v for k, v in arrays.items() if k != "scan_meta"})
+    assert main(["inspect-scan", str(tmp_path), "--ply", str(tmp_path / "x.ply")]) == 2
+    assert "missing scan_meta; expected the arrays" in capsys.readouterr().err
+    np.savez(tmp_path / "scans.npz", **{**arrays, "poses": arrays["poses"][:, :1]})
+    assert main(["inspect-scan", str(tmp_path), "--ply", str(tmp_path / "x.ply")]) == 2
+    assert "ranges has shape" in capsys.readouterr().err
+    assert not list(run_dir.glob("*.part")), "save() leaves no partial file behind"
+
+
 def test_default_frame_is_the_tightest_and_errors_are_clear(run_dir, tmp_path, capsys):
     frames, _ = load_frames(run_dir)
     assert insp.pick_frame(frames, None).scale == min(f.scale for f in frames)

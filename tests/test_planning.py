@@ -103,6 +103,21 @@ def test_blocked_endpoints_are_refused_with_the_reason():
         plan_path(box, (0.0, 0.0), (30.0, 0.0), INFLATION)
 
 
+@pytest.mark.parametrize("far", [1.03, 1.04])
+def test_every_point_within_the_bounds_has_its_cell(far):
+    """Bounds that are no whole number of cells: the last partial cell is on the grid, not outside it."""
+    bounds = MapSpec(bounds=[[0, 0], [1.04, 1]])
+    assert plan_path(bounds, (0.1, 0.5), (far, 0.5), 0.0) == [(0.1, 0.5), (far, 0.5)]
+    rows, cols = occupancy_grid(bounds, 0.0).shape
+    assert (rows, cols) == (21, 22)
+
+
+def test_a_map_too_large_to_plan_on_is_refused_before_allocating():
+    huge = MapSpec(bounds=[[0, 0], [2000, 2000]])
+    with pytest.raises(PlanningError, match=r"is 1,600,080,001 cells; expected at most 1,200,000 .* leader.waypoints"):
+        plan_path(huge, (1.0, 1.0), (9.0, 9.0), INFLATION)
+
+
 def scenario(**kw):
     base = {
         "name": "plan",

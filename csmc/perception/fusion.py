@@ -52,6 +52,11 @@ class FusionConfig:
         lo, hi = self.height_band
         if not lo <= hi:
             raise ValueError(f"FusionConfig.height_band: expected (z_min, z_max) with z_min <= z_max, got {lo, hi}")
+        if not lo <= self.sensor_height <= hi:  # else the crop drops every planar return: fusion would be blind
+            raise ValueError(
+                f"FusionConfig.sensor_height: expected a height within height_band {lo, hi}, where the planar scans "
+                f"are kept, got {self.sensor_height!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -136,9 +141,6 @@ def filter_cloud(clouds: Sequence[np.ndarray], config: FusionConfig) -> np.ndarr
     grid then run on the one merged cloud.
     """
     pts = np.concatenate([np.asarray(c, dtype=float).reshape(-1, 2) for c in clouds]) if clouds else np.empty((0, 2))
-    lo, hi = config.height_band
-    if not lo <= config.sensor_height <= hi:
-        return np.empty((0, 2))
     pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= config.max_range]
     sor = config.outlier_neighbors > 0 and len(pts) > config.outlier_neighbors
     if not sor and config.voxel_size is None:

@@ -147,8 +147,16 @@ def render_matplotlib(sc: SceneCloud, png: Path) -> None:
     plt.close(fig)
 
 
+EMPTY_PLY = (
+    "ply\nformat ascii 1.0\nelement vertex 0\nproperty double x\nproperty double y\nproperty double z\nend_header\n"
+)
+
+
 def write_ply(sc: SceneCloud, ply: Path) -> None:
-    if not o3d.io.write_point_cloud(str(ply), _cloud(sc.fused_points, FUSED_COLOUR)):
+    """The fused cloud as PLY; an empty one (nothing but the robots in range) too, which open3d refuses to write."""
+    if not len(sc.fused_points):
+        ply.write_text(EMPTY_PLY)
+    elif not o3d.io.write_point_cloud(str(ply), _cloud(sc.fused_points, FUSED_COLOUR)):
         raise OSError(f"{ply}: open3d could not write the point cloud")
 
 
@@ -171,7 +179,8 @@ def inspect(run_dir: Path, time: float | None, png: Path | None, ply: Path | Non
             said.append(f"wrote {png} with matplotlib: no Vulkan device for open3d's offscreen renderer here")
     if ply is not None:
         write_ply(sc, ply)
-        said.append(f"wrote {ply} ({len(sc.fused_points)} points, leader frame, z = 0)")
+        empty = "" if len(sc.fused_points) else ": nothing but the robots within range"
+        said.append(f"wrote {ply} ({len(sc.fused_points)} points{empty}, leader frame, z = 0)")
     if show_window:
         show(sc)
     return said
