@@ -15,7 +15,7 @@ from firmware_bridge.transport import parse_url
 EXAMPLE = """\
 emulate: false          # true: run emulated robots in this process (can:virtual:* or uart:pty)
 robots:
-  - {name: follower0, transport: "can:socketcan:can0", node: 1, start: [0.0, -0.6, 0]}
+  - {name: follower0, transport: "can:socketcan:can0", node: 1, start: [0.6, 0.0, 0]}
   - {name: follower1, transport: "can:socketcan:can0", node: 2}   # start: from the scenario
 """
 

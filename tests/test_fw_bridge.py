@@ -413,6 +413,27 @@ def test_runner_drives_a_formation_of_emulated_robots(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "trajectory.csv").is_file()
 
 
+def test_the_robots_file_of_the_docs_runs_open_field_on_emulated_robots(tmp_path: Path) -> None:
+    """docs/bridge.md's example, with each transport swapped for an emulated one: its start poses fit the formation."""
+    import re
+
+    import yaml
+
+    from csmc.runner import run
+    from csmc.scenario import load_scenario
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "bridge.md").read_text()
+    example = yaml.safe_load(re.search(r"Write a robots file:\n\n```yaml\n(.*?)```", text, re.S).group(1))
+    bus = f"fwdocs-{time.monotonic_ns()}"
+    for r in example["robots"]:
+        r["transport"] = f"can:virtual:{bus}" if r["transport"].startswith("can:") else "uart:pty"
+    path = tmp_path / "robots.yaml"
+    path.write_text(yaml.safe_dump({"emulate": True, **example}))
+    res = run(load_scenario("open-field", duration=1), "bridge", tmp_path / "run", backend_options={"robots": path})
+    first = res.log.arrays()["poses"][0, 0]
+    assert first[:2] == pytest.approx(example["robots"][0]["start"][:2], abs=0.02)
+
+
 def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
     from csmc.runner import run
     from csmc.scenario import load_scenario
