@@ -180,6 +180,24 @@ def test_wrong_length_is_nacked_and_not_acted_on() -> None:
     assert errors(out) == ["BAD_LENGTH"] and fw.last_seq == 0
 
 
+def test_a_broadcast_of_other_messages_is_ignored_whatever_its_length() -> None:
+    """Broadcast is honoured for ESTOP and HEARTBEAT only: a wrong-length one gets no BAD_LENGTH from every node."""
+    from firmware_bridge.protocol import Frame
+
+    fw = armed()
+    assert fw.handle(Frame(control("DISARM", node=0).arbitration_id, b"\x03\x00"), 0.0) == []
+    assert fw.handle(control("DISARM", node=0), 0.0) == [] and fw.state is State.ARMED
+
+
+def test_arm_refused_for_a_latched_fault_reports_only_the_latched_bits() -> None:
+    fw = armed()
+    fw.handle(cmd(1, fl=40.0), 0.0)  # clamped: CLAMPED is set until the next STATUS
+    fw.handle(encode("ESTOP", 1, Reason=0), 0.0)
+    out = fw.handle(control("ARM"), 0.0)
+    err = next(decode(f) for f in out if decode(f).name == "ERROR").signals
+    assert errors(out) == ["FAULT_LATCHED"] and err["Detail"] == int(Fault.ESTOP)
+
+
 def test_encoders_count_1320_per_turn_and_imu_sees_rotation() -> None:
     fw = armed()
     w = 2 * math.pi  # one turn per second

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.emulator.firmware import Firmware, State
@@ -60,3 +60,24 @@ def test_slcan_parser_resynchronises_at_the_next_line(noise: bytes, f: Frame) ->
     assert reply == b"\a" and dev.bad_lines == 1
     _, frames = dev.feed(SlcanDevice.encode(f))
     assert frames == [f]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet="t0123456789abcdefABCDEF-+ xz", max_size=24))
+@example("021")  # too short: no length digit
+@example("-218" + "00" * 8)  # a sign in the id
+@example("0218" + "0011223344556677")  # well formed
+@example("0219" + "00" * 9)  # nine bytes
+def test_slcan_t_lines_give_a_frame_only_when_well_formed(body: str) -> None:
+    """A short or malformed t-line (`t021`, `t-21...`) is a bad line, never an exception or a negative id."""
+    dev = SlcanDevice()
+    dev.feed(b"O\r")
+    line = "t" + body
+    reply, frames = dev.feed(line.encode() + b"\r")
+    hexd = set("0123456789abcdefABCDEF")
+    ok = len(line) >= 5 and set(line[1:4]) <= hexd and line[4] in "012345678"
+    ok = ok and len(line) == 5 + 2 * int(line[4]) and set(line[5:]) <= hexd
+    if ok:
+        assert reply == b"z\r" and frames == [Frame(int(line[1:4], 16), bytes.fromhex(line[5:]))]
+    else:
+        assert reply == b"\a" and frames == [] and dev.bad_lines == 1

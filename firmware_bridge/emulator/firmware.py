@@ -103,14 +103,12 @@ class Firmware:
             msg = database().get_message_by_frame_id(base)
         except KeyError:
             return []
-        if msg.name not in _HOST_MESSAGES:
-            return []
+        if msg.name not in _HOST_MESSAGES or (node == 0 and msg.name not in ("ESTOP", "HEARTBEAT")):
+            return []  # broadcast is honoured for ESTOP and HEARTBEAT only, whatever the length
         try:
             d = decode(frame)
         except ProtocolError:
             return [self._error(frame, "BAD_LENGTH", detail=len(frame.data))]
-        if node == 0 and msg.name not in ("ESTOP", "HEARTBEAT"):
-            return []
         due = self.advance(now)
         return due + getattr(self, f"_on_{msg.name.lower()}")(frame, d, now)
 
@@ -131,7 +129,7 @@ class Firmware:
                 self.state = State.IDLE
         elif action == choice("CONTROL", "Action", "ARM"):
             if self.faults & LATCHED:
-                return [self._error(frame, "FAULT_LATCHED", detail=int(self.faults))]
+                return [self._error(frame, "FAULT_LATCHED", detail=int(self.faults & LATCHED))]
             if self.state is State.IDLE:
                 self.state = State.ARMED
                 self._first_cmd = True

@@ -52,19 +52,27 @@ class SlcanDevice:
         if cmd in "YZ":
             return OK, None
         if cmd == "t" and self.open:
-            try:
-                ident, dlc = int(line[1:4], 16), int(line[4])
-                data = bytes.fromhex(line[5 : 5 + 2 * dlc])
-            except ValueError:
+            frame = _standard_frame(line)
+            if frame is None:
                 self.bad_lines += 1
                 return ERROR, None
-            if dlc > 8 or len(data) != dlc:
-                self.bad_lines += 1
-                return ERROR, None
-            return b"z\r", Frame(ident, data)
+            return b"z\r", frame
         self.bad_lines += 1
         return ERROR, None
 
     @staticmethod
     def encode(frame: Frame) -> bytes:
         return f"t{frame.arbitration_id:03X}{len(frame.data)}{frame.data.hex().upper()}\r".encode()
+
+
+HEX = frozenset("0123456789abcdefABCDEF")
+
+
+def _standard_frame(line: str) -> Frame | None:
+    """`tIIILDD..`: three hex digits of id, a length 0-8, exactly that many hex byte pairs; None otherwise."""
+    if len(line) < 5 or not set(line[1:4]) <= HEX or line[4] not in "012345678":
+        return None
+    dlc, data = int(line[4]), line[5:]
+    if len(data) != 2 * dlc or not set(data) <= HEX:
+        return None
+    return Frame(int(line[1:4], 16), bytes.fromhex(data))

@@ -207,8 +207,9 @@ transfer, and refuses with the senders it heard.
    except at reset.
 5. Feed the watchdog only from an accepted WHEEL_CMD; run it in the control interrupt, not in the
    CAN receive path, so a flood of frames cannot starve it.
-6. Embed the descriptor (*Flashing*) with this document's protocol hash, and check the whole
-   contract with `pytest tests/hardware --bridge can:socketcan:can0 --node N` (see docs/bridge.md).
+6. Embed the descriptor (*Flashing*) with this document's protocol hash, and check the contract
+   with `pytest tests/hardware --bridge can:socketcan:can0 --node N` (docs/bridge.md lists what it
+   checks; HostSeen, the ramp's slope, BAD_VALUE and REBOOT are left to the bench).
 7. Flash over CAN with the node alone on its bus (*Flashing*): the ROM bootloader's ids are this
    protocol's too, and an e-stop heard during someone else's flashing is still an e-stop.
 

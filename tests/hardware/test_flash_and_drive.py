@@ -17,8 +17,8 @@ from csmc.types import Twist2D
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.host import HostLink
 from firmware_bridge.image import build_image, load_image, read_descriptor
-from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, choice, label
-from firmware_bridge.protocol.params import COUNTS_PER_TURN
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, frame_id, label
+from firmware_bridge.protocol.params import BOOTLOADER_MAGIC, COUNTS_PER_TURN
 
 CLOSURE_M = 0.05
 CLOSURE_RAD = math.radians(3.0)
@@ -96,13 +96,16 @@ def test_each_wheel_turns_the_right_way(robot: BridgeRobot, wheel: int) -> None:
     assert all(abs(v) < 0.3 for i, v in enumerate(vel) if i != wheel), vel
 
 
-def test_watchdog_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
-    """Timed on the firmware's own clock (STATUS.Uptime), so host scheduling cannot blur it."""
+def test_watchdog_fires_after_watchdog_ms_and_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
+    """Timed on the firmware's own clock (STATUS.Uptime), so host scheduling cannot blur it: TIMEOUT latches no
+    earlier than WATCHDOG_MS after the last command (the wheels at speed until then) and the wheels stop in time."""
     view = robot.link.view(robot.node)
-    groups: list[tuple[int, int, float]] = []  # (uptime ms, LastSeq, fastest wheel) per feedback group
+    watchdog_ms = robot.link.read_param(robot.node, "WATCHDOG_MS")
+    groups: list[tuple[int, int, float, int]] = []  # (uptime ms, LastSeq, fastest wheel, Faults) per feedback group
 
     def record(v) -> None:
-        groups.append((int(v.status["Uptime"]), int(v.status["LastSeq"]), max(abs(w) for w in v.wheel_vel)))
+        speed = max(abs(w) for w in v.wheel_vel)
+        groups.append((int(v.status["Uptime"]), int(v.status["LastSeq"]), speed, int(v.status["Faults"])))
 
     view.listeners.append(record)
     try:
@@ -113,8 +116,16 @@ def test_watchdog_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
         time.sleep(0.1)
     finally:
         view.listeners.remove(record)
-    first = next(i for i, g in enumerate(groups) if g[1] == last_seq)
-    received_after = groups[first - 1][0]  # the last command arrived after this STATUS
+    # from the first group at speed on, LastSeq holds this test's commands (not a Seq left by an earlier session)
+    spun = next(i for i, g in enumerate(groups) if g[2] > 8.0)
+    first = next(i for i in range(spun + 1, len(groups)) if groups[i][1] == last_seq)
+    received_after, received_by = groups[first - 1][0], groups[first][0]  # the last command arrived in between
+    fired = next(g[0] for g in groups[first:] if g[3] & 1)
+    assert received_after + watchdog_ms <= fired <= received_by + watchdog_ms + 20, (
+        f"TIMEOUT at {fired - received_after} ms after the last command; expected {watchdog_ms:g} ms"
+    )
+    early = [g for g in groups[first:] if g[0] < received_after + watchdog_ms - 10]
+    assert all(g[2] > 8.0 for g in early), "the wheels slowed before the watchdog's time"
     stop = next((g[0] for g in groups[first:] if g[2] < STOPPED), None)
     assert stop is not None, f"wheels still turning: {groups[-1]}"
     print(f"wheels below {STOPPED} rad/s at most {stop - received_after} ms after the last command")
@@ -124,10 +135,59 @@ def test_watchdog_stops_the_wheels_within_250_ms(robot: BridgeRobot) -> None:
     assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] == 0, 0.5)
 
 
-def test_estop_latches_until_cleared(robot: BridgeRobot) -> None:
+def _refusal(robot: BridgeRobot, send, timeout: float = 0.3) -> dict:
+    """Send one frame (through `send`) and return the ERROR the node answers it with."""
+    view = robot.link.view(robot.node)
+    before = view.error_count
+    send()
+    assert robot.link.wait_for(robot.node, lambda v: v.error_count > before, timeout), "no ERROR came back"
+    return dict(list(view.errors)[-1])
+
+
+def _code(name: str) -> int:
+    return choice("ERROR", "Code", name)
+
+
+def test_refusals_follow_the_contract(robot: BridgeRobot) -> None:
+    """docs/protocol.md's refusals, from raw frames: clamping, stale Seq, wrong length, bootloader guards,
+    out-of-range parameters, commands while disarmed."""
+    node, link = robot.node, robot.link
+    view = link.view(node)
+    limit = link.read_param(node, "MAX_WHEEL_SPEED")
+    seq = robot.seq
+
+    def wheel_cmd(fl: float, s: int):
+        return lambda: link.send("WHEEL_CMD", node, WheelFL=fl, WheelFR=0, WheelRL=0, WheelRR=0, Seq=s)
+
+    seq = (seq + 1) & 0xFF
+    err = _refusal(robot, wheel_cmd(limit + 2.0, seq))
+    assert (err["Code"], err["Detail"], err["Seq"]) == (_code("OUT_OF_RANGE"), 0b0001, seq), err
+    assert link.wait_for(node, lambda v: v.status["LastSeq"] == seq, 0.2), "a clamped command is still accepted"
+    err = _refusal(robot, wheel_cmd(1.0, seq))  # the same Seq again
+    assert (err["Code"], err["Seq"]) == (_code("STALE_SEQ"), seq), err
+    wrong = Frame(frame_id("WHEEL_CMD", node), bytes(3))
+    err = _refusal(robot, lambda: link.send_frame(wrong))
+    assert (err["Code"], err["Detail"]) == (_code("BAD_LENGTH"), 3), err
+    err = _refusal(robot, lambda: link.send("ENTER_BOOTLOADER", node, Magic=BOOTLOADER_MAGIC ^ 1))
+    assert err["Code"] == _code("BAD_MAGIC"), err
+    err = _refusal(robot, lambda: link.send("ENTER_BOOTLOADER", node, Magic=BOOTLOADER_MAGIC))
+    assert err["Code"] == _code("NOT_IDLE"), err
+    assert label("STATUS", "State", view.status["State"]) == "ARMED", "still the application, still armed"
+    with pytest.raises(ValueError, match="refused WATCHDOG_MS=5.0: OUT_OF_RANGE"):
+        link.write_param(node, "WATCHDOG_MS", 5.0)
+    assert link.read_param(node, "WATCHDOG_MS") == pytest.approx(200.0)
+    link.send("CONTROL", node, Action=choice("CONTROL", "Action", "DISARM"))
+    assert link.wait_for(node, lambda v: label("STATUS", "State", v.status["State"]) == "IDLE", 0.5)
+    err = _refusal(robot, wheel_cmd(1.0, (seq + 1) & 0xFF))
+    assert err["Code"] == _code("NOT_ARMED"), err
+
+
+@pytest.mark.parametrize("addressed", ["broadcast", "own node"])
+def test_estop_latches_until_cleared(robot: BridgeRobot, addressed: str) -> None:
     view = robot.link.view(robot.node)
     _hold(robot, wheels=(8.0,) * 4, seconds=0.3)
-    robot.link.send("ESTOP", 0, Reason=choice("ESTOP", "Reason", "OPERATOR"))
+    to = 0 if addressed == "broadcast" else robot.node
+    robot.link.send("ESTOP", to, Reason=choice("ESTOP", "Reason", "OPERATOR"))
     errors_before = view.error_count
     seq = robot.seq
     end = time.monotonic() + 1.0
