@@ -3,7 +3,9 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-DEBS    := libusb-1.0-0 libvulkan1 mesa-vulkan-drivers liburdfdom-tools
+DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drivers liburdfdom-tools
+# pybullet publishes wheels for CPython 3.10 and 3.11 only; pip builds it from source on newer ones
+BUILD_DEBS := g++ python3-dev
 SCENARIO ?= open-field
 PYTEST_ARGS ?=
 
@@ -11,9 +13,11 @@ PYTEST_ARGS ?=
 
 setup: $(STAMP)
 
-# Debian packages open3d and the URDF checks need; installed only when absent (we run as root).
+# Debian packages the venv, open3d (libOpen3D links libusb, libGL and libEGL) and the URDF checks need;
+# installed only when absent (we run as root, or through sudo).
 debs:
-	@missing=""; for p in $(DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	@need="$(DEBS)"; $(PY) -c 'import sys; sys.exit(sys.version_info < (3, 12))' && need="$$need $(BUILD_DEBS)"; \
+	missing=""; for p in $$need; do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  echo "apt-get install:$$missing"; \
 	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
@@ -22,7 +26,7 @@ debs:
 
 $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory debs
-	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@$(BIN)/python -m pip --version >/dev/null 2>&1 || $(PY) -m venv --clear $(VENV)  # none, or a broken one
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $@

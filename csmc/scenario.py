@@ -357,7 +357,8 @@ class Scenario(_Strict):
         return [start, *[tuple(p) for p in rest]]
 
     def follower_starts(self) -> list[Pose2D]:
-        """Start poses: each follower's slot around the leader's start, seeded perturbation added."""
+        """Start poses: each follower's slot around the leader's start, seeded perturbation added in the
+        leader's frame, so turning or moving the whole scenario turns or moves the starts with it."""
         leader = LeaderState(0.0, self.leader_start, Twist2D())
         slots = [q for q, _ in self.build_formation().desired(leader, 0.0)]
         rng = np.random.default_rng([self.seed, 1])
@@ -366,7 +367,11 @@ class Scenario(_Strict):
             self.start.position_noise,
             math.radians(self.start.heading_noise_deg),
         )
-        return [Pose2D(q.x + d[0], q.y + d[1], q.theta + d[2]) for q, d in zip(slots, dp, strict=True)]
+        c, s = math.cos(self.leader_start.theta), math.sin(self.leader_start.theta)
+        return [
+            Pose2D(q.x + c * dx - s * dy, q.y + s * dx + c * dy, wrap_angle(q.theta + dth))
+            for q, (dx, dy, dth) in zip(slots, dp.tolist(), strict=True)
+        ]
 
 
 BUILTIN = resources.files("csmc") / "scenarios"

@@ -217,6 +217,28 @@ def test_csmc_integral_stays_within_its_bound():
     assert seen.max() == pytest.approx(0.02)  # the bound was reached, so the clamp was exercised
 
 
+def test_flocking_takes_returns_off_its_neighbours_for_alpha_agents_not_beta_agents():
+    """A neighbour 0.43 m away is spaced by the alpha-lattice; its LiDAR return is no obstacle on top of it."""
+    from csmc.types import LaserScan
+
+    topo = build_topology("complete", 3)
+    formation = Formation(make_shape("triangle", 3, 0.25))  # side 0.433 m, inside d_beta = 0.5 m
+    leader = LeaderState(0.0, Pose2D(), Twist2D())
+    desired = formation.desired(leader, 0.0)
+
+    def first_command(beam: int | None):
+        ranges = np.full(360, np.inf)
+        if beam is not None:
+            ranges[beam] = 0.433 - 0.15  # the near face of a 0.15 m body 0.433 m away
+        scan = LaserScan(0.0, "lidar", -math.pi, 2 * math.pi / 360, 0.05, 8.0, ranges)
+        states = [RobotState(f"r{i}", 0.0, q, Twist2D(), scan if i == 0 else None) for i, (q, _) in enumerate(desired)]
+        return _tick(make_controllers("flocking", topo, LIMITS, DT), topo, states, leader, formation)[0][0]
+
+    toward_neighbour, toward_nothing = 330, 270  # beam k points at -180 + k degrees: 150 (follower 1) and 90
+    assert first_command(toward_neighbour) == first_command(None)
+    assert first_command(toward_nothing).vy < first_command(None).vy - 1e-3  # a real obstacle there pushes away
+
+
 def test_flocking_beta_agents_push_away_from_scan_returns_within_d_beta():
     from csmc.types import LaserScan
 

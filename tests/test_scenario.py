@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from csmc.scenario import ScenarioError, builtin_scenarios, load_scenario, parse_scenario
 
@@ -199,6 +201,30 @@ def test_start_poses_seeded():
     assert a == b and a != c
     exact = parse_scenario(BASE).follower_starts()
     assert exact[0].x == pytest.approx(0.6) and exact[0].y == pytest.approx(0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-180, 180), st.floats(-4, 4), st.floats(-4, 4), st.integers(0, 2**16))
+def test_start_poses_turn_and_move_with_the_leaders_start(yaw, tx, ty, seed):
+    """Frame invariance: the noisy starts, seen from the leader's start, do not depend on where it stands."""
+    data = {**BASE, "seed": seed, "start": {"position_noise": 0.1, "heading_noise_deg": 5}}
+    here = parse_scenario(data)
+    there = parse_scenario({**data, "leader": {**BASE["leader"], "start": [tx, ty, yaw]}})
+
+    def relative(sc):
+        o = sc.leader_start
+        c, s = math.cos(o.theta), math.sin(o.theta)
+        return [
+            (
+                c * (p.x - o.x) + s * (p.y - o.y),
+                -s * (p.x - o.x) + c * (p.y - o.y),
+                math.remainder(p.theta - o.theta, math.tau),
+            )
+            for p in sc.follower_starts()
+        ]
+
+    for a, b in zip(relative(here), relative(there), strict=True):
+        assert a == pytest.approx(b, abs=1e-9)
 
 
 def test_gains_from_yaml_lists_become_the_controllers_gains():

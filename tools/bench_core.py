@@ -29,7 +29,8 @@ def _scenario(n: int):
 
 
 def tick_time(n: int, controller: str = "csmc", ticks: int = 2000) -> float:
-    """Mean seconds for one control tick of all followers: desired poses, observe, comm, command."""
+    """Seconds for one control tick of all followers (desired poses, observe, comm, command): the best of three
+    runs' means; without the leader, perception, backend step and logging."""
     sc = _scenario(n)
     formation: Formation = sc.build_formation()
     topo = build_topology(sc.topology, n)
@@ -70,7 +71,10 @@ def run() -> dict[str, dict]:
     out = {}
     for n, target in ((3, "<= 100"), (10, ""), (100, "<= 5000")):
         us = tick_time(n, ticks=2000 if n < 100 else 200) * 1e6
-        note = "ring topology" if n == 100 else "complete topology"
+        note = (
+            f"{'ring' if n == 100 else 'complete'} topology; the controllers' part of a tick (desired poses, observe, "
+            "comm, command), without leader, perception, backend step and logging; best of 3 runs' means"
+        )
         out[f"csmc_tick_{n}_followers"] = {"value": us, "unit": "us", "target": target, "note": note}
     for name in ("smc", "flocking"):
         out[f"{name}_tick_3_followers"] = {"value": tick_time(3, name) * 1e6, "unit": "us", "target": ""}

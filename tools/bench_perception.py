@@ -15,6 +15,8 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
 
 from csmc.formation import Formation, make_shape
 from csmc.leader import PathLeader
@@ -73,14 +75,16 @@ def fusion_figures(repeat: int = 300) -> dict[str, dict]:
     merged = filter_cloud(clouds, cfg)
     no_sor = FusionConfig(outlier_neighbors=0)
     total, p95 = _ms(lambda: fuse_scans(scans, poses, leader, 0.0, cfg), repeat)
+    every = np.concatenate(pts)
     stages = {
         "project": _ms(lambda: project_scans(scans, poses, leader), repeat)[0],
-        "remove_robots": _ms(lambda: [remove_robots(p, robots, 0.2) for p in pts], repeat)[0],
+        "remove_robots": _ms(lambda: remove_robots(every, robots, cfg.footprint_radius + cfg.self_margin), repeat)[0],
         "merge_crop": _ms(lambda: filter_cloud(clouds, no_sor), repeat)[0],
         "open3d_filter": _ms(lambda: filter_cloud(clouds, cfg), repeat)[0],
         "synthesize": _ms(lambda: synthesize_scan(merged, 0.0, 360, 8.0), repeat)[0],
     }
     split = ", ".join(f"{k} {v:.3f}" for k, v in stages.items())
+    sor = outlier_removal_figures(filter_cloud(clouds, no_sor), cfg, repeat)
     return {
         "fusion_3x360_ms": {
             "value": total,
@@ -90,10 +94,33 @@ def fusion_figures(repeat: int = 300) -> dict[str, dict]:
             f"open3d_filter = merge + crop + statistical outlier removal ({cfg.outlier_neighbors} neighbours)",
         },
         "fusion_outlier_removal_ms": {
-            "value": stages["open3d_filter"] - stages["merge_crop"],
+            "value": sor["legacy"],
             "unit": "ms",
-            "note": "the statistical outlier removal alone: most of the open3d cost",
+            "note": f"open3d's legacy remove_statistical_outlier alone, the call fusion makes, on the cropped cloud of "
+            f"{sor['points']} points (median of {repeat}); the same removal in this run with open3d's tensor API "
+            f"{sor['tensor']:.3f} ms ({sor['tensor'] / sor['legacy']:.2f}x) and with scipy's cKDTree build and query "
+            f"{sor['kdtree']:.3f} ms ({sor['kdtree'] / sor['legacy']:.2f}x)",
         },
+    }
+
+
+def outlier_removal_figures(cloud: np.ndarray, cfg: FusionConfig, repeat: int) -> dict[str, float]:
+    """Median ms of the statistical outlier removal three ways, each timed alone on the same points."""
+    k, ratio = cfg.outlier_neighbors, cfg.outlier_std_ratio
+    xyz = np.column_stack((cloud, np.zeros(len(cloud))))
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))
+
+    def kdtree() -> np.ndarray:
+        d, _ = cKDTree(cloud).query(cloud, k + 1)
+        mean = d[:, 1:].mean(axis=1)
+        return mean <= mean.mean() + ratio * mean.std()
+
+    return {
+        "points": len(cloud),
+        "legacy": _ms(lambda: legacy.remove_statistical_outlier(k, ratio), repeat)[0],
+        "tensor": _ms(lambda: tensor.remove_statistical_outliers(k, ratio), repeat)[0],
+        "kdtree": _ms(kdtree, repeat)[0],
     }
 
 

@@ -20,7 +20,9 @@ class FlockingGains:
     kappa: interaction range r = kappa d over the lattice distance d; d_beta: obstacle range
     (m) inside which beta-agents act; c1_*/c2_*: position and velocity gains of the alpha,
     beta and gamma terms; k_theta: heading gain (1/s) toward the leader's heading, which
-    flocking itself leaves free.
+    flocking itself leaves free; neighbour_radius (m): returns this near a neighbour's reported
+    position are that neighbour, an alpha-agent, not a beta-agent (the footprint, 0.15 m, plus the
+    0.05 m margin fusion removes robots with).
     """
 
     epsilon: float = 0.1
@@ -37,10 +39,11 @@ class FlockingGains:
     c1_gamma: float = 4.0
     c2_gamma: float = 4.0
     k_theta: float = 2.0
+    neighbour_radius: float = 0.2
 
     def __post_init__(self) -> None:
         positive = ("epsilon", "a", "b", "kappa", "d_beta", "c1_alpha", "c2_alpha", "c1_beta", "c2_beta")
-        check_gains(self, (*positive, "c1_gamma", "c2_gamma"), ("k_theta",))
+        check_gains(self, (*positive, "c1_gamma", "c2_gamma"), ("k_theta", "neighbour_radius"))
         for key in ("h_alpha", "h_beta"):  # the bump's cosine falls over (h, 1)
             if not 0 < getattr(self, key) < 1:
                 raise ValueError(f"gains.{key}: expected a number in (0, 1), got {getattr(self, key)!r}")
@@ -126,7 +129,7 @@ class Flocking(FollowerController):
             a_ij = g.c2_alpha * bump(z / r_a, g.h_alpha)
             ux += f * dx + a_ij * (m.velocity[0] - px)
             uy += f * dy + a_ij * (m.velocity[1] - py)
-        bx, by = self._beta(qx, qy, px, py)
+        bx, by = self._beta(self._not_neighbours(peers), qx, qy, px, py)
         rx, ry, rvx, rvy = self._ref
         ex, ey = qx - rx, qy - ry
         nrm = math.sqrt(1.0 + ex * ex + ey * ey)
@@ -139,9 +142,17 @@ class Flocking(FollowerController):
         vx, vy = self._v
         return (c * vx + s * vy, -s * vx + c * vy, w_d + g.k_theta * e_th)
 
-    def _beta(self, qx: float, qy: float, px: float, py: float) -> tuple[float, float]:
-        """beta-agents (Olfati-Saber Eq. 51-53): repulsion from, and damping toward, obstacle points."""
+    def _not_neighbours(self, peers: Mapping[int, NeighbourMessage]) -> np.ndarray:
+        """The beta-agents' sources less the returns off neighbours, which the alpha-lattice already spaces."""
         pts = self._obstacles
+        if len(pts) == 0 or not peers:
+            return pts
+        at = np.array([(m.pose.x, m.pose.y) for m in peers.values()])
+        near = np.hypot(*(pts[:, None, :] - at[None, :, :]).transpose(2, 0, 1)) <= self.gains.neighbour_radius
+        return pts[~near.any(axis=1)]
+
+    def _beta(self, pts: np.ndarray, qx: float, qy: float, px: float, py: float) -> tuple[float, float]:
+        """beta-agents (Olfati-Saber Eq. 51-53): repulsion from, and damping toward, obstacle points."""
         if len(pts) == 0:
             return 0.0, 0.0
         g, eps = self.gains, self.gains.epsilon
