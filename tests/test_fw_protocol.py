@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_bridge import protocol
 from firmware_bridge.protocol import Frame, ProtocolError, decode, encode, frame_id, split_id
@@ -15,11 +18,6 @@ REQUIRED = {
     "ESTOP", "CONTROL", "WHEEL_CMD", "ERROR", "STATUS", "WHEEL_TICKS", "WHEEL_VEL", "IMU",
     "HEARTBEAT", "FW_VERSION_REQ", "FW_VERSION", "PARAM_REQ", "PARAM_RESP", "ENTER_BOOTLOADER",
 }  # fmt: skip
-
-
-def _mid(sig) -> float | int:
-    v = (sig.minimum + sig.maximum) / 2 if sig.is_float else round(((sig.minimum + sig.maximum) / 2) / sig.scale)
-    return v if sig.is_float else v * sig.scale
 
 
 def test_message_set_complete_and_ids_fit_priority_then_node() -> None:
@@ -36,15 +34,27 @@ def test_message_set_complete_and_ids_fit_priority_then_node() -> None:
     assert split_id(frame_id("STATUS", 7)) == (4, 7)
 
 
-def test_every_message_round_trips_through_cantools() -> None:
+def _signal_value(sig):
+    """Any value a signal carries: a float32 for float signals, else a whole number of scale steps in range."""
+    if sig.is_float:
+        return st.floats(-1e6, 1e6, width=32)
+    lo, hi = math.ceil(round(sig.minimum / sig.scale, 6)), math.floor(round(sig.maximum / sig.scale, 6))
+    return st.integers(lo, hi).map(lambda k: k * sig.scale if sig.scale != 1 else k)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_every_message_round_trips_through_cantools(data) -> None:
+    """Each signal its own drawn value, so swapped or dropped signals and sign errors cannot pass."""
     for m in protocol.database().messages:
-        values = {s.name: _mid(s) for s in m.signals}
-        f = encode(m.name, 5, **values)
+        values = {s.name: data.draw(_signal_value(s), label=f"{m.name}.{s.name}") for s in m.signals}
+        node = data.draw(st.integers(1, 15), label="node")
+        f = encode(m.name, node, **values)
         assert len(f.data) == m.length
         d = decode(f)
-        assert (d.name, d.node) == (m.name, 5)
+        assert (d.name, d.node) == (m.name, node)
         for k, v in values.items():
-            assert d.signals[k] == pytest.approx(v, abs=1e-6)
+            assert d.signals[k] == pytest.approx(v, rel=1e-6, abs=1e-9)
 
 
 def test_wheel_cmd_extremes_and_scale() -> None:
@@ -80,6 +90,30 @@ def test_version_and_hash_come_from_the_dbc() -> None:
 
     assert protocol.PROTOCOL_HASH == zlib.crc32(protocol.canonical_table().encode()) & 0xFFFFFF
     assert "020 WHEEL_CMD 8" in protocol.canonical_table()
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        (
+            'SG_ WheelFL : 0|14@1- (0.01,0) [-81.92|81.91] "rad/s"',
+            'SG_ WheelFL : 0|14@1- (0.02,0) [-81.92|81.91] "rad/s"',
+        ),
+        ('SG_ WheelFL : 0|14@1- (0.01,0) [-81.92|81.91] "rad/s"', 'SG_ WheelFL : 0|14@1- (0.01,0) [-80|80] "rad/s"'),
+        ('SG_ Seq : 56|8@1+ (1,0) [0|255] "" WHEEL', 'SG_ Seq : 56|8@1- (1,0) [0|255] "" WHEEL'),
+        ('2 "ARM"', '2 "ENGAGE"'),
+    ],
+)
+def test_the_hash_covers_scale_range_signedness_and_choices(monkeypatch, old, new) -> None:
+    """A firmware built from a DBC that differs in any of these must not pass the handshake's hash check."""
+    import cantools
+
+    text = (Path(protocol.__file__).parent / "wheel.dbc").read_text()
+    assert old in text
+    edited = cantools.database.load_string(text.replace(old, new, 1), database_format="dbc")
+    original = protocol.canonical_table()
+    monkeypatch.setattr(protocol, "database", lambda: edited)
+    assert protocol.canonical_table() != original
 
 
 def test_parameter_table_matches_dbc_choices() -> None:

@@ -88,7 +88,12 @@ def test_an_option_the_backend_does_not_take_is_named():
         BackendOptionError, match=r"backend 'kinematic' does not take option\(s\) robots; expected only: .*lidar"
     ):
         create_backend("kinematic", make_scenario(), seed=0, robots="robots.yaml")
-    assert create_backend("kinematic", make_scenario(), seed=0, lidar=False).lidar is False
+    walls = {"bounds": [[-6, -4], [26, 3]], "walls": [{"from": [-5, 1.0], "to": [25, 1.0]}]}
+    scanned, blind = (
+        create_backend("kinematic", make_scenario(map=walls, start={}), seed=0, **kw) for kw in ({}, {"lidar": False})
+    )
+    assert all(r.read().scan is not None for r in scanned.robots)  # a map: LiDAR by default
+    assert all(r.read().scan is None for r in blind.robots)  # the option turns it off
 
 
 def test_scans_follow_the_scenarios_lidar():

@@ -106,4 +106,6 @@ def test_the_starts_a_backend_is_given_are_the_ones_checked(backend):
     with pytest.raises(StartBlockedError, match=r"follower0 starts at \(0.60, 0.00\).*map.boxes\[0\]"):
         run(sc, backend)
     clear = [Pose2D(-0.6, 0.0, 0.0), *sc.follower_starts()[1:]]
-    assert len(run(sc, backend, backend_options={"starts": clear}).log.t) == 10
+    poses = run(sc, backend, backend_options={"starts": clear}).log.arrays()["poses"]
+    assert len(poses) == 10
+    assert poses[0, 0, :2] == pytest.approx((-0.6, 0.0), abs=0.02)  # the backend placed it where it was checked

@@ -8,6 +8,7 @@ import pytest
 
 from csmc.formation import make_shape
 from csmc.runner import LOOP_GC_THRESHOLD, _controller_state, read_trajectory, run
+from csmc.scenario import load_scenario
 from csmc.types import Pose2D, RobotState, Twist2D
 from tests.conftest import make_scenario
 
@@ -69,7 +70,10 @@ def test_success_ends_the_run_early_and_writes_files(tmp_path):
     result = run(scenario, "kinematic", tmp_path)
     assert result.metrics.success
     assert result.log.t[-1] < 30
-    assert (tmp_path / "trajectory.csv").is_file() and (tmp_path / "scenario.json").is_file()
+    written = read_trajectory(tmp_path / "trajectory.csv")
+    np.testing.assert_allclose(written["t"], result.log.t, atol=1e-6)
+    np.testing.assert_allclose(written["poses"], result.log.arrays()["poses"], atol=1e-6)
+    assert load_scenario(tmp_path / "scenario.json") == scenario  # the validated scenario, loaded back as it ran
 
 
 def test_no_success_when_time_runs_out():

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from csmc.formation import make_shape
@@ -112,14 +112,20 @@ def test_never_faster_than_the_rate_limit_and_always_within_bounds(steps, tau, r
         prev = s
 
 
-@settings(max_examples=50, deadline=None)
-@given(st.lists(st.floats(0.05, 9.0) | st.just(math.inf) | st.just(math.nan), min_size=N, max_size=N))
-def test_raw_scale_is_the_clamped_minimum_of_eq28(ranges):
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(1.2, 9.0) | st.just(math.inf) | st.just(math.nan), min_size=N, max_size=N),
+    st.integers(0, N - 1),
+    st.floats(0.3, 1.2),
+)
+def test_raw_scale_is_the_clamped_minimum_of_eq28(ranges, at, nearest):
+    """The nearest return anywhere in [0.3, 1.2] m puts s below, inside and above [s_min, s_max] alike."""
+    ranges[at] = nearest
     cfg = ScalingConfig(d_safety=0.25, footprint_radius=0.15)
-    scan = fused(np.array(ranges))
-    s = raw_scale(scan, R, cfg)
-    d = np.array([r for r in ranges if not math.isnan(r)] or [math.inf])
-    assert s == pytest.approx(min(max((d.min() - 0.4) / R, 0.6), 1.0))
+    s = raw_scale(fused(np.array(ranges)), R, cfg)
+    unclamped = (nearest - 0.25 - 0.15) / R  # Eq. 28: (d_min - d_safety - footprint) / R
+    event("clamped low" if unclamped < 0.6 else "clamped high" if unclamped > 1.0 else "inside")
+    assert s == pytest.approx(min(max(unclamped, 0.6), 1.0))
 
 
 def test_nan_bins_are_ignored_and_an_empty_scan_keeps_s_max():
