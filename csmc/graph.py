@@ -36,7 +36,7 @@ class Topology:
             raise TopologyError("adjacency: expected a zero diagonal (a_ii = 0, no self-loops)")
         b = np.asarray(self.leader_links, dtype=float)
         if b.shape not in ((), (n,)):
-            raise TopologyError(f"leader: expected one link weight or {n} values (one per follower), got {b.tolist()}")
+            raise TopologyError(f"leader links: expected one weight or {n} values (one per follower), got {b.tolist()}")
         b = np.broadcast_to(b, (n,)).copy()
         if not np.all(np.isfinite(b)) or np.any(b < 0):
             raise TopologyError("leader links: expected finite, non-negative weights")
@@ -129,12 +129,8 @@ def build_topology(
     if isinstance(spec, str):
         adjacency = named_adjacency(spec, n)
     else:
-        rows = [np.size(row) for row in spec]
-        if rows != [n] * n:
+        rows = [np.size(row) for row in spec]  # before numpy, which cannot make an array of ragged rows
+        adjacency = np.asarray(spec, dtype=float) if rows == [n] * n else None
+        if adjacency is None or adjacency.shape != (n, n):
             raise TopologyError(f"adjacency: expected a {n} x {n} matrix for {n} followers, got rows of {rows} entries")
-        adjacency = np.asarray(spec, dtype=float)
-        if adjacency.shape != (n, n):
-            raise TopologyError(
-                f"adjacency: expected a {n} x {n} matrix for {n} followers, got shape {adjacency.shape}"
-            )
     return Topology(adjacency, np.asarray(leader_links, dtype=float))

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import site
 import sys
 import sysconfig
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -122,11 +124,6 @@ def _check_contact_roller(wheel: str, segments: list[tuple[np.ndarray, np.ndarra
         )
 
 
-def wheel_hulls(urdf_path: str | Path | None = None) -> dict[str, WheelHull]:
-    """The roller hull of each wheel (FL, FR, RL, RR), sampled at 0.05 degree steps of the hub angle."""
-    return _hulls(_load(urdf_path))
-
-
 def _hulls(robot) -> dict[str, WheelHull]:
     joints = {j.name: j for j in robot.joints}
     children: dict[str, list] = {}
@@ -164,33 +161,42 @@ def _hulls(robot) -> dict[str, WheelHull]:
     return out
 
 
-def _load(urdf_path: str | Path | None):
+@functools.lru_cache(maxsize=8)
+def _load(path: str, _mtime_ns: int):
+    """The yourdfpy model, parsed once per file version (yourdfpy takes most of a second)."""
     import yourdfpy
 
+    return yourdfpy.URDF.load(path, build_scene_graph=False, load_meshes=False).robot
+
+
+@contextlib.contextmanager
+def _parsed(urdf_path: str | Path | None) -> Iterator:
+    """The description's model; a description the kinematics would misread is an error naming the file."""
     path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
-    return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False).robot
+    try:
+        yield _load(str(path.resolve()), path.stat().st_mtime_ns)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def wheel_hulls(urdf_path: str | Path | None = None) -> dict[str, WheelHull]:
+    """The roller hull of each wheel (FL, FR, RL, RR), sampled at 0.05 degree steps of the hub angle."""
+    with _parsed(urdf_path) as robot:
+        return _hulls(robot)
 
 
 def touch_height(urdf_path: str | Path | None = None) -> float:
-    """Height of base_link's origin (m) at which the lowest roller of any wheel just touches level ground:
-    the largest hull radius less the hubs' height on base_link."""
-    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
-    return _touch_height(str(path.resolve()), path.stat().st_mtime_ns)
+    """Height of base_link's origin (m) where the lowest roller just touches level ground: hull radius less hub z."""
+    with _parsed(urdf_path) as robot:
+        return max(float(h.radius.max()) for h in _hulls(robot).values()) - float(_hub_origins(robot)[0, 2])
 
 
-@functools.lru_cache(maxsize=8)
-def _touch_height(path: str, _mtime_ns: int) -> float:
-    robot = _load(path)
-    hub_z = float(_hub_origins(robot, path)[0, 2])
-    return max(float(h.radius.max()) for h in _hulls(robot).values()) - hub_z
-
-
-def _hub_origins(robot, path: str) -> np.ndarray:
+def _hub_origins(robot) -> np.ndarray:
     """The hubs' positions on base_link (FL, FR, RL, RR), all at one height, where the kinematics read them."""
     joints = {j.name: j for j in robot.joints}
     missing = [f"wheel_{w}_joint" for w in WHEELS if f"wheel_{w}_joint" not in joints]
     if missing:
-        raise ValueError(f"{path}: expected hub joints {', '.join(missing)}")
+        raise ValueError(f"expected hub joints {', '.join(missing)}")
     for w in WHEELS:
         parent = joints[f"wheel_{w}_joint"].parent
         if parent != "base_link":
@@ -202,54 +208,41 @@ def _hub_origins(robot, path: str) -> np.ndarray:
 
 
 def lidar_mount(urdf_path: str | Path | None = None) -> Pose2D:
-    """Planar pose of the lidar_link frame on base_link, through the fixed joints between them (a mast):
-    where the fusion and the APF place each scan."""
-    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
-    return _lidar_mount(str(path.resolve()), path.stat().st_mtime_ns)
-
-
-@functools.lru_cache(maxsize=8)
-def _lidar_mount(path: str, _mtime_ns: int) -> Pose2D:
-    by_child = {j.child: j for j in _load(path).joints}
-    tf, link = np.eye(4), LIDAR_LINK
-    while link != "base_link":
-        joint = by_child.get(link)
-        if joint is None:
-            raise ValueError(f"{path}: expected {LIDAR_LINK} below base_link, but {link!r} has no parent joint")
-        if joint.type != "fixed":
-            raise ValueError(
-                f"{path}: expected {LIDAR_LINK} fixed to base_link (fixed joints only), but joint {joint.name!r} "
-                f"between them is {joint.type}"
-            )
-        tf = _origin(joint) @ tf
-        link = joint.parent
-    return Pose2D(float(tf[0, 3]), float(tf[1, 3]), math.atan2(tf[1, 0], tf[0, 0]))
+    """Planar pose of lidar_link on base_link through the fixed joints between them: where fusion places scans."""
+    with _parsed(urdf_path) as robot:
+        by_child = {j.child: j for j in robot.joints}
+        tf, link = np.eye(4), LIDAR_LINK
+        while link != "base_link":
+            joint = by_child.get(link)
+            if joint is None:
+                raise ValueError(f"expected {LIDAR_LINK} below base_link, but {link!r} has no parent joint")
+            if joint.type != "fixed":
+                raise ValueError(
+                    f"expected {LIDAR_LINK} fixed to base_link (fixed joints only), but joint {joint.name!r} "
+                    f"between them is {joint.type}"
+                )
+            tf = _origin(joint) @ tf
+            link = joint.parent
+        return Pose2D(float(tf[0, 3]), float(tf[1, 3]), math.atan2(tf[1, 0], tf[0, 0]))
 
 
 def load_geometry(urdf_path: str | Path | None = None) -> MecanumGeometry:
     """Wheel radius (effective rolling radius of the roller hull), lx and ly from the URDF's hub joints."""
-    path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
-    return _geometry(str(path.resolve()), path.stat().st_mtime_ns)
-
-
-@functools.lru_cache(maxsize=8)
-def _geometry(path: str, _mtime_ns: int) -> MecanumGeometry:
-    """load_geometry, parsed once per file version (yourdfpy takes most of a second)."""
-    robot = _load(path)
-    xy = _hub_origins(robot, path)[:, :2]
-    signs = np.sign(xy)
-    if not np.array_equal(signs, [[1, 1], [1, -1], [-1, 1], [-1, -1]]):
-        raise ValueError(
-            f"hub joints: expected FL, FR, RL, RR at (+x +y), (+x -y), (-x +y), (-x -y), got {xy.tolist()}"
-        )
-    lx, ly = np.abs(xy[:, 0]), np.abs(xy[:, 1])
-    if np.ptp(lx) > 1e-6 or np.ptp(ly) > 1e-6:
-        raise ValueError(f"hub joints: expected a symmetric base (equal |x| and |y|), got {xy.tolist()}")
-    hulls = _hulls(robot)
-    radii = [h.effective_radius for h in hulls.values()]
-    if max(radii) - min(radii) > 1e-6:
-        raise ValueError(f"wheels: expected equal rolling radii, got {radii}")
-    r = float(np.mean(radii))
-    if not math.isfinite(r) or r <= 0:
-        raise ValueError(f"wheels: expected a positive rolling radius, got {r}")
-    return MecanumGeometry(wheel_radius=r, lx=float(lx.mean()), ly=float(ly.mean()))
+    with _parsed(urdf_path) as robot:
+        xy = _hub_origins(robot)[:, :2]
+        signs = np.sign(xy)
+        if not np.array_equal(signs, [[1, 1], [1, -1], [-1, 1], [-1, -1]]):
+            raise ValueError(
+                f"hub joints: expected FL, FR, RL, RR at (+x +y), (+x -y), (-x +y), (-x -y), got {xy.tolist()}"
+            )
+        lx, ly = np.abs(xy[:, 0]), np.abs(xy[:, 1])
+        if np.ptp(lx) > 1e-6 or np.ptp(ly) > 1e-6:
+            raise ValueError(f"hub joints: expected a symmetric base (equal |x| and |y|), got {xy.tolist()}")
+        hulls = _hulls(robot)
+        radii = [h.effective_radius for h in hulls.values()]
+        if max(radii) - min(radii) > 1e-6:
+            raise ValueError(f"wheels: expected equal rolling radii, got {radii}")
+        r = float(np.mean(radii))
+        if not math.isfinite(r) or r <= 0:
+            raise ValueError(f"wheels: expected a positive rolling radius, got {r}")
+        return MecanumGeometry(wheel_radius=r, lx=float(lx.mean()), ly=float(ly.mean()))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from csmc.types import LaserScan, Pose2D
 
 FILE = "scans.npz"
 # what save() writes, by dimension: T frames, n robots, B beams, F fused bins, C cloud points
-SHAPES = {
+ARRAY_DIMS = {
     "stamp": ("T",),
     "scale": ("T",),
     "leader": ("T", "3"),
@@ -109,7 +110,7 @@ def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
     try:
         with np.load(path) as npz:
             d = {k: npz[k] for k in npz.files}  # an NpzFile decompresses on every access
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as exc:
         raise ValueError(
             f"{path}: not a readable scans file ({exc}); expected the .npz that `csmc run` writes"
         ) from None
@@ -141,11 +142,11 @@ def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
 
 def _check_arrays(path: Path, d: dict[str, np.ndarray]) -> None:
     """Every array load_frames reads, in the shape save() writes: T frames of n robots with B beams."""
-    missing = [k for k in SHAPES if k not in d]
+    missing = [k for k in ARRAY_DIMS if k not in d]
     if missing:
-        raise ValueError(f"{path}: missing {', '.join(missing)}; expected the arrays {', '.join(SHAPES)}")
+        raise ValueError(f"{path}: missing {', '.join(missing)}; expected the arrays {', '.join(ARRAY_DIMS)}")
     sizes = {"2": 2, "3": 3, "4": 4}
-    for key, dims in SHAPES.items():
+    for key, dims in ARRAY_DIMS.items():
         shape = d[key].shape
         if "T" in sizes:
             sizes["T+1"] = sizes["T"] + 1

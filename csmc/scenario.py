@@ -357,8 +357,7 @@ class Scenario(_Strict):
         return [start, *[tuple(p) for p in rest]]
 
     def follower_starts(self) -> list[Pose2D]:
-        """Start poses: each follower's slot around the leader's start, seeded perturbation added in the
-        leader's frame, so turning or moving the whole scenario turns or moves the starts with it."""
+        """Each follower's slot around the leader's start plus seeded noise in the leader's frame (turns with it)."""
         leader = LeaderState(0.0, self.leader_start, Twist2D())
         slots = [q for q, _ in self.build_formation().desired(leader, 0.0)]
         rng = np.random.default_rng([self.seed, 1])

@@ -68,6 +68,11 @@ class BridgeBackend:
         )
         if spec.emulate if emulate is None else emulate:
             specs = self._start_emulators(specs)
+        elif pty := [r.name for r in specs if r.transport == "uart:pty"]:
+            raise ValueError(
+                f"{', '.join(pty)}: transport uart:pty is an emulated robot's port; expected emulate: true (in the "
+                "robots file or the backend's emulate option), or a real port (uart:/dev/...)"
+            )
         self.robots: list[BridgeRobot] = []
         try:
             for r, start in zip(specs, poses, strict=True):

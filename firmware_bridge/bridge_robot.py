@@ -6,6 +6,8 @@ import math
 import threading
 import time
 
+import numpy as np
+
 from csmc.kinematics import MecanumGeometry
 from csmc.types import Pose2D, RobotState, Twist2D
 from firmware_bridge.host import HostLink, NodeView
@@ -31,7 +33,7 @@ class BridgeRobot:
         node: int,
         geometry: MecanumGeometry,
         start: Pose2D,
-        max_wheel_speed: float | None,
+        max_wheel_speed: float | None = None,
         clock=time.monotonic,
     ) -> None:
         """max_wheel_speed (rad/s) None takes the node's own MAX_WHEEL_SPEED at connect()."""
@@ -66,7 +68,7 @@ class BridgeRobot:
         firmware_cap = self.link.read_param(self.node, "MAX_WHEEL_SPEED")
         if self.max_wheel_speed is None:
             self.max_wheel_speed = firmware_cap
-        elif self.max_wheel_speed > firmware_cap:
+        elif np.float32(self.max_wheel_speed) > np.float32(firmware_cap):  # PARAM_RESP carries a float32
             raise ValueError(
                 f"{self.name}: robot.max_wheel_speed {self.max_wheel_speed} rad/s: expected at most node {self.node}'s "
                 f"MAX_WHEEL_SPEED, {firmware_cap:g} rad/s (the firmware clamps each wheel beyond it alone, which turns "

@@ -185,9 +185,7 @@ def _drive(a: argparse.Namespace) -> int:
     from firmware_bridge.protocol import choice
 
     link = HostLink(a.transport)
-    robot = BridgeRobot(
-        f"node{a.node}", link, a.node, default_geometry(), Pose2D(), None
-    )  # the node's own MAX_WHEEL_SPEED
+    robot = BridgeRobot(f"node{a.node}", link, a.node, default_geometry(), Pose2D())  # the node's own MAX_WHEEL_SPEED
     try:
         if a.clear_faults:
             link.send("CONTROL", a.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))

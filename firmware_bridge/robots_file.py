@@ -92,16 +92,9 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
             if not ok:
                 raise fail(f"{where}.start", f"expected [x, y, yaw_deg] in m and degrees, got {start!r}")
             pose = Pose2D(float(start[0]), float(start[1]), math.radians(float(start[2])))
+        if emulate and not (transport.startswith("can:virtual:") or transport == "uart:pty"):
+            raise fail(f"{where}.transport", f"emulate: true needs can:virtual:NAME or uart:pty, got {transport!r}")
         robots.append(RobotSpec(name, transport, node, pose))
-    for i, r in enumerate(robots):
-        if emulate and not (r.transport.startswith("can:virtual:") or r.transport == "uart:pty"):
-            raise fail(r.name, f"emulate: true needs can:virtual:NAME or uart:pty, got {r.transport!r}")
-        if not emulate and r.transport == "uart:pty":
-            raise fail(
-                f"robots[{i}].transport",
-                "uart:pty is an emulated robot's port; expected emulate: true at the top, or a real port "
-                "(uart:/dev/...)",
-            )
     return RobotsFile(tuple(robots), emulate)
 
 

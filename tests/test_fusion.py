@@ -140,15 +140,12 @@ def test_every_angle_falls_in_the_bin_that_contains_it(a, n):
     assert lo - 1e-9 <= a < lo + inc + 1e-9 or (k == 0 and a > math.pi - 1e-9)
 
 
-def test_invalid_returns_are_dropped_and_a_scan_height_outside_the_band_is_refused():
+def test_invalid_returns_are_dropped():
     r = np.array([np.nan, np.inf, 0.01, 9.0, 2.0, -1.0])
     scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, r)
     pts = project_scans([scan], [Pose2D()], Pose2D())[0]
     assert pts.shape == (1, 2) and np.allclose(pts[0], (2.0 * math.cos(0.4), 2.0 * math.sin(0.4)))
     assert len(filter_cloud([pts], FusionConfig(outlier_neighbors=0))) == 1
-    for height in (0.3, math.nan):  # the height crop would drop every planar return
-        with pytest.raises(ValueError, match=r"FusionConfig.sensor_height: expected a height within height_band"):
-            FusionConfig(sensor_height=height)
 
 
 def test_range_crop_around_the_leader():

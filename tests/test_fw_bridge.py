@@ -155,8 +155,12 @@ def test_a_wheel_limit_beyond_the_firmwares_is_refused_before_arming() -> None:
         ):
             r.connect()
         state = emu.devices[0].firmware.state
+        emu.devices[0].firmware.params["MAX_WHEEL_SPEED"] = 20.3  # PARAM_RESP reads it back as 20.2999992
+        same = BridgeRobot("r1", link, 1, GEOM, Pose2D(), 20.3)
+        same.connect()  # equal at the wire's float32 precision: not refused
+        same.stop()
         emu.devices[0].firmware.params["MAX_WHEEL_SPEED"] = 12.5
-        own = BridgeRobot("r1", link, 1, GEOM, Pose2D(), None)  # as `fwbridge drive` makes it
+        own = BridgeRobot("r1", link, 1, GEOM, Pose2D())  # no limit given, as `fwbridge drive` makes it
         own.connect()
         own.stop()
         link.close()
@@ -372,13 +376,12 @@ def test_robots_file_validation_names_entry_and_key() -> None:
         (one(transport="bogus"), r"robots\[0\].transport: .*expected can:INTERFACE"),
         (one(start=[1, 2]), r"start: expected \[x, y, yaw_deg\]"),
         (one(speed=1), r"unknown key\(s\) \['speed'\]"),
-        ({"emulate": True, **one(transport="can:socketcan:can0")}, "emulate: true needs"),
+        ({"emulate": True, **one(transport="can:socketcan:can0")}, r"robots\[0\].transport: emulate: true needs"),
         (twice, "appears twice"),
         (
             {"robots": one()["robots"] + [{"name": "a", "transport": "can:virtual:x", "node": 2}]},
             r"robots\[1\].name: 'a' appears twice; expected one name per robot",
         ),
-        (one(transport="uart:pty"), r"robots\[0\].transport: uart:pty is an emulated robot's port; expected emulate"),
     ]
     for data, match in cases:
         with pytest.raises(RobotsFileError, match=match):
@@ -541,6 +544,17 @@ def test_uart_link_loss_is_reported_and_nothing_is_sent() -> None:
         r.link.close()
     assert fault is not None and "link error" in fault, fault
     assert r.commands_sent == sent and r.link.reconnects == 0
+
+
+def test_an_emulated_port_without_emulation_is_refused_naming_the_robot() -> None:
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import BridgeBackend
+
+    robots = parse_robots(
+        {"robots": [{"name": f"follower{i}", "transport": "uart:pty", "node": i + 1} for i in range(3)]}
+    )
+    with pytest.raises(ValueError, match=r"follower0, follower1, follower2: transport uart:pty is an emulated robot's"):
+        BridgeBackend(load_scenario("open-field"), robots)
 
 
 def test_backend_refuses_a_robots_file_that_does_not_fit_the_formation(tmp_path: Path) -> None:

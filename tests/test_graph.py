@@ -61,7 +61,7 @@ def test_malformed_adjacency(adjacency, message):
 
 @pytest.mark.parametrize("links", [[1, 0], [1, 1, 1, 1], [[1, 1, 1]]])
 def test_leader_links_of_the_wrong_length_are_refused(links):
-    with pytest.raises(TopologyError, match=r"leader: expected one link weight or 3 values \(one per follower\)"):
+    with pytest.raises(TopologyError, match=r"leader links: expected one weight or 3 values \(one per follower\)"):
         build_topology("complete", 3, leader_links=links)
 
 

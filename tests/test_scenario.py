@@ -130,7 +130,7 @@ seed: 0
         ),
         (
             {"topology": {"adjacency": "complete", "leader": [1, 0]}},
-            r"topology: leader: expected one link weight or 3 values \(one per follower\), got \[1.0, 0.0\]",
+            r"topology: leader links: expected one weight or 3 values \(one per follower\), got \[1.0, 0.0\]",
         ),
         (
             {"topology": [[0, 1, 1], [1, 0], [1, 1, 0]]},

@@ -29,8 +29,7 @@ def _scenario(n: int):
 
 
 def tick_time(n: int, controller: str = "csmc", ticks: int = 2000) -> float:
-    """Seconds for one control tick of all followers (desired poses, observe, comm, command): the best of three
-    runs' means; without the leader, perception, backend step and logging."""
+    """Seconds for the controllers' part of one tick of all followers, the best of three runs' means (see run())."""
     sc = _scenario(n)
     formation: Formation = sc.build_formation()
     topo = build_topology(sc.topology, n)

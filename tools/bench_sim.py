@@ -127,8 +127,7 @@ def bare_physics(sc: Scenario, commands: list) -> tuple[np.ndarray, list]:
 
 
 def scan_cost(n: int, repeat: int = 40) -> dict[str, float]:
-    """ms per LiDAR tick (all n robots' beams) at the corridor's start, under the process's own
-    collector threshold (CPython's default) and under the runner's LOOP_GC_THRESHOLD; best of 5 batches."""
+    """ms per LiDAR tick of n robots at the corridor's start, under the process's and the runner's GC thresholds."""
     world = PyBulletBackend(corridor(n), seed=0)
     saved = gc.get_threshold()
     out = {}

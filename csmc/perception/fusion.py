@@ -20,8 +20,7 @@ IDENTITY = Pose2D()
 class FusionConfig:
     """Filter and re-scan parameters; lengths in m, the sensor offset in the robot's base frame.
 
-    `max_range` crops the fused cloud around the leader; `height_band` crops by z, where each
-    planar scan sits at `sensor_height`. Statistical outlier removal drops a point whose mean
+    `max_range` crops the fused cloud around the leader. Statistical outlier removal drops a point whose mean
     distance to its `outlier_neighbors` nearest points exceeds the cloud's mean by
     `outlier_std_ratio` standard deviations (0 neighbours turns it off). Points within
     `footprint_radius + self_margin` of any formation robot are that robot, not an obstacle.
@@ -29,8 +28,6 @@ class FusionConfig:
 
     n_bins: int = 360
     max_range: float = 8.0
-    sensor_height: float = 0.0
-    height_band: tuple[float, float] = (-0.05, 0.05)
     outlier_neighbors: int = 6
     outlier_std_ratio: float = 3.0
     voxel_size: float | None = None
@@ -49,14 +46,6 @@ class FusionConfig:
             raise ValueError(f"FusionConfig.outlier_neighbors: expected >= 0, got {self.outlier_neighbors}")
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise ValueError(f"FusionConfig.voxel_size: expected None or a positive length, got {self.voxel_size!r}")
-        lo, hi = self.height_band
-        if not lo <= hi:
-            raise ValueError(f"FusionConfig.height_band: expected (z_min, z_max) with z_min <= z_max, got {lo, hi}")
-        if not lo <= self.sensor_height <= hi:  # else the crop drops every planar return: fusion would be blind
-            raise ValueError(
-                f"FusionConfig.sensor_height: expected a height within height_band {lo, hi}, where the planar scans "
-                f"are kept, got {self.sensor_height!r}"
-            )
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -134,20 +123,14 @@ def remove_robots(points: np.ndarray, robots: np.ndarray, radius: float) -> np.n
 
 
 def filter_cloud(clouds: Sequence[np.ndarray], config: FusionConfig) -> np.ndarray:
-    """Merge the robots' clouds, crop by range and height, remove outliers in open3d, down-sample.
-
-    The merge and both crops (radial around the leader, and the height band with each planar
-    scan at `sensor_height`) are array masks; open3d's statistical outlier removal and voxel
-    grid then run on the one merged cloud.
-    """
+    """Merge the robots' clouds and crop them around the leader (array masks), then remove outliers and
+    down-sample in open3d, on the one merged planar cloud (z = 0)."""
     pts = np.concatenate([np.asarray(c, dtype=float).reshape(-1, 2) for c in clouds]) if clouds else np.empty((0, 2))
     pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= config.max_range]
     sor = config.outlier_neighbors > 0 and len(pts) > config.outlier_neighbors
     if not sor and config.voxel_size is None:
         return pts
-    cloud = o3d.geometry.PointCloud(
-        o3d.utility.Vector3dVector(np.column_stack((pts, np.full(len(pts), config.sensor_height))))
-    )
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack((pts, np.zeros(len(pts))))))
     if sor:
         cloud, _ = cloud.remove_statistical_outlier(config.outlier_neighbors, config.outlier_std_ratio)
     if config.voxel_size is not None:

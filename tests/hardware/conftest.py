@@ -64,7 +64,7 @@ def robot(target: Target) -> Iterator[BridgeRobot]:
     """A connected, armed robot at the odometry origin; stopped and disconnected afterwards."""
     link = HostLink(target.url)
     r = BridgeRobot(
-        f"node{target.node}", link, target.node, default_geometry(), Pose2D(), None
+        f"node{target.node}", link, target.node, default_geometry(), Pose2D()
     )  # the node's own MAX_WHEEL_SPEED
     try:
         r.connect()
