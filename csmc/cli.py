@@ -4,33 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
+from csmc.argtypes import bounded
 from csmc.controllers import CONTROLLERS
 from csmc.robot import UnknownBackendError, available_backends
 
 DEFAULT_BACKEND = "pybullet"
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return v
+_positive = bounded(float, 0.0, math.inf, "a positive number", above=True)
+_seed = bounded(int, 0, math.inf, "a whole number >= 0")
 
 
 def _parser() -> argparse.ArgumentParser:

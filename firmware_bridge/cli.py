@@ -9,42 +9,15 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from csmc.argtypes import bounded
+
 TRANSPORT_HELP = "transport URL: can:INTERFACE:CHANNEL (can:socketcan:can0, can:slcan:/dev/ttyACM0) or uart:PORT"
 
 
-def positive_speed(text: str) -> float:
-    """argparse type of `drive --speed`: the patterns divide by it, so it must be a finite number above 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a speed in m/s greater than 0, e.g. 0.2") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"{text}: expected a speed in m/s greater than 0, e.g. 0.2")
-    return value
-
-
-def time_scale(text: str) -> float:
-    """argparse type of `replay --speed`: a finite factor >= 0 (0 = as fast as possible)."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not 0 <= value < math.inf:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: expected a time scale >= 0 (1 = as recorded, 0 = as fast as possible)"
-        )
-    return value
-
-
-def node_number(text: str) -> int:
-    """argparse type of `--node`: a node address 1-15 (0 is the broadcast, which no node answers)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if not 1 <= value <= 15:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a node number 1-15 (0 is the broadcast address)")
-    return value
+# `drive --speed` divides the patterns by it; `replay --speed` 0 replays as fast as possible; node 0 is the broadcast
+positive_speed = bounded(float, 0.0, math.inf, "a speed in m/s greater than 0, e.g. 0.2", above=True)
+time_scale = bounded(float, 0.0, math.inf, "a time scale >= 0 (1 = as recorded, 0 = as fast as possible)")
+node_number = bounded(int, 1, 15, "a node number 1-15 (0 is the broadcast address)")
 
 
 def _parser() -> argparse.ArgumentParser:
