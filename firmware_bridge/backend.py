@@ -128,18 +128,29 @@ class BridgeBackend:
             return
         self._closed = True
         robots = list(getattr(self, "robots", []))
-        for r in robots:
-            r.stop()
+        failed: list[BaseException] = []  # one robot's failure (or a second Ctrl-C) must not spare the others
+
+        def each(items, fn) -> None:
+            for item in items:
+                try:
+                    fn(item)
+                except BaseException as exc:
+                    failed.append(exc)
+
+        each(robots, lambda r: r.stop())
         deadline = time.monotonic() + STOP_CONFIRM_S
-        for r in robots:
+
+        def confirm(r: BridgeRobot) -> None:
             if not r.link.wait_for(r.node, _disarmed, max(0.0, deadline - time.monotonic())):
                 log.warning("%s: node %d did not confirm DISARM; sending ESTOP (HOST_EXIT)", r.name, r.node)
                 r.link.send("ESTOP", r.node, Reason=choice("ESTOP", "Reason", "HOST_EXIT"))
+
+        each(robots, confirm)
         time.sleep(0.02)
-        for link in self.links.values():
-            link.close()
-        for e in self.emulators:
-            e.stop()
+        each(self.links.values(), lambda link: link.close())
+        each(self.emulators, lambda e: e.stop())
+        if failed:
+            raise failed[0]
 
 
 def create(scenario: Scenario, seed: int = 0, robots: str | Path | RobotsFile | None = None, **options: Any):

@@ -55,6 +55,7 @@ class BridgeRobot:
         self.commands_dropped = 0
         self._clock = clock
         self._seq = 0
+        self._link_errors_seen = link.bus_errors
         self._lock = threading.Lock()
         self._stamp = 0.0
         self._view: NodeView = link.view(node)
@@ -92,13 +93,18 @@ class BridgeRobot:
         if not self.link.wait_for(self.node, lambda v: v.status and v.status["State"] == STATE_ARMED, timeout):
             state = label("STATUS", "State", self._view.status["State"])
             raise RuntimeError(f"{self.name}: node {self.node} did not arm (state {state}); see `fwbridge monitor`")
-        self.fault = None
+        self._acknowledge()
 
     def clear_fault(self) -> None:
         """Operator acknowledgement after a link fault: clear firmware faults and arm again."""
         self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])
         self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
+        self._acknowledge()
+
+    def _acknowledge(self) -> None:
+        """Drive again: the latched fault, and the link faults seen so far, are cleared."""
         self.fault = None
+        self._link_errors_seen = self.link.bus_errors
 
     @property
     def seq(self) -> int:
@@ -154,8 +160,8 @@ class BridgeRobot:
             self.commands_dropped += 1
 
     def _fault(self) -> str | None:
-        if self.link.fault is not None:
-            self.fault = self.link.fault
+        if self.link.bus_errors != self._link_errors_seen:  # latched even when the link is back before a poll
+            self.fault = self.link.last_fault
         if self.fault is not None:
             return self.fault
         v = self._view

@@ -48,6 +48,11 @@ def _parser() -> argparse.ArgumentParser:
     link(s, node=False)
     s.add_argument("log", type=Path)
     s.add_argument("--speed", type=time_scale, default=1.0, help="time scale >= 0; 0 = as fast as possible")
+    s.add_argument(
+        "--with-commands",
+        action="store_true",
+        help="also send the host's commands in the log (WHEEL_CMD, CONTROL, ESTOP, ...): they drive robots",
+    )
     s = sub.add_parser("busload", help="CAN bus load with worst-case bit stuffing")
     s.add_argument("--robots", type=int, default=5)
     s.add_argument("--command-rate", type=float, default=100.0, help="WHEEL_CMD Hz per robot")
@@ -240,8 +245,9 @@ def _replay(a: argparse.Namespace) -> int:
     from firmware_bridge.transport import open_transport
 
     with open_transport(a.transport) as t:
-        n = replay(t, a.log, a.speed)
-    print(f"replayed {n} frames from {a.log}")
+        n, skipped = replay(t, a.log, a.speed, a.with_commands)
+    left_out = f"; left out {skipped} host commands (--with-commands sends them)" if skipped else ""
+    print(f"replayed {n} frames from {a.log}{left_out}")
     return 0
 
 

@@ -77,7 +77,7 @@ class NodeView:
             self.changed.notify_all()
         if d.name == "IMU":
             for fn in list(self.listeners):
-                fn(self)
+                fn(self)  # an exception here reaches HostLink's read loop, which fails the link
 
 
 class HostLink:
@@ -95,6 +95,7 @@ class HostLink:
         self.stale_after = stale_after
         self.nodes: dict[int, NodeView] = {}
         self.fault: str | None = None
+        self.last_fault: str | None = None  # the latest link fault, kept after the link is back
         self.bus_errors = 0
         self.reconnects = 0
         self.decode_errors = 0
@@ -200,7 +201,7 @@ class HostLink:
                 continue
             try:
                 frame = transport.recv(0.05)
-            except TransportError as exc:
+            except Exception as exc:  # TransportError, or a driver's own: either way the link has failed
                 self._link_failed(exc)
                 continue
             if frame is None:
@@ -211,7 +212,10 @@ class HostLink:
                 self.decode_errors += 1
                 continue
             if d.node:
-                self.view(d.node).on(d, time.monotonic())
+                try:
+                    self.view(d.node).on(d, time.monotonic())
+                except Exception as exc:  # a listener's bug must not end the thread and leave the link looking up
+                    self._link_failed(exc)
 
     def _heartbeat_loop(self) -> None:
         counter = 0
@@ -226,7 +230,7 @@ class HostLink:
             if transport is None:
                 return
             self.bus_errors += 1
-            self.fault = f"link error on {self.url}: {exc}"
+            self.fault = self.last_fault = f"link error on {self.url}: {exc}"
         log.warning("%s", self.fault)
         try:
             transport.send(encode("ESTOP", 0, Reason=choice("ESTOP", "Reason", "LINK_LOST")))
@@ -243,6 +247,9 @@ class HostLink:
             log.warning("reconnect to %s failed: %s", self.url, exc)
             return
         with self._lock:
+            if self._halt.is_set():  # close() ran while the port was opening
+                transport.close()
+                return
             self._transport = transport
             self.reconnects += 1
         for node in list(self.nodes):
@@ -255,7 +262,7 @@ class HostLink:
         self._halt.set()
         for t in (self._reader, self._heart):
             if t.is_alive():
-                t.join(1.0)
+                t.join()  # a reopen in progress ends once its opener returns
         with self._lock:
             transport, self._transport = self._transport, None
         if transport is not None:

@@ -9,6 +9,9 @@ from csmc.types import Pose2D, Twist2D, wrap_angle
 from firmware_bridge.protocol import wrap_i16
 from firmware_bridge.protocol.params import COUNTS_PER_TURN
 
+MAX_GAP_MS = 100
+"""A longer gap between feedback groups (the link went stale, the node rebooted) is not integrated across:
+one gyro sample cannot stand for it, and the 16-bit counters may have wrapped."""
 GYRO_WEIGHT = 0.98
 """Share of the yaw increment taken from the gyro: Mecanum rollers slip most in rotation, the gyro does not."""
 
@@ -27,14 +30,19 @@ class Odometry:
         self.encoder_twist = Twist2D()
         self._ticks: tuple[int, ...] | None = None
         self._uptime: int | None = None
+        self.gaps = 0  # times the samples restarted after a gap, a reboot or a non-finite gyro
 
     def update(self, ticks: tuple[int, int, int, int], uptime_ms: int, gyro_z: float) -> bool:
-        """Add one sample; False when it is the first, a repeat, or older than the last one."""
+        """Add one sample; False when it is the first, a repeat, or starts afresh after a gap (MAX_GAP_MS)."""
         if self._ticks is None or self._uptime is None:
             self._ticks, self._uptime = tuple(ticks), uptime_ms
             return False
         dt_ms = (uptime_ms - self._uptime) & 0xFFFFFFFF
-        if dt_ms == 0 or dt_ms > 0x7FFFFFFF:
+        if dt_ms == 0:
+            return False
+        if dt_ms > MAX_GAP_MS or not math.isfinite(gyro_z):  # backwards (a reboot) wraps to a huge dt too
+            self._ticks, self._uptime = tuple(ticks), uptime_ms
+            self.gaps += 1
             return False
         dt = dt_ms / 1000.0
         rad = math.tau / COUNTS_PER_TURN

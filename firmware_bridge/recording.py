@@ -10,7 +10,7 @@ from pathlib import Path
 import can
 
 from firmware_bridge.framing import crc16
-from firmware_bridge.protocol import Frame
+from firmware_bridge.protocol import NODE_MASK, Frame, database
 from firmware_bridge.transport import Transport
 
 FWLOG_MAGIC = b"FWLOG1\n"
@@ -106,10 +106,23 @@ def read_log(path: Path) -> Iterator[Frame]:
             yield Frame(m.arbitration_id, bytes(m.data), m.timestamp)
 
 
-def replay(transport: Transport, path: Path, speed: float = 1.0) -> int:
-    """Send a log's frames with their original spacing divided by `speed` (0 = as fast as possible)."""
-    n, first, t0 = 0, None, time.monotonic()
+def host_command(frame: Frame) -> bool:
+    """Whether a frame is one of the host's messages (WHEEL_CMD, CONTROL, ESTOP, ...): replayed, it would
+    drive robots, arm them or clear their e-stops."""
+    try:
+        return "HOST" in database().get_message_by_frame_id(frame.arbitration_id & ~NODE_MASK).senders
+    except KeyError:
+        return False
+
+
+def replay(transport: Transport, path: Path, speed: float = 1.0, commands: bool = False) -> tuple[int, int]:
+    """Send a log's frames with their original spacing divided by `speed` (0 = as fast as possible);
+    the host's commands only with `commands`. Returns (frames sent, commands left out)."""
+    n, skipped, first, t0 = 0, 0, None, time.monotonic()
     for f in read_log(path):
+        if not commands and host_command(f):
+            skipped += 1
+            continue
         if speed > 0:
             first = f.timestamp if first is None else first
             delay = (f.timestamp - first) / speed - (time.monotonic() - t0)
@@ -117,4 +130,4 @@ def replay(transport: Transport, path: Path, speed: float = 1.0) -> int:
                 time.sleep(delay)
         transport.send(f)
         n += 1
-    return n
+    return n, skipped

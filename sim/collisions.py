@@ -42,6 +42,9 @@ class ContactCounter:
                 if d < near.get(key, math.inf):
                     near[key] = d
         now = {k for k, d in near.items() if d <= 0.0 or (k in self.touching and d < RELEASE)}
+        for a, b in self.touching - now:  # Bullet reports no positive distances here, so measure the gap itself
+            if p.getClosestPoints(a, b, RELEASE, physicsClientId=self._cid):
+                now.add((a, b))
         new = now - self.touching
         self.touching = now
         self.onsets.extend(sorted(new))

@@ -15,7 +15,7 @@ from csmc.types import Pose2D, Twist2D
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.host import HandshakeError, HostLink
 from firmware_bridge.odometry import Odometry
-from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, decode
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, decode, wrap_i16
 from firmware_bridge.protocol.params import COUNTS_PER_TURN
 from firmware_bridge.robots_file import RobotsFileError, parse_robots
 from firmware_bridge.transport import Transport, TransportError, open_transport, parse_url
@@ -52,6 +52,33 @@ def test_odometry_straight_line_and_tick_wraparound() -> None:
     assert odo.fused.y == pytest.approx(2.0 + dist, rel=1e-3)
     assert odo.twist.vx == pytest.approx(dist, abs=0.02)  # last 10 ms: 13 or 14 counts
     assert not odo.update((wrapped,) * 4, 1000, 0.0), "a repeated uptime is not a new sample"
+
+
+def test_odometry_starts_afresh_after_a_reboot_a_long_gap_or_a_bad_gyro() -> None:
+    """A reboot (uptime back to 0) used to freeze odometry for an hour; one gyro sample stood for a 5 s gap."""
+    per_10ms = COUNTS_PER_TURN // 100
+    odo = Odometry(GEOM, Pose2D())
+    t, k = 3_600_000, 0
+    odo.update((k,) * 4, t, 0.0)
+
+    def drive(samples: int, gyro: float = 0.0) -> int:
+        nonlocal t, k
+        accepted = 0
+        for _ in range(samples):
+            t, k = t + 10, k + per_10ms
+            accepted += odo.update((wrap_i16(k),) * 4, t, gyro)
+        return accepted
+
+    assert drive(10) == 10
+    x = odo.fused.x
+    t, k = 0, 0  # the node rebooted: uptime and counters from zero
+    odo.update((0,) * 4, t, 0.0)
+    assert drive(10) == 10 and odo.fused.x > x + 0.02, "it drives on after the reboot's first sample"
+    t += 5000  # five seconds without feedback, turning at 1 rad/s
+    assert not odo.update((wrap_i16(k),) * 4, t, 1.0)
+    assert odo.fused.theta == 0.0, "no heading jump from one gyro sample across the gap"
+    assert not odo.update((wrap_i16(k + per_10ms),) * 4, t + 10, math.nan) and math.isfinite(odo.fused.theta)
+    assert odo.gaps == 3
 
 
 def test_odometry_trusts_the_gyro_for_yaw() -> None:
@@ -260,6 +287,89 @@ def test_a_failed_send_is_not_retried_so_no_seq_reaches_the_wire_twice() -> None
     assert dropped >= 10, "setpoints during the fault are dropped, not queued for later"
 
 
+class FailsOnDemand(Transport):
+    """A transport whose next send raises once `fail` is set; the reopened one works."""
+
+    fail = False
+
+    def __init__(self, url: str, opened: list) -> None:
+        self.inner = open_transport(url)
+        self.url = self.inner.url
+        self.closed = False
+        opened.append(self)
+
+    def send(self, frame: Frame) -> None:
+        if FailsOnDemand.fail:
+            FailsOnDemand.fail = False
+            raise TransportError("adapter unplugged (injected)")
+        self.inner.send(frame)
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        return self.inner.recv(timeout)
+
+    def close(self) -> None:
+        self.closed = True
+        self.inner.close()
+
+
+def test_a_link_fault_stays_latched_though_the_link_is_back_before_the_robot_is_polled() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        opened: list = []
+        r = robot(url, link=HostLink(url, opener=lambda u: FailsOnDemand(u, opened)))
+        r.connect()
+        FailsOnDemand.fail = True
+        r.link.send("HEARTBEAT", 0, Counter=0, ProtoMajor=PROTO_MAJOR)  # fails: the link reopens by itself
+        assert r.link.wait_for(1, lambda v: r.link.reconnects > 0 and r.link.fault is None, 2.0)
+        assert r.link.wait_for(1, lambda v: r.link.link_up(1), 1.0), "the link is up again"
+        fault = r.read().fault
+        r.command(Twist2D(0.1, 0, 0))
+        dropped = r.commands_dropped
+        r.clear_fault()
+        armed = r.link.wait_for(1, lambda v: v.status["State"] == choice("STATUS", "State", "ARMED"), 1.0)
+        cleared = r.read().fault
+        r.stop()
+        r.link.close()
+    assert fault is not None and "adapter unplugged" in fault
+    assert dropped == 1, "no setpoint until the operator clears the fault"
+    assert armed and cleared is None
+
+
+def test_a_listener_that_raises_fails_the_link_instead_of_ending_its_thread() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        r = robot(url)
+        r.connect()
+
+        def broken(view) -> None:
+            raise RuntimeError("a bug in a listener (injected)")
+
+        r.link.view(1).listeners.append(broken)
+        assert r.link.wait_for(1, lambda v: r.link.bus_errors > 0, 1.0)
+        r.link.view(1).listeners.remove(broken)
+        fault = r.read().fault
+        alive = r.link._reader.is_alive()
+        assert r.link.wait_for(1, lambda v: r.link.link_up(1), 2.0), "it reconnected and hears the node again"
+        r.link.close()
+    assert alive and fault is not None and "a bug in a listener" in fault
+
+
+def test_close_during_a_reconnect_closes_the_port_the_reconnect_opens() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        opened: list = []
+
+        def slow(u: str) -> Transport:
+            if opened:
+                time.sleep(0.5)  # the reopen is still in progress when close() is called
+            return FailsOnDemand(u, opened)
+
+        link = HostLink(url, opener=slow)
+        FailsOnDemand.fail = True
+        link.send("HEARTBEAT", 0, Counter=0, ProtoMajor=PROTO_MAJOR)
+        time.sleep(0.35)  # the reader waits RECONNECT_PERIOD_S (0.2 s), then starts the slow reopen
+        link.close()
+    assert len(opened) == 2 and all(t.closed for t in opened), "no port left open after close()"
+    assert link._transport is None
+
+
 def test_setpoints_are_never_retried_and_stop_goes_out_on_exit() -> None:
     with emulated_bus((1,)) as (url, emu):
         spy = Spy(url)
@@ -435,6 +545,30 @@ def test_the_robots_file_of_the_docs_runs_open_field_on_emulated_robots(tmp_path
     res = run(load_scenario("open-field", duration=1), "bridge", tmp_path / "run", backend_options={"robots": path})
     first = res.log.arrays()["poses"][0, 0]
     assert first[:2] == pytest.approx(example["robots"][0]["start"][:2], abs=0.02)
+
+
+def test_a_second_ctrl_c_while_closing_still_stops_every_other_robot(tmp_path: Path) -> None:
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import BridgeBackend
+    from firmware_bridge.robots_file import load_robots
+
+    backend = BridgeBackend(load_scenario("open-field"), load_robots(_robots_yaml(tmp_path)))
+    first, *others = backend.robots
+    stopped = []
+
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    first.stop = interrupted
+    for r in others:
+        real = r.stop
+        r.stop = lambda real=real, name=r.name: (stopped.append(name), real())[1]
+    with pytest.raises(KeyboardInterrupt):
+        backend.close()
+    states = [d.firmware.state for e in backend.emulators for d in e.devices]
+    assert stopped == [r.name for r in others], "the robots after the interrupted one were still stopped"
+    assert all(not link._reader.is_alive() for link in backend.links.values()), "every link closed"
+    assert len(states) == 3 and choice("STATUS", "State", "ARMED") not in states, "none left armed (ESTOP or IDLE)"
 
 
 def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:

@@ -140,6 +140,38 @@ def test_record_and_replay_a_can_log(slcan_url: str, tmp_path: Path, capsys: pyt
     assert [(f.arbitration_id, f.data) for f in received] == [(f.arbitration_id, f.data) for f in frames]
 
 
+def test_replay_leaves_out_the_hosts_commands_unless_asked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A log taken beside a host holds its CLEAR_FAULTS, ARM and WHEEL_CMD: replayed, they would clear an e-stop
+    and drive the robot."""
+    from firmware_bridge.protocol import choice, encode
+    from firmware_bridge.recording import FramedLogWriter
+
+    log = tmp_path / "host.fwlog"
+    writer = FramedLogWriter(log)
+    feedback = encode("STATUS", 1, State=1, HostSeen=0, Faults=0, LastSeq=0, Uptime=5)
+    commands = [
+        encode("CONTROL", 1, Action=choice("CONTROL", "Action", "CLEAR_FAULTS")),
+        encode("CONTROL", 1, Action=choice("CONTROL", "Action", "ARM")),
+        encode("WHEEL_CMD", 1, WheelFL=10, WheelFR=10, WheelRL=10, WheelRR=10, Seq=1),
+    ]
+    for i, fr in enumerate([feedback, *commands]):
+        writer(Frame(fr.arbitration_id, fr.data, 1.0 + 0.01 * i))
+    writer.stop()
+    for flags, ids in (
+        ([], [feedback.arbitration_id]),
+        (["--with-commands"], [feedback.arbitration_id] + [c.arbitration_id for c in commands]),
+    ):
+        url = f"can:virtual:{bus_name('guard')}"
+        spy = Spy(url)
+        assert main(["replay", "-t", url, str(log), "--speed", "0", *flags]) == 0
+        received = [fr.arbitration_id for fr in spy.frames()]
+        spy.close()
+        assert received == ids
+    out = capsys.readouterr().out
+    assert "replayed 1 frames" in out and "left out 3 host commands (--with-commands sends them)" in out
+    assert "replayed 4 frames" in out
+
+
 def test_replay_of_a_fwlog_keeps_frames_and_spacing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from firmware_bridge.recording import FramedLogWriter
 

@@ -539,6 +539,7 @@ def test_a_contact_that_chatters_within_the_release_gap_counts_once(monkeypatch)
         return rest if d is None else [*rest, (0, wall, robot, -1, -1, None, None, None, d)]
 
     monkeypatch.setattr(collisions.p, "getContactPoints", points)
+    monkeypatch.setattr(collisions.p, "getClosestPoints", lambda a, b, distance, physicsClientId: [])
     counter = ContactCounter(0, [robot], [wall], ground)
     counts = []
     for _ in range(9):
@@ -546,3 +547,28 @@ def test_a_contact_that_chatters_within_the_release_gap_counts_once(monkeypatch)
         counts.append(counter.count)
     assert counts == [1, 1, 1, 1, 1, 1, 2, 2, 2] and counter.onsets == [(1, 7), (1, 7)]
     assert collisions.RELEASE > 1.5e-3
+
+
+@pytest.mark.parametrize("against", ["robot", "wall"])
+def test_real_shapes_chattering_within_the_release_gap_count_once(against):
+    """Bullet reports no contact point at a positive gap for these shapes, so the counter measures the gap itself:
+    a body that comes within 2 mm and touches again is one collision; one that leaves beyond it is a new one."""
+    wall = {"walls": [{"from": [-2.0, 0.5], "to": [2.0, 0.5], "thickness": 0.1}]} if against == "wall" else {}
+    b = PyBulletBackend(scenario(n=2, **wall), starts=[Pose2D(0.0, 0.0, 0.0), Pose2D(0.0, -1.0, 0.0)])
+    try:
+        cid, moving, other = b._cid, b.robots[0].body, b.robots[1].body
+        z = p.getBasePositionAndOrientation(moving, physicsClientId=cid)[0][2]
+        face = 0.45 - 0.12 if against == "wall" else -1.0 + 0.24  # the wall's face, or the other robot's box side
+        if against == "robot":
+            p.resetBasePositionAndOrientation(other, (0.0, -1.0, z), (0, 0, 0, 1), physicsClientId=cid)
+        counts = []
+        for gap_mm in (1.5, -0.3, 1.2, -0.2, 0.8, -0.1, 1.5, -0.3, 3.0, -0.2):
+            y = face - gap_mm / 1e3 if against == "wall" else face + gap_mm / 1e3
+            y -= 1e-3 if against == "wall" else 0.0  # Bullet reports the mesh 1.0 mm early (CONTACT_MARGIN)
+            p.resetBasePositionAndOrientation(moving, (0.0, y, z), (0, 0, 0, 1), physicsClientId=cid)
+            p.performCollisionDetection(physicsClientId=cid)
+            b.contacts.update()
+            counts.append(b.contacts.count)
+    finally:
+        b.close()
+    assert counts == [0, 1, 1, 1, 1, 1, 1, 1, 1, 2], counts
