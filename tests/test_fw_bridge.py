@@ -125,6 +125,16 @@ def test_link_counts_as_up_only_while_status_arrives() -> None:
     assert r.commands_dropped == 1, "no setpoint goes out on a stale link"
 
 
+def _latched_then_cleared(r: BridgeRobot) -> tuple[str | None, int, bool, str | None]:
+    """With the link up again: the fault read, the commands dropped, then after clear_fault() armed and the fault."""
+    fault = r.read().fault
+    r.command(Twist2D(0.2, 0, 0))
+    dropped = r.commands_dropped
+    r.clear_fault()
+    armed = r.link.wait_for(r.node, lambda v: v.status["State"] == choice("STATUS", "State", "ARMED"), 1.0)
+    return fault, dropped, armed, r.read().fault
+
+
 def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
     """STATUS lost one way: the host stops the node at once (its watchdog would allow 2 s) and latches."""
     with emulated_bus((1,)) as (url, emu):
@@ -144,12 +154,7 @@ def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
         state_after_stop = fw.state
         fw._feedback = feedback
         assert r.link.wait_for(1, lambda v: r.link.link_up(1), 1.0)
-        still = r.read().fault
-        r.command(Twist2D(0.2, 0, 0))
-        dropped = r.commands_dropped
-        r.clear_fault()
-        armed = r.link.wait_for(1, lambda v: v.status["State"] == choice("STATUS", "State", "ARMED"), 1.0)
-        cleared = r.read().fault
+        still, dropped, armed, cleared = _latched_then_cleared(r)
         r.stop()
         r.link.close()
         spy.close()
@@ -321,12 +326,7 @@ def test_a_link_fault_stays_latched_though_the_link_is_back_before_the_robot_is_
         r.link.send("HEARTBEAT", 0, Counter=0, ProtoMajor=PROTO_MAJOR)  # fails: the link reopens by itself
         assert r.link.wait_for(1, lambda v: r.link.reconnects > 0 and r.link.fault is None, 2.0)
         assert r.link.wait_for(1, lambda v: r.link.link_up(1), 1.0), "the link is up again"
-        fault = r.read().fault
-        r.command(Twist2D(0.1, 0, 0))
-        dropped = r.commands_dropped
-        r.clear_fault()
-        armed = r.link.wait_for(1, lambda v: v.status["State"] == choice("STATUS", "State", "ARMED"), 1.0)
-        cleared = r.read().fault
+        fault, dropped, armed, cleared = _latched_then_cleared(r)
         r.stop()
         r.link.close()
     assert fault is not None and "adapter unplugged" in fault
