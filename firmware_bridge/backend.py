@@ -5,7 +5,7 @@ from __future__ import annotations
 import atexit
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,9 +28,9 @@ STOP_CONFIRM_S = 0.15
 STATE_ARMED = choice("STATUS", "State", "ARMED")
 
 
-def _disarmed(view: NodeView) -> bool:
-    """The node's latest STATUS says it no longer drives (IDLE, FAULT or ESTOP)."""
-    return view.status is not None and view.status["State"] != STATE_ARMED
+def _disarmed_since(t: float) -> Callable[[NodeView], bool]:
+    """Whether a node's STATUS from after t says it no longer drives (a silent node's last word says nothing)."""
+    return lambda view: view.status is not None and view.status_time > t and view.status["State"] != STATE_ARMED
 
 
 def default_geometry() -> MecanumGeometry:
@@ -137,11 +137,12 @@ class BridgeBackend:
                 except BaseException as exc:
                     failed.append(exc)
 
+        stopped_at = time.monotonic()
         each(robots, lambda r: r.stop())
-        deadline = time.monotonic() + STOP_CONFIRM_S
+        deadline = stopped_at + STOP_CONFIRM_S
 
         def confirm(r: BridgeRobot) -> None:
-            if not r.link.wait_for(r.node, _disarmed, max(0.0, deadline - time.monotonic())):
+            if not r.link.wait_for(r.node, _disarmed_since(stopped_at), max(0.0, deadline - time.monotonic())):
                 log.warning("%s: node %d did not confirm DISARM; sending ESTOP (HOST_EXIT)", r.name, r.node)
                 r.link.send("ESTOP", r.node, Reason=choice("ESTOP", "Reason", "HOST_EXIT"))
 

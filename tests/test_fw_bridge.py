@@ -571,6 +571,28 @@ def test_a_second_ctrl_c_while_closing_still_stops_every_other_robot(tmp_path: P
     assert len(states) == 3 and choice("STATUS", "State", "ARMED") not in states, "none left armed (ESTOP or IDLE)"
 
 
+def test_a_silent_node_gets_the_exit_estop_though_its_last_status_said_idle(tmp_path: Path) -> None:
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import BridgeBackend
+    from firmware_bridge.robots_file import load_robots
+
+    robots = _robots_yaml(tmp_path)
+    bus = robots.read_text().split("can:virtual:")[1].split("'")[0]
+    backend = BridgeBackend(load_scenario("open-field"), load_robots(robots))
+    spy = Spy(f"can:virtual:{bus}")
+    silent = backend.robots[0]
+    silent.link.send("CONTROL", silent.node, Action=choice("CONTROL", "Action", "DISARM"))
+    assert silent.link.wait_for(silent.node, lambda v: v.status["State"] == choice("STATUS", "State", "IDLE"), 1.0)
+    fw = next(d.firmware for e in backend.emulators for d in e.devices if d.firmware.node == silent.node)
+    fw._feedback = lambda t: []  # the node falls silent: its last STATUS said IDLE
+    time.sleep(0.05)
+    spy.drain()
+    backend.close()
+    sent = [d for d in spy.drain() if d.name == "ESTOP"]
+    spy.close()
+    assert [(d.node, d.signals["Reason"]) for d in sent] == [(silent.node, choice("ESTOP", "Reason", "HOST_EXIT"))]
+
+
 def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
     from csmc.runner import run
     from csmc.scenario import load_scenario
