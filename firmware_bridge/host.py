@@ -128,7 +128,7 @@ class HostLink:
             transport.send(frame)
             return True
         except TransportError as exc:
-            self._link_failed(exc)
+            self._link_failed(exc, transport)
             return False
 
     # ---- queries --------------------------------------------------------------------------------
@@ -202,7 +202,7 @@ class HostLink:
             try:
                 frame = transport.recv(0.05)
             except Exception as exc:  # TransportError, or a driver's own: either way the link has failed
-                self._link_failed(exc)
+                self._link_failed(exc, transport)
                 continue
             if frame is None:
                 continue
@@ -215,7 +215,7 @@ class HostLink:
                 try:
                     self.view(d.node).on(d, time.monotonic())
                 except Exception as exc:  # a listener's bug must not end the thread and leave the link looking up
-                    self._link_failed(exc)
+                    self._link_failed(exc, transport)
 
     def _heartbeat_loop(self) -> None:
         counter = 0
@@ -223,12 +223,13 @@ class HostLink:
             self.send("HEARTBEAT", 0, Counter=counter, ProtoMajor=PROTO_MAJOR)
             counter = (counter + 1) & 0xFF
 
-    def _link_failed(self, exc: BaseException) -> None:
-        """Report the fault, make one best-effort broadcast ESTOP (LINK_LOST), then close the transport."""
+    def _link_failed(self, exc: BaseException, failed: Transport) -> None:
+        """Report the fault, make one best-effort broadcast ESTOP (LINK_LOST), then close the failed transport;
+        a late error from one already replaced is not this link's any more."""
         with self._lock:
-            transport, self._transport = self._transport, None
-            if transport is None:
+            if self._transport is not failed:
                 return
+            transport, self._transport = failed, None
             self.bus_errors += 1
             self.fault = self.last_fault = f"link error on {self.url}: {exc}"
         log.warning("%s", self.fault)

@@ -334,6 +334,21 @@ def test_a_link_fault_stays_latched_though_the_link_is_back_before_the_robot_is_
     assert armed and cleared is None
 
 
+def test_a_late_error_from_a_replaced_port_does_not_close_the_new_one() -> None:
+    with emulated_bus((1,)) as (url, emu):
+        opened: list = []
+        link = HostLink(url, opener=lambda u: FailsOnDemand(u, opened))
+        FailsOnDemand.fail = True
+        link.send("HEARTBEAT", 0, Counter=0, ProtoMajor=PROTO_MAJOR)
+        assert link.wait_for(1, lambda v: link.reconnects > 0 and link.fault is None, 2.0)
+        old, new = opened
+        link._link_failed(TransportError("late error from the old port"), old)
+        current, closed, fault, errors = link._transport, new.closed, link.fault, link.bus_errors
+        link.close()
+    assert current is new and not closed, "the reopened port is kept"
+    assert fault is None and errors == 1, "only the first failure counts"
+
+
 def test_a_listener_that_raises_fails_the_link_instead_of_ending_its_thread() -> None:
     with emulated_bus((1,)) as (url, emu):
         r = robot(url)
