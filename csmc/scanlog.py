@@ -145,11 +145,10 @@ def _check_arrays(path: Path, d: dict[str, np.ndarray]) -> None:
     missing = [k for k in ARRAY_DIMS if k not in d]
     if missing:
         raise ValueError(f"{path}: missing {', '.join(missing)}; expected the arrays {', '.join(ARRAY_DIMS)}")
-    sizes = {"2": 2, "3": 3, "4": 4}
+    frames = d["stamp"].shape[0] if d["stamp"].ndim == 1 else -1  # a stamp of another shape fails below
+    sizes = {"2": 2, "3": 3, "4": 4, "T": frames, "T+1": frames + 1}
     for key, dims in ARRAY_DIMS.items():
         shape = d[key].shape
-        if "T" in sizes:
-            sizes["T+1"] = sizes["T"] + 1
         if len(shape) != len(dims) or any(sizes.setdefault(dim, n) != n for dim, n in zip(dims, shape, strict=False)):
             known = {k: v for k, v in sizes.items() if not k[0].isdigit()}
             raise ValueError(f"{path}: {key} has shape {shape}; expected ({', '.join(dims)}) with {known}")

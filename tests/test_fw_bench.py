@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import bench_bridge  # noqa: E402
+import bench_bridge
 
 
 def test_uart_framing_rate_and_virtual_round_trip_meet_targets() -> None:

@@ -61,7 +61,7 @@ def test_odometry_starts_afresh_after_a_reboot_a_long_gap_or_a_bad_gyro() -> Non
     t, k = 3_600_000, 0
     odo.update((k,) * 4, t, 0.0)
 
-    def drive(samples: int, gyro: float = 0.0) -> int:
+    def feed(samples: int, gyro: float = 0.0) -> int:
         nonlocal t, k
         accepted = 0
         for _ in range(samples):
@@ -69,11 +69,11 @@ def test_odometry_starts_afresh_after_a_reboot_a_long_gap_or_a_bad_gyro() -> Non
             accepted += odo.update((wrap_i16(k),) * 4, t, gyro)
         return accepted
 
-    assert drive(10) == 10
+    assert feed(10) == 10
     x = odo.fused.x
     t, k = 0, 0  # the node rebooted: uptime and counters from zero
     odo.update((0,) * 4, t, 0.0)
-    assert drive(10) == 10 and odo.fused.x > x + 0.02, "it drives on after the reboot's first sample"
+    assert feed(10) == 10 and odo.fused.x > x + 0.02, "it drives on after the reboot's first sample"
     t += 5000  # five seconds without feedback, turning at 1 rad/s
     assert not odo.update((wrap_i16(k),) * 4, t, 1.0)
     assert odo.fused.theta == 0.0, "no heading jump from one gyro sample across the gap"
@@ -516,9 +516,10 @@ def test_robots_file_validation_names_entry_and_key() -> None:
 # ---- the backend under the csmc runner -------------------------------------------------------------
 
 
-def _robots_yaml(tmp_path: Path) -> Path:
+def _robots_yaml(tmp_path: Path, bus: str | None = None) -> Path:
+    """Three emulated robots: two on one virtual CAN bus (`bus`, else a fresh one), one on a UART pty."""
     p = tmp_path / "robots.yaml"
-    bus = f"fwrun-{time.monotonic_ns()}"
+    bus = bus or bus_name("run")
     p.write_text(
         "emulate: true\nrobots:\n"
         f"  - {{name: follower0, transport: 'can:virtual:{bus}', node: 1}}\n"
@@ -552,7 +553,7 @@ def test_the_robots_file_of_the_docs_runs_open_field_on_emulated_robots(tmp_path
 
     text = (Path(__file__).resolve().parents[1] / "docs" / "bridge.md").read_text()
     example = yaml.safe_load(re.search(r"Write a robots file:\n\n```yaml\n(.*?)```", text, re.S).group(1))
-    bus = f"fwdocs-{time.monotonic_ns()}"
+    bus = bus_name("docs")
     for r in example["robots"]:
         r["transport"] = f"can:virtual:{bus}" if r["transport"].startswith("can:") else "uart:pty"
     path = tmp_path / "robots.yaml"
@@ -591,8 +592,8 @@ def test_a_silent_node_gets_the_exit_estop_though_its_last_status_said_idle(tmp_
     from firmware_bridge.backend import BridgeBackend
     from firmware_bridge.robots_file import load_robots
 
-    robots = _robots_yaml(tmp_path)
-    bus = robots.read_text().split("can:virtual:")[1].split("'")[0]
+    bus = bus_name("silent")
+    robots = _robots_yaml(tmp_path, bus)
     backend = BridgeBackend(load_scenario("open-field"), load_robots(robots))
     spy = Spy(f"can:virtual:{bus}")
     silent = backend.robots[0]

@@ -25,6 +25,11 @@ def errors(frames) -> list[str]:
     return [label("ERROR", "Code", decode(f).signals["Code"]) for f in frames if decode(f).name == "ERROR"]
 
 
+def error(frames) -> dict:
+    """The signals of the first ERROR among the frames."""
+    return next(decode(f) for f in frames if decode(f).name == "ERROR").signals
+
+
 def resp(frames):
     return next(decode(f) for f in frames if decode(f).name == "PARAM_RESP")
 
@@ -114,7 +119,7 @@ def test_estop_addressed_to_another_node_is_ignored() -> None:
 def test_out_of_range_is_clamped_flagged_and_nacked() -> None:
     fw = armed()
     out = fw.handle(cmd(1, 40.0, -5.0, -60.0, 5.0), 0.0)
-    err = next(decode(f) for f in out if decode(f).name == "ERROR").signals
+    err = error(out)
     assert errors(out) == ["OUT_OF_RANGE"] and err["Detail"] == 0b0101 and err["Seq"] == 1
     assert err["OffendingId"] == cmd(1).arbitration_id
     frames = fw.advance(0.15)
@@ -194,7 +199,7 @@ def test_arm_refused_for_a_latched_fault_reports_only_the_latched_bits() -> None
     fw.handle(cmd(1, fl=40.0), 0.0)  # clamped: CLAMPED is set until the next STATUS
     fw.handle(encode("ESTOP", 1, Reason=0), 0.0)
     out = fw.handle(control("ARM"), 0.0)
-    err = next(decode(f) for f in out if decode(f).name == "ERROR").signals
+    err = error(out)
     assert errors(out) == ["FAULT_LATCHED"] and err["Detail"] == int(Fault.ESTOP)
 
 

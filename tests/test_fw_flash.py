@@ -197,14 +197,19 @@ def test_another_protocol_major_with_the_same_hash_is_refused_before_anything_is
         flash_can("can:virtual:unused", FLASH_BASE, bytes(image), 1)
 
 
-def test_an_image_off_the_flash_base_or_beyond_the_erase_commands_is_refused(tmp_path: Path) -> None:
-    lines = []  # no type-04 record: the image lands at 0x00000000
-    for off in range(0, len(IMAGE), 16):
-        chunk = IMAGE[off : off + 16]
+def _write_hex(path: Path, image: bytes, upper: str | None = None) -> Path:
+    """The image as Intel HEX data records of 16 bytes, after an optional type-04 (upper address) record."""
+    lines = [] if upper is None else [upper]
+    for off in range(0, len(image), 16):
+        chunk = image[off : off + 16]
         rec = bytes([len(chunk)]) + off.to_bytes(2, "big") + b"\x00" + chunk
         lines.append(":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper())
-    (tmp_path / "fw.hex").write_text("\n".join([*lines, ":00000001FF"]) + "\n")
-    address, data = load_image(tmp_path / "fw.hex")
+    path.write_text("\n".join([*lines, ":00000001FF"]) + "\n")
+    return path
+
+
+def test_an_image_off_the_flash_base_or_beyond_the_erase_commands_is_refused(tmp_path: Path) -> None:
+    address, data = load_image(_write_hex(tmp_path / "fw.hex", IMAGE))  # no type-04 record: it lands at 0
     with emulated_bus((1,)) as (url, emu):
         with pytest.raises(ImageError, match=r"image starts at 0x00000000; expected 0x08000000, the start of flash"):
             flash_can(url, address, data, 1)
@@ -215,14 +220,7 @@ def test_an_image_off_the_flash_base_or_beyond_the_erase_commands_is_refused(tmp
 
 
 def test_intel_hex_loads_like_the_bin(tmp_path: Path) -> None:
-    lines = [":020000040800F2"]
-    for off in range(0, len(IMAGE), 16):
-        chunk = IMAGE[off : off + 16]
-        rec = bytes([len(chunk)]) + off.to_bytes(2, "big") + b"\x00" + chunk
-        lines.append(":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper())
-    lines.append(":00000001FF")
-    (tmp_path / "fw.hex").write_text("\n".join(lines) + "\n")
-    assert load_image(tmp_path / "fw.hex") == (FLASH_BASE, IMAGE)
+    assert load_image(_write_hex(tmp_path / "fw.hex", IMAGE, ":020000040800F2")) == (FLASH_BASE, IMAGE)
     (tmp_path / "bad.hex").write_text(":0400000001020304FF\n")
     with pytest.raises(ImageError, match="bad.hex:1: bad record length or checksum"):
         load_image(tmp_path / "bad.hex")

@@ -2,14 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
+import bench_sim
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import bench_sim  # noqa: E402
 
 
 def test_the_bare_replay_makes_the_pipelines_motion_bit_for_bit() -> None:

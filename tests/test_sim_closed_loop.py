@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
+import bench_sim
 import numpy as np
 import pybullet as p
 import pytest
@@ -15,10 +14,6 @@ from csmc.runner import run
 from csmc.scenario import load_scenario
 from sim.backend import PyBulletBackend
 from sim.collisions import ContactCounter
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import bench_sim  # noqa: E402
 
 
 @pytest.fixture(scope="module")

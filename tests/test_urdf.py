@@ -303,10 +303,7 @@ def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
     ],
 )
 def test_a_description_the_kinematics_would_misread_is_refused(tmp_path, old, new, match):
-    text = URDF.read_text()
-    assert old in text
-    bad = tmp_path / "bad.urdf"
-    bad.write_text(text.replace(old, new, 1))
+    bad = _edited(tmp_path, "bad", (old, new))
     with pytest.raises(ValueError, match=match):
         load_geometry(bad)
 

@@ -144,12 +144,10 @@ class Flocking(FollowerController):
 
     def _not_neighbours(self, peers: Mapping[int, NeighbourMessage]) -> np.ndarray:
         """The beta-agents' sources less the returns off neighbours, which the alpha-lattice already spaces."""
-        pts = self._obstacles
-        if len(pts) == 0 or not peers:
-            return pts
-        at = np.array([(m.pose.x, m.pose.y) for m in peers.values()])
-        near = np.hypot(*(pts[:, None, :] - at[None, :, :]).transpose(2, 0, 1)) <= self.gains.neighbour_radius
-        return pts[~near.any(axis=1)]
+        from csmc.perception.fusion import remove_robots  # here: perception brings open3d, which scenarios need not
+
+        at = np.array([(m.pose.x, m.pose.y) for m in peers.values()]).reshape(-1, 2)
+        return remove_robots(self._obstacles, at, self.gains.neighbour_radius)
 
     def _beta(self, pts: np.ndarray, qx: float, qy: float, px: float, py: float) -> tuple[float, float]:
         """beta-agents (Olfati-Saber Eq. 51-53): repulsion from, and damping toward, obstacle points."""

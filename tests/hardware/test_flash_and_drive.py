@@ -135,12 +135,12 @@ def test_watchdog_fires_after_watchdog_ms_and_stops_the_wheels_within_250_ms(rob
     assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] == 0, 0.5)
 
 
-def _refusal(robot: BridgeRobot, send, timeout: float = 0.3) -> dict:
+def _refusal(robot: BridgeRobot, send) -> dict:
     """Send one frame (through `send`) and return the ERROR the node answers it with."""
     view = robot.link.view(robot.node)
     before = view.error_count
     send()
-    assert robot.link.wait_for(robot.node, lambda v: v.error_count > before, timeout), "no ERROR came back"
+    assert robot.link.wait_for(robot.node, lambda v: v.error_count > before, 0.3), "no ERROR came back"
     return dict(list(view.errors)[-1])
 
 
