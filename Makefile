@@ -3,7 +3,7 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drivers liburdfdom-tools
+DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drivers liburdfdom-tools xvfb xauth
 # pybullet publishes wheels for CPython 3.10 and 3.11 only; pip builds it from source on newer ones
 BUILD_DEBS := g++ python3-dev
 SCENARIO ?= open-field
@@ -13,7 +13,8 @@ PYTEST_ARGS ?=
 
 setup: $(STAMP)
 
-# Debian packages the venv, open3d (libOpen3D links libusb, libGL and libEGL) and the URDF checks need;
+# Debian packages the venv, open3d (libOpen3D links libusb, libGL and libEGL), the URDF checks and the GUI tests
+# (a virtual X display) need;
 # installed only when absent (we run as root, or through sudo).
 debs:
 	@need="$(DEBS)"; $(PY) -c 'import sys; sys.exit(sys.version_info < (3, 12))' && need="$$need $(BUILD_DEBS)"; \
@@ -24,7 +25,7 @@ debs:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	@$(MAKE) --no-print-directory debs
 	@$(BIN)/python -m pip --version >/dev/null 2>&1 || $(PY) -m venv --clear $(VENV)  # none, or a broken one
 	$(BIN)/python -m pip install -q --upgrade pip

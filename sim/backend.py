@@ -156,6 +156,9 @@ class PyBulletBackend:
             p.setPhysicsEngineParameter(**self.engine_parameters, physicsClientId=cid)
             if gui:
                 p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=cid)
+                # the window's renderer builds each link's visuals as it loads unless rendering is off: 5.9 s
+                # a robot under Mesa's llvmpipe with it on, 0.07 s off (docs/sim.md); on again once all is built
+                p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
                 x0, y0 = starts[0].x, starts[0].y
                 p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)
             self.plane, self.obstacles = build(cid, scenario.map)
@@ -190,6 +193,8 @@ class PyBulletBackend:
             self._scan_period = 1 / Fraction(self.lidar_rate)
             self._lidar_ticks = 0
             self._next_scan = 0
+            if gui:
+                p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 1, physicsClientId=cid)
             self._wall = time.perf_counter()
             self._scan()
         except BaseException:

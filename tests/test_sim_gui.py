@@ -1,0 +1,115 @@
+"""`--gui` for real: pybullet's window on a virtual X display (Xvfb, which `make setup` installs).
+
+pybullet allows one GUI connection per process, so each check runs in a subprocess of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+XVFB = shutil.which("Xvfb")
+pytestmark = pytest.mark.skipif(XVFB is None, reason="Xvfb is not installed (make setup installs Debian's xvfb)")
+START_TIMEOUT = 20.0  # s for Xvfb to report its display
+
+
+@pytest.fixture(scope="module")
+def display() -> Iterator[str]:
+    """A fresh virtual display, its number chosen by Xvfb (-displayfd) so parallel runs do not collide."""
+    read, write = os.pipe()
+    proc = subprocess.Popen(
+        [XVFB, "-displayfd", str(write), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+        pass_fds=(write,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    os.close(write)
+    try:
+        ready, _, _ = select.select([read], [], [], START_TIMEOUT)
+        number = os.read(read, 64).decode().strip() if ready else ""
+        if not number:
+            pytest.fail(f"Xvfb reported no display within {START_TIMEOUT:g} s")
+        yield f":{number}"
+    finally:
+        os.close(read)
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _run(args: list[str], display: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "DISPLAY": display}
+    return subprocess.run(args, env=env, cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+WINDOW_CHECK = """
+import json, time
+import numpy as np
+import pybullet as p
+from csmc.scenario import load_scenario
+from sim.backend import PyBulletBackend
+
+rendering = [1]
+loads = []  # rendering's state at each body pybullet builds
+real_configure, real_urdf, real_body = p.configureDebugVisualizer, p.loadURDF, p.createMultiBody
+
+def configure(flag, enable, **kw):
+    if flag == p.COV_ENABLE_RENDERING:
+        rendering[0] = enable
+    return real_configure(flag, enable, **kw)
+
+def loader(real):
+    def load(*a, **kw):
+        loads.append(rendering[0])
+        return real(*a, **kw)
+    return load
+
+p.configureDebugVisualizer, p.loadURDF, p.createMultiBody = configure, loader(real_urdf), loader(real_body)
+b = PyBulletBackend(load_scenario("sparse-dense"), gui=True)
+cid = b._cid
+w, h, view, proj = p.getDebugVisualizerCamera(physicsClientId=cid)[:4]
+seg = np.asarray(p.getCameraImage(w // 4, h // 4, view, proj, physicsClientId=cid)[4]).ravel()
+for _ in range(25):
+    b.step(0.02)
+paced = time.perf_counter() - b._wall
+print("RESULT " + json.dumps({
+    "method": p.getConnectionInfo(cid)["connectionMethod"] == p.GUI,
+    "loads": loads, "rendering": rendering[0], "seen": sorted({int(v) for v in seg if v >= 0}),
+    "robots": [r.body for r in b.robots], "obstacles": len(b.obstacles), "paced": paced, "sim": b.now(),
+}))
+b.close()
+"""
+
+
+def test_the_window_builds_with_rendering_off_then_shows_every_robot_paced_to_real_time(display: str) -> None:
+    """The world loads with the renderer off (it built each link's visuals as it loaded: 5.9 s a robot
+    under llvmpipe), rendering is on again for the run, the window's camera sees every robot, and
+    the run keeps to the wall clock."""
+    out = _run([sys.executable, "-c", WINDOW_CHECK], display, Path.cwd())
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:])
+    assert result["method"], "expected a p.GUI connection"
+    assert len(result["loads"]) == 1 + result["obstacles"] + len(result["robots"])  # plane, obstacles, robots
+    assert set(result["loads"]) == {0}, "a body was built with rendering on"
+    assert result["rendering"] == 1, "rendering left off: the window would stay blank"
+    assert set(result["robots"]) <= set(result["seen"]), f"robots {result['robots']}, seen {result['seen']}"
+    assert result["paced"] >= result["sim"] - 1e-3 and result["sim"] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_a_gui_run_writes_what_the_same_headless_run_writes(display: str, tmp_path: Path) -> None:
+    """The window changes the pace, not the physics: the same seed gives the same trajectory, bit for bit."""
+    csmc = [sys.executable, "-m", "csmc.cli", "run", "open-field", "--duration", "2", "--quiet"]
+    gui = _run([*csmc, "--gui", "--out", str(tmp_path / "gui")], display, tmp_path)
+    headless = _run([*csmc, "--out", str(tmp_path / "headless")], display, tmp_path)
+    assert gui.returncode == 0 and headless.returncode == 0, gui.stderr[-2000:] + headless.stderr[-2000:]
+    a, b = (tmp_path / d / "trajectory.csv" for d in ("gui", "headless"))
+    assert a.read_bytes() == b.read_bytes()
+    ma, mb = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("gui", "headless"))
+    assert ma == mb and ma["collisions"] == 0
