@@ -159,8 +159,8 @@ class PyBulletBackend:
                 # the window's renderer builds each link's visuals as it loads unless rendering is off: 5.9 s
                 # a robot under Mesa's llvmpipe with it on, 0.07 s off (docs/sim.md); on again once all is built
                 p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
-                x0, y0 = starts[0].x, starts[0].y
-                p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)
+                x0, y0 = np.mean([(s.x, s.y) for s in starts], axis=0)  # step() keeps it on the robots' centroid
+                p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (float(x0), float(y0), 0.0), physicsClientId=cid)
             self.plane, self.obstacles = build(cid, scenario.map)
             model, _ = pybullet_urdf(urdf_path)
             spawn = touch_height(urdf_path) + SPAWN_CLEARANCE
@@ -285,10 +285,22 @@ class PyBulletBackend:
             if elapsed > 0:
                 r.update_odometry(elapsed)
             r.invalidate(stamp)
+        if self.gui:
+            self._follow_camera()
         if self.realtime:
             lag = self._wall + stamp - time.perf_counter()
             if lag > 0:
                 time.sleep(lag)
+
+    def _follow_camera(self) -> None:
+        """Keep the window's camera on the robots' centroid; its distance, yaw and pitch stay the user's (the mouse)."""
+        cid = self._cid
+        xy = np.array([p.getBasePositionAndOrientation(r.body, physicsClientId=cid)[0][:2] for r in self.robots])
+        xy = xy[np.isfinite(xy).all(axis=1)]  # a blown-up robot would take the camera with it
+        if len(xy):
+            yaw, pitch, distance = p.getDebugVisualizerCamera(physicsClientId=cid)[8:11]
+            x, y = xy.mean(axis=0)
+            p.resetDebugVisualizerCamera(distance, yaw, pitch, (float(x), float(y), 0.0), physicsClientId=cid)
 
     def close(self) -> None:
         if self._cid is not None and p.isConnected(physicsClientId=self._cid):

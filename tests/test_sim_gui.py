@@ -5,7 +5,9 @@ pybullet allows one GUI connection per process, so each check runs in a subproce
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import os
 import select
 import shutil
@@ -54,6 +56,7 @@ import json, time
 import numpy as np
 import pybullet as p
 from csmc.scenario import load_scenario
+from csmc.types import Twist2D
 from sim.backend import PyBulletBackend
 
 rendering = [1]
@@ -76,31 +79,63 @@ b = PyBulletBackend(load_scenario("sparse-dense"), gui=True)
 cid = b._cid
 w, h, view, proj = p.getDebugVisualizerCamera(physicsClientId=cid)[:4]
 seg = np.asarray(p.getCameraImage(w // 4, h // 4, view, proj, physicsClientId=cid)[4]).ravel()
+
+def centroid():
+    return np.mean([r.truth()[0].as_tuple()[:2] for r in b.robots], axis=0).tolist()
+
+start_target, start_centroid = p.getDebugVisualizerCamera(physicsClientId=cid)[11][:2], centroid()
 for _ in range(25):
     b.step(0.02)
-paced = time.perf_counter() - b._wall
+paced, sim = time.perf_counter() - b._wall, b.now()  # the wall time since t = 0 for 0.5 s of run
+p.resetDebugVisualizerCamera(3.0, 30.0, -30.0, (0.0, 0.0, 0.0), physicsClientId=cid)  # as the user's mouse would
+time.sleep(0.5)  # the window's thread applies a camera reset at its next frame
+moved_from = centroid()
+for r in b.robots:
+    r.command(Twist2D(0.5, 0.0, 0.0))
+for _ in range(25):
+    b.step(0.02)
+time.sleep(0.5)
+camera = p.getDebugVisualizerCamera(physicsClientId=cid)
 print("RESULT " + json.dumps({
     "method": p.getConnectionInfo(cid)["connectionMethod"] == p.GUI,
     "loads": loads, "rendering": rendering[0], "seen": sorted({int(v) for v in seg if v >= 0}),
-    "robots": [r.body for r in b.robots], "obstacles": len(b.obstacles), "paced": paced, "sim": b.now(),
+    "robots": [r.body for r in b.robots], "obstacles": len(b.obstacles), "paced": paced, "sim": sim,
+    "moved_from": moved_from, "start_target": start_target, "start_centroid": start_centroid, "target": camera[11][:2],
+    "centroid": centroid(), "view": camera[8:11],
 }))
 b.close()
 """
+
+
+@functools.cache
+def _window(display: str) -> dict:
+    """WINDOW_CHECK's findings, run once for the tests that read them."""
+    out = _run([sys.executable, "-c", WINDOW_CHECK], display, Path.cwd())
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:])
 
 
 def test_the_window_builds_with_rendering_off_then_shows_every_robot_paced_to_real_time(display: str) -> None:
     """The world loads with the renderer off (it built each link's visuals as it loaded: 5.9 s a robot
     under llvmpipe), rendering is on again for the run, the window's camera sees every robot, and
     the run keeps to the wall clock."""
-    out = _run([sys.executable, "-c", WINDOW_CHECK], display, Path.cwd())
-    assert out.returncode == 0, out.stderr[-2000:]
-    result = json.loads(next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:])
+    result = _window(display)
     assert result["method"], "expected a p.GUI connection"
     assert len(result["loads"]) == 1 + result["obstacles"] + len(result["robots"])  # plane, obstacles, robots
     assert set(result["loads"]) == {0}, "a body was built with rendering on"
     assert result["rendering"] == 1, "rendering left off: the window would stay blank"
     assert set(result["robots"]) <= set(result["seen"]), f"robots {result['robots']}, seen {result['seen']}"
     assert result["paced"] >= result["sim"] - 1e-3 and result["sim"] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_the_window_follows_the_robots_and_keeps_the_users_view(display: str) -> None:
+    """The camera starts on the formation's centroid and stays on it as the robots drive off, while the
+    distance, yaw and pitch the user set with the mouse are kept."""
+    result = _window(display)
+    assert result["start_target"] == pytest.approx(result["start_centroid"], abs=0.01)  # the robots settled
+    assert math.dist(result["centroid"], result["moved_from"]) > 0.15  # 0.5 s at 0.5 m/s
+    assert result["target"] == pytest.approx(result["centroid"], abs=1e-4)
+    assert result["view"] == pytest.approx([30.0, -30.0, 3.0], abs=1e-4)
 
 
 def test_a_gui_run_writes_what_the_same_headless_run_writes(display: str, tmp_path: Path) -> None:
