@@ -16,6 +16,7 @@ CYLINDER_SIDES = 48  # prism sides for a cylinder: 0.2 % of the radius off a tru
 # circumscribed: the faces touch the true circle at their midpoints and never cut inside it; the
 # corners lie this many radii from the centre
 CIRCUMSCRIBED = 1.0 / math.cos(math.pi / CYLINDER_SIDES)
+OBSTACLE_RGBA = (0.55, 0.57, 0.62, 1.0)  # in the window: grey against the checkered ground
 
 # Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
 # the LiDAR housing) touch each other and obstacles; hubs carry no shape. Bullet's ray tests
@@ -50,8 +51,14 @@ def prism(polygon: Sequence[tuple[float, float]], height: float) -> tuple[list[l
     return verts, tris
 
 
-def _static(cid: int, polygon: Sequence[tuple[float, float]], x: float, y: float, yaw: float) -> int:
-    """A fixed obstacle as a static triangle mesh: rays test its BVH, twice as fast as a convex box."""
+def _static(
+    cid: int, polygon: Sequence[tuple[float, float]], x: float, y: float, yaw: float, visual: dict[str, object]
+) -> int:
+    """A fixed obstacle as a static triangle mesh: rays test its BVH, twice as fast as a convex box.
+
+    `visual` is its createVisualShape arguments (a box or a cylinder): a mesh made only for collision
+    has none, and the window would not show it.
+    """
     verts, tris = prism(polygon, OBSTACLE_HEIGHT)
     shape = p.createCollisionShape(
         p.GEOM_MESH, vertices=verts, indices=tris, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
@@ -59,12 +66,17 @@ def _static(cid: int, polygon: Sequence[tuple[float, float]], x: float, y: float
     body = p.createMultiBody(
         baseMass=0,
         baseCollisionShapeIndex=shape,
+        baseVisualShapeIndex=p.createVisualShape(rgbaColor=OBSTACLE_RGBA, physicsClientId=cid, **visual),
         basePosition=(x, y, OBSTACLE_HEIGHT / 2),
         baseOrientation=p.getQuaternionFromEuler((0, 0, yaw)),
         physicsClientId=cid,
     )
     p.setCollisionFilterGroupMask(body, -1, OBSTACLE, MASKS[OBSTACLE], physicsClientId=cid)
     return body
+
+
+def _box(hx: float, hy: float) -> dict[str, object]:
+    return {"shapeType": p.GEOM_BOX, "halfExtents": (hx, hy, OBSTACLE_HEIGHT / 2)}
 
 
 def _rectangle(hx: float, hy: float) -> list[tuple[float, float]]:
@@ -87,15 +99,19 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
         return plane, obstacles
     for i, w in enumerate(spec.walls):
         (x0, y0), (x1, y1) = w.start, w.to
-        poly = _rectangle(math.hypot(x1 - x0, y1 - y0) / 2, w.thickness / 2)
-        body = _static(cid, poly, (x0 + x1) / 2, (y0 + y1) / 2, math.atan2(y1 - y0, x1 - x0))
+        hx, hy = math.hypot(x1 - x0, y1 - y0) / 2, w.thickness / 2
+        body = _static(
+            cid, _rectangle(hx, hy), (x0 + x1) / 2, (y0 + y1) / 2, math.atan2(y1 - y0, x1 - x0), _box(hx, hy)
+        )
         obstacles.append(Obstacle(body, f"map.walls[{i}]"))
     for i, b in enumerate(spec.boxes):
-        body = _static(cid, _rectangle(b.size[0] / 2, b.size[1] / 2), b.center[0], b.center[1], math.radians(b.yaw))
+        hx, hy = b.size[0] / 2, b.size[1] / 2
+        body = _static(cid, _rectangle(hx, hy), b.center[0], b.center[1], math.radians(b.yaw), _box(hx, hy))
         obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
     for i, c in enumerate(spec.cylinders):
         a = [2 * math.pi * k / CYLINDER_SIDES for k in range(CYLINDER_SIDES)]
         r = c.radius * CIRCUMSCRIBED
         poly = [(r * math.cos(t), r * math.sin(t)) for t in a]
-        obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0), f"map.cylinders[{i}]"))
+        visual = {"shapeType": p.GEOM_CYLINDER, "radius": c.radius, "length": OBSTACLE_HEIGHT}  # the true circle
+        obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0, visual), f"map.cylinders[{i}]"))
     return plane, obstacles

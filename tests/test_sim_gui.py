@@ -79,6 +79,9 @@ b = PyBulletBackend(load_scenario("sparse-dense"), gui=True)
 cid = b._cid
 w, h, view, proj = p.getDebugVisualizerCamera(physicsClientId=cid)[:4]
 seg = np.asarray(p.getCameraImage(w // 4, h // 4, view, proj, physicsClientId=cid)[4]).ravel()
+above = p.computeViewMatrix((13.0, 0.0, 30.0), (13.0, 0.0, 0.0), (1.0, 0.0, 0.0))  # the whole map from above
+fov = p.computeProjectionMatrixFOV(60.0, 1.0, 1.0, 50.0)
+overview = np.asarray(p.getCameraImage(512, 512, above, fov, physicsClientId=cid)[4]).ravel()
 
 def centroid():
     return np.mean([r.truth()[0].as_tuple()[:2] for r in b.robots], axis=0).tolist()
@@ -99,7 +102,8 @@ camera = p.getDebugVisualizerCamera(physicsClientId=cid)
 print("RESULT " + json.dumps({
     "method": p.getConnectionInfo(cid)["connectionMethod"] == p.GUI,
     "loads": loads, "rendering": rendering[0], "seen": sorted({int(v) for v in seg if v >= 0}),
-    "robots": [r.body for r in b.robots], "obstacles": len(b.obstacles), "paced": paced, "sim": sim,
+    "robots": [r.body for r in b.robots], "obstacles": [o.body for o in b.obstacles],
+    "overview": sorted({int(v) for v in overview if v >= 0}), "paced": paced, "sim": sim,
     "moved_from": moved_from, "start_target": start_target, "start_centroid": start_centroid, "target": camera[11][:2],
     "centroid": centroid(), "view": camera[8:11],
 }))
@@ -117,14 +121,15 @@ def _window(display: str) -> dict:
 
 def test_the_window_builds_with_rendering_off_then_shows_every_robot_paced_to_real_time(display: str) -> None:
     """The world loads with the renderer off (it built each link's visuals as it loaded: 5.9 s a robot
-    under llvmpipe), rendering is on again for the run, the window's camera sees every robot, and
-    the run keeps to the wall clock."""
+    under llvmpipe), rendering is on again for the run, the window's camera sees every robot, every
+    obstacle is drawn (their collision meshes alone were invisible), and the run keeps to the wall clock."""
     result = _window(display)
     assert result["method"], "expected a p.GUI connection"
-    assert len(result["loads"]) == 1 + result["obstacles"] + len(result["robots"])  # plane, obstacles, robots
+    assert len(result["loads"]) == 1 + len(result["obstacles"]) + len(result["robots"])  # plane, obstacles, robots
     assert set(result["loads"]) == {0}, "a body was built with rendering on"
     assert result["rendering"] == 1, "rendering left off: the window would stay blank"
     assert set(result["robots"]) <= set(result["seen"]), f"robots {result['robots']}, seen {result['seen']}"
+    assert set(result["obstacles"]) <= set(result["overview"]), "an obstacle without a visual is not drawn"
     assert result["paced"] >= result["sim"] - 1e-3 and result["sim"] == pytest.approx(0.5, abs=1e-9)
 
 
