@@ -3,7 +3,7 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drivers liburdfdom-tools xvfb xauth
+DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drivers liburdfdom-tools xvfb xauth xdotool
 # pybullet publishes wheels for CPython 3.10 and 3.11 only; pip builds it from source on newer ones
 BUILD_DEBS := g++ python3-dev
 SCENARIO ?= open-field

@@ -176,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as stop:
         from csmc.runner import RunInterrupted
 
-        said = f"csmc {args.cmd}: interrupted"
+        reason = stop.reason if isinstance(stop, RunInterrupted) else str(stop)  # Ctrl-C says nothing
+        said = f"csmc {args.cmd}: {reason or 'interrupted'}"
         if isinstance(stop, RunInterrupted):
             said += f" at t = {stop.t:.2f} s; the robots were stopped"
             if stop.out_dir is not None:

@@ -40,11 +40,12 @@ RUN_FILES = ("metrics.json", "trajectory.csv", "scenario.json", SCANS_FILE)  # m
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run: the robots were stopped and the ticks run so far written to `out_dir`."""
+    """Ctrl-C during a run (or another interrupt, `reason` saying which, such as a closed pybullet window):
+    the robots were stopped and the ticks run so far written to `out_dir`."""
 
-    def __init__(self, t: float, out_dir: Path | None) -> None:
-        super().__init__(t, out_dir)
-        self.t, self.out_dir = t, out_dir
+    def __init__(self, t: float, out_dir: Path | None, reason: str = "") -> None:
+        super().__init__(t, out_dir, reason)
+        self.t, self.out_dir, self.reason = t, out_dir, reason
 
 
 @dataclass
@@ -137,6 +138,7 @@ def run(
     robots = list(world.robots)
     controllers: list[FollowerController] | None = None
     interrupted: float | None = None  # the time of a Ctrl-C
+    reason = ""  # what interrupted, if not Ctrl-C
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -188,11 +190,11 @@ def run(
                 break
             leader.advance(dt)
             world.step(dt)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         log.trim()  # the ticks logged whole; the robots stop below
         if controllers is None or not log.t:  # before the first tick: nothing to keep
             raise
-        interrupted = log.t[-1]
+        interrupted, reason = log.t[-1], str(stop)
     finally:
         for r in robots:
             r.stop()
@@ -205,7 +207,7 @@ def run(
         scans.save(out)
         write_run(out, scenario, log, result_metrics, backend_name, faults, interrupted is not None)
     if interrupted is not None:
-        raise RunInterrupted(interrupted, out)
+        raise RunInterrupted(interrupted, out, reason)
     return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
 
 

@@ -26,6 +26,7 @@ from sim.capsules import pybullet_urdf
 from sim.collisions import ContactCounter
 from sim.lidar import Lidar
 from sim.robot import PyBulletRobot
+from sim.window import WindowClosed, check_window
 from sim.world import StartPoseError, build, mesh_overshoot
 
 # Solver iterations per physics step, from tools/bench_sim.py --sweep (docs/sim.md has the table):
@@ -167,7 +168,7 @@ class PyBulletBackend:
             rng_act = np.random.default_rng([seed, 2])
             rng_odo = np.random.default_rng([seed, 3])
             self.robots = [
-                PyBulletRobot(cid, n, model, s, spawn, self.geometry, spec, rng_act, rng_odo, source=urdf_path)
+                PyBulletRobot(cid, n, model, s, spawn, self.geometry, spec, rng_act, rng_odo, source=urdf_path, gui=gui)
                 for n, s in zip(names, starts, strict=True)
             ]
             self._refuse_overlaps()
@@ -198,6 +199,8 @@ class PyBulletBackend:
             self._wall = time.perf_counter()
             self._scan()
         except BaseException:
+            if gui and not p.isConnected(physicsClientId=cid):
+                raise WindowClosed("pybullet's window was closed while the world loaded") from None
             p.disconnect(physicsClientId=cid)
             raise
 
@@ -269,6 +272,20 @@ class PyBulletBackend:
 
     def step(self, dt: float) -> None:
         check_step(dt)
+        try:
+            self._advance(dt)
+        except Exception:
+            if self.gui:  # a call failed (or, mid-call, returned None) as the user closed the window
+                check_window(self._cid)
+            raise
+        if self.realtime:
+            lag = self._wall + self.now() - time.perf_counter()
+            if lag > 0:
+                time.sleep(lag)
+        if self.gui:  # most likely closed while the run waited for the wall clock
+            check_window(self._cid)
+
+    def _advance(self, dt: float) -> None:
         n = self.control_deadline(dt) - self._steps
         cid = self._cid
         elapsed = n / self.rate
@@ -287,10 +304,6 @@ class PyBulletBackend:
             r.invalidate(stamp)
         if self.gui:
             self._follow_camera()
-        if self.realtime:
-            lag = self._wall + stamp - time.perf_counter()
-            if lag > 0:
-                time.sleep(lag)
 
     def _follow_camera(self) -> None:
         """Keep the window's camera on the robots' centroid; its distance, yaw and pitch stay the user's (the mouse)."""

@@ -12,6 +12,7 @@ from csmc.kinematics import WHEELS, MecanumGeometry, encoder_twist, integrate_tw
 from csmc.robot_description import LIDAR_LINK
 from csmc.scenario import RobotSpec
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
+from sim.window import check_window
 from sim.world import BODY, MASKS, ROLLER
 
 HUB_JOINTS = tuple(f"wheel_{w}_joint" for w in WHEELS)
@@ -41,11 +42,14 @@ class PyBulletRobot:
         rng_actuator: np.random.Generator,
         rng_odometry: np.random.Generator,
         source: Path | None = None,
+        gui: bool = False,
     ) -> None:
-        """`urdf` is the file PyBullet loads (the fused copy); errors name `source`, the user's own file."""
+        """`urdf` is the file PyBullet loads (the fused copy); errors name `source`, the user's own file.
+        With `gui`, a call failing because the user closed the window raises sim.window.WindowClosed."""
         source = source or urdf
         self.name = name
         self._cid = cid
+        self._gui = gui
         self.geometry = geometry
         self.max_wheel_speed = spec.max_wheel_speed
         self.actuator_noise = spec.actuator_noise
@@ -163,17 +167,27 @@ class PyBulletRobot:
             noisy = np.asarray(wheels) + self._rng_act.normal(0.0, self.actuator_noise, 4)
             wheels = tuple(np.clip(noisy, -self.wheel_cap, self.wheel_cap).tolist())
         self.wheel_targets = tuple(float(w) for w in wheels)
-        p.setJointMotorControlArray(
-            self.body,
-            self.hubs,
-            p.VELOCITY_CONTROL,
-            targetVelocities=self.wheel_targets,
-            forces=self.wheel_torque,
-            physicsClientId=self._cid,
-        )
+        try:
+            p.setJointMotorControlArray(
+                self.body,
+                self.hubs,
+                p.VELOCITY_CONTROL,
+                targetVelocities=self.wheel_targets,
+                forces=self.wheel_torque,
+                physicsClientId=self._cid,
+            )
+        except Exception:  # as the window closed, pybullet fails, or returns None mid-call
+            self._check_window()
+            raise
 
     def stop(self) -> None:
-        self.command(Twist2D())
+        """Zero the hub targets; nothing to stop once the window, and the simulation with it, is gone."""
+        if p.isConnected(physicsClientId=self._cid):
+            self.command(Twist2D())
+
+    def _check_window(self) -> None:
+        if self._gui:
+            check_window(self._cid)
 
     def reset_odometry(self) -> None:
         """Start odometry at the current true pose and encoder angles (after the robots settle)."""
@@ -205,7 +219,11 @@ class PyBulletRobot:
 
     def read(self) -> RobotState:
         if self._state is None:
-            pose, twist = self.truth()
+            try:
+                pose, twist = self.truth()
+            except Exception:
+                self._check_window()
+                raise
             ox, oy, oth = self.odom
             odometry = Pose2D(ox, oy, wrap_angle(oth))
             self._state = RobotState(

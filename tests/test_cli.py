@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from csmc.cli import main
+from sim.window import WindowClosed
 
 REQUIRED_METRICS = {
     "rmse_dist", "rmse_rad", "rmse_sigma_scale", "rmse_sigma_circ", "j_track", "j_cons", "j_overall",
@@ -92,21 +93,30 @@ def test_metrics_command_reads_the_map_from_the_runs_scenario(tmp_path, capsys):
     assert "five.yaml: a formation of 5 followers, but" in capsys.readouterr().err
 
 
-def test_ctrl_c_exits_130_naming_the_run_directory_that_holds_the_run_so_far(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize(
+    ("stop", "told"),
+    [
+        (KeyboardInterrupt(), "csmc run: interrupted at t = 0.50 s"),
+        (WindowClosed("pybullet's window was closed"), "csmc run: pybullet's window was closed at t = 0.50 s"),
+    ],
+)
+def test_ctrl_c_exits_130_naming_the_run_directory_that_holds_the_run_so_far(tmp_path, capsys, monkeypatch, stop, told):
+    """Ctrl-C, or the user closing pybullet's window (which the sim backend raises as WindowClosed), stops the run
+    alike; the message says which."""
     from csmc.kinematic_backend import KinematicBackend
 
     step = KinematicBackend.step
 
     def interrupted_step(self, dt):
         if self.now() >= 0.5:
-            raise KeyboardInterrupt
+            raise stop
         step(self, dt)
 
     monkeypatch.setattr(KinematicBackend, "step", interrupted_step)
     out = tmp_path / "run"
     assert main(["run", "open-field", "--backend", "kinematic", "--out", str(out), "--quiet"]) == 130
     said = capsys.readouterr().err
-    assert "interrupted at t = 0.50 s; the robots were stopped; the run so far is in" in said and str(out) in said
+    assert f"{told}; the robots were stopped; the run so far is in" in said and str(out) in said
     assert json.loads((out / "metrics.json").read_text())["interrupted"] is True
 
 

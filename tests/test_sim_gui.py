@@ -9,16 +9,19 @@ import functools
 import json
 import math
 import os
+import re
 import select
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 XVFB = shutil.which("Xvfb")
+XDOTOOL = shutil.which("xdotool")
 pytestmark = pytest.mark.skipif(XVFB is None, reason="Xvfb is not installed (make setup installs Debian's xvfb)")
 START_TIMEOUT = 20.0  # s for Xvfb to report its display
 
@@ -153,3 +156,30 @@ def test_a_gui_run_writes_what_the_same_headless_run_writes(display: str, tmp_pa
     assert a.read_bytes() == b.read_bytes()
     ma, mb = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("gui", "headless"))
     assert ma == mb and ma["collisions"] == 0
+
+
+@pytest.mark.skipif(XDOTOOL is None, reason="xdotool is not installed (make setup installs Debian's xdotool)")
+def test_closing_the_window_stops_the_run_as_ctrl_c_and_keeps_what_it_ran(display: str, tmp_path: Path) -> None:
+    """Escape in the window, pybullet's way to close it, ends its physics server with it: the run stops, writes
+    the ticks it ran (metrics.json: interrupted) and exits 130 saying why, instead of a traceback and nothing."""
+    env = {**os.environ, "DISPLAY": display}
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "csmc.cli", "run", "corridor", "--gui", "--duration", "60", "--out", str(out)]
+    run = subprocess.Popen([*args, "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        found = subprocess.run(
+            [XDOTOOL, "search", "--sync", "--name", "Bullet"], env=env, capture_output=True, text=True, timeout=60
+        )
+        time.sleep(6.0)  # the world loads (about 1 s here) and the run gets under way
+        subprocess.run([XDOTOOL, "key", "--window", found.stdout.split()[0], "Escape"], env=env, check=True)
+        _, err = run.communicate(timeout=60)
+    finally:
+        run.kill()
+    assert run.returncode == 130, err[-2000:]
+    said = re.search(r"csmc run: pybullet's window was closed at t = ([0-9.]+) s; the robots were stopped", err)
+    assert said, err[-2000:]
+    t = float(said[1])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["interrupted"] is True and m["duration"] == pytest.approx(t, abs=0.005) and 0 < t < 60
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * (round(t * 50) + 1)  # a header, then every whole tick's row for each robot
