@@ -24,11 +24,11 @@ def bad_header_frames(draw) -> bytes:
     """A frame whose CRC is right but whose header is not: reserved bit 11 set, or a DLC other than its length."""
     ident = draw(st.integers(0, 0x7FF))
     payload = draw(st.binary(max_size=8))
-    if draw(st.booleans(), label="reserved bit"):
-        dlc = draw(st.sampled_from([len(payload), draw(st.integers(0, 15))]), label="dlc")
+    if draw(st.booleans()):  # reserved bit 11 set (a composite's draw takes no label in hypothesis 6.177)
+        dlc = draw(st.sampled_from([len(payload), draw(st.integers(0, 15))]))
         word = dlc << 12 | 0x0800 | ident
     else:
-        dlc = draw(st.integers(0, 15).filter(lambda n: n != len(payload)), label="dlc")
+        dlc = draw(st.integers(0, 15).filter(lambda n: n != len(payload)))
         word = dlc << 12 | ident
     return _wire(word.to_bytes(2, "big") + payload)
 
