@@ -1,7 +1,8 @@
 """PyBullet backend benchmark: real-time factor of the full pipeline on the corridor, and its cost over bare physics.
 
 `python tools/bench.py sim` runs `run()`; `python tools/bench_sim.py --sweep` measures drive fidelity
-and physics cost against the solver iteration count (the table in docs/sim.md).
+and physics cost against the solver iteration count (the table in docs/sim.md), and `--cold` what
+physics steps do to the cost of the Python calls between them.
 """
 
 from __future__ import annotations
@@ -310,10 +311,51 @@ def sweep(iterations: tuple[int, ...] = (2, 3, 4, 5, 6, 8, 10, 15, 20)) -> list[
     return rows
 
 
+COLD_AFTER = (0, 1, 5)  # physics steps before each timed call; 5 is a 50 Hz control tick at 240 Hz
+
+
+def cold(repeat: int = 200) -> dict[str, list[float]]:
+    """Median us of pipeline calls right after 0, 1 and 5 physics steps (3 robots driving in the corridor):
+    the steps evict the Python side's code and data from the core's caches, which calls timed back to back hide."""
+    world = PyBulletBackend(corridor(3), seed=0)
+    try:
+        for r in world.robots:
+            r.command(Twist2D(0.3, 0.0, 0.0))
+        points = np.array([r.truth()[0].as_tuple() for r in world.robots])
+        calls = {
+            "map distance, 3 points": lambda: world.world.distance(points[:, :2]),
+            "scan clearance": lambda: world._clearance(points),
+            "a LiDAR tick": world._scan,
+        }
+        out = {}
+        for name, call in calls.items():
+            out[name] = []
+            for steps in COLD_AFTER:
+                times = []
+                for _ in range(repeat):
+                    for _ in range(steps):
+                        p.stepSimulation(physicsClientId=world._cid)
+                    t = time.perf_counter()
+                    call()
+                    times.append(time.perf_counter() - t)
+                out[name].append(1e6 * float(np.median(times)))
+        return out
+    finally:
+        world.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep", action="store_true", help="solver iteration sweep instead of the benchmark")
+    ap.add_argument("--cold", action="store_true", help="pipeline calls right after physics steps, instead")
     args = ap.parse_args(argv)
+    if args.cold:
+        cores = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {min(cores)})
+        for name, us in cold().items():
+            after = ", ".join(f"{t:.0f} us after {n}" for t, n in zip(us, COLD_AFTER, strict=True))
+            print(f"{name}: {after} physics steps")
+        return 0
     if args.sweep:
         for row in sweep():
             print(
