@@ -43,6 +43,7 @@ TRANSIENT = 1.5  # the body's fastest point over what its wheels at full speed g
 # physics steps: a clock time this near a half step counts as the tie, which goes up. Control time is an exact sum
 # of the float dt (off 1/control by ~1e-18 s a tick), so control and LiDAR round alike however long the run
 TIE = Fraction(1, 10**6)
+FOLLOW_STEP = 0.05  # m the robots' centroid moves before the window's camera follows it
 
 
 def nearest_step(t: Fraction, rate: Fraction) -> int:
@@ -157,11 +158,13 @@ class PyBulletBackend:
             p.setPhysicsEngineParameter(**self.engine_parameters, physicsClientId=cid)
             if gui:
                 p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=cid)
+                # shadows cost a software renderer 4x: 10 robots ran 0.5 s in 5.0 s with them, 1.3 s without
+                p.configureDebugVisualizer(p.COV_ENABLE_SHADOWS, 0, physicsClientId=cid)
                 # the window's renderer builds each link's visuals as it loads unless rendering is off: 5.9 s
                 # a robot under Mesa's llvmpipe with it on, 0.07 s off (docs/sim.md); on again once all is built
                 p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
-                x0, y0 = np.mean([(s.x, s.y) for s in starts], axis=0)  # step() keeps it on the robots' centroid
-                p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (float(x0), float(y0), 0.0), physicsClientId=cid)
+                self._camera_target = x0, y0 = tuple(float(v) for v in np.mean([(s.x, s.y) for s in starts], axis=0))
+                p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)  # step() follows
             self.plane, self.obstacles = build(cid, scenario.map)
             model, _ = pybullet_urdf(urdf_path)
             spawn = touch_height(urdf_path) + SPAWN_CLEARANCE
@@ -273,6 +276,8 @@ class PyBulletBackend:
     def step(self, dt: float) -> None:
         check_step(dt)
         try:
+            if self.gui:
+                self._follow_camera()
             self._advance(dt)
         except Exception:
             if self.gui:  # a call failed (or, mid-call, returned None) as the user closed the window
@@ -302,18 +307,20 @@ class PyBulletBackend:
             if elapsed > 0:
                 r.update_odometry(elapsed)
             r.invalidate(stamp)
-        if self.gui:
-            self._follow_camera()
 
     def _follow_camera(self) -> None:
-        """Keep the window's camera on the robots' centroid; its distance, yaw and pitch stay the user's (the mouse)."""
-        cid = self._cid
-        xy = np.array([p.getBasePositionAndOrientation(r.body, physicsClientId=cid)[0][:2] for r in self.robots])
+        """Keep the window's camera on the robots' centroid; its distance, yaw and pitch stay the user's (the mouse).
+
+        From the poses the runner read this tick, and only once the centroid has moved FOLLOW_STEP: each pybullet
+        call crosses to the window's thread, which a busy or software-rendered window makes slow.
+        """
+        xy = np.array([r.read().pose.as_tuple()[:2] for r in self.robots])
         xy = xy[np.isfinite(xy).all(axis=1)]  # a blown-up robot would take the camera with it
-        if len(xy):
+        if len(xy) and math.dist(xy.mean(axis=0), self._camera_target) >= FOLLOW_STEP:
+            cid = self._cid
+            self._camera_target = x, y = tuple(float(v) for v in xy.mean(axis=0))
             yaw, pitch, distance = p.getDebugVisualizerCamera(physicsClientId=cid)[8:11]
-            x, y = xy.mean(axis=0)
-            p.resetDebugVisualizerCamera(distance, yaw, pitch, (float(x), float(y), 0.0), physicsClientId=cid)
+            p.resetDebugVisualizerCamera(distance, yaw, pitch, (x, y, 0.0), physicsClientId=cid)
 
     def close(self) -> None:
         if self._cid is not None and p.isConnected(physicsClientId=self._cid):

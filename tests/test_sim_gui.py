@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from sim.backend import FOLLOW_STEP
+
 XVFB = shutil.which("Xvfb")
 XDOTOOL = shutil.which("xdotool")
 pytestmark = pytest.mark.skipif(XVFB is None, reason="Xvfb is not installed (make setup installs Debian's xvfb)")
@@ -63,12 +65,15 @@ from csmc.types import Twist2D
 from sim.backend import PyBulletBackend
 
 rendering = [1]
+shadows = [1]
 loads = []  # rendering's state at each body pybullet builds
 real_configure, real_urdf, real_body = p.configureDebugVisualizer, p.loadURDF, p.createMultiBody
 
 def configure(flag, enable, **kw):
     if flag == p.COV_ENABLE_RENDERING:
         rendering[0] = enable
+    if flag == p.COV_ENABLE_SHADOWS:
+        shadows[0] = enable
     return real_configure(flag, enable, **kw)
 
 def loader(real):
@@ -104,7 +109,7 @@ time.sleep(0.5)
 camera = p.getDebugVisualizerCamera(physicsClientId=cid)
 print("RESULT " + json.dumps({
     "method": p.getConnectionInfo(cid)["connectionMethod"] == p.GUI,
-    "loads": loads, "rendering": rendering[0], "seen": sorted({int(v) for v in seg if v >= 0}),
+    "loads": loads, "rendering": rendering[0], "shadows": shadows[0], "seen": sorted({int(v) for v in seg if v >= 0}),
     "robots": [r.body for r in b.robots], "obstacles": [o.body for o in b.obstacles],
     "overview": sorted({int(v) for v in overview if v >= 0}), "paced": paced, "sim": sim,
     "moved_from": moved_from, "start_target": start_target, "start_centroid": start_centroid, "target": camera[11][:2],
@@ -131,6 +136,7 @@ def test_the_window_builds_with_rendering_off_then_shows_every_robot_paced_to_re
     assert len(result["loads"]) == 1 + len(result["obstacles"]) + len(result["robots"])  # plane, obstacles, robots
     assert set(result["loads"]) == {0}, "a body was built with rendering on"
     assert result["rendering"] == 1, "rendering left off: the window would stay blank"
+    assert result["shadows"] == 0, "shadows on: a software renderer runs 10 robots 4x slower"
     assert set(result["robots"]) <= set(result["seen"]), f"robots {result['robots']}, seen {result['seen']}"
     assert set(result["obstacles"]) <= set(result["overview"]), "an obstacle without a visual is not drawn"
     assert result["paced"] >= result["sim"] - 1e-3 and result["sim"] == pytest.approx(0.5, abs=1e-9)
@@ -142,7 +148,8 @@ def test_the_window_follows_the_robots_and_keeps_the_users_view(display: str) ->
     result = _window(display)
     assert result["start_target"] == pytest.approx(result["start_centroid"], abs=0.01)  # the robots settled
     assert math.dist(result["centroid"], result["moved_from"]) > 0.15  # 0.5 s at 0.5 m/s
-    assert result["target"] == pytest.approx(result["centroid"], abs=1e-4)
+    # followed from the poses read at the start of each tick, once moved FOLLOW_STEP: a tick (1 cm) and that behind
+    assert math.dist(result["target"], result["centroid"]) <= FOLLOW_STEP + 0.5 * 0.02 + 1e-4
     assert result["view"] == pytest.approx([30.0, -30.0, 3.0], abs=1e-4)
 
 
