@@ -44,6 +44,9 @@ TRANSIENT = 1.5  # the body's fastest point over what its wheels at full speed g
 # of the float dt (off 1/control by ~1e-18 s a tick), so control and LiDAR round alike however long the run
 TIE = Fraction(1, 10**6)
 FOLLOW_STEP = 0.05  # m the robots' centroid moves before the window's camera follows it
+# s of wall time between camera moves: a move carries the view as the window last drew it, so a mouse change
+# made in the frame before the move lands is lost; moving at every tick lost nearly all of a user's zooming
+FOLLOW_PERIOD = 0.5
 
 
 def nearest_step(t: Fraction, rate: Fraction) -> int:
@@ -92,6 +95,15 @@ def _check_x_display() -> None:
     if not handle:
         raise RuntimeError(f"pybullet GUI: cannot open the X display DISPLAY={display!r}; {expected}")
     x11.XCloseDisplay(handle)
+
+
+def _disconnect(cid: int) -> None:
+    """Disconnect, unless the window closed first (between a check and the call): then nothing is left to close."""
+    try:
+        p.disconnect(physicsClientId=cid)
+    except p.error:
+        if p.isConnected(physicsClientId=cid):
+            raise
 
 
 def _gaps(xy: np.ndarray) -> np.ndarray:
@@ -165,6 +177,7 @@ class PyBulletBackend:
                 p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=cid)
                 self._camera_target = x0, y0 = tuple(float(v) for v in np.mean([(s.x, s.y) for s in starts], axis=0))
                 p.resetDebugVisualizerCamera(4.0, -60.0, -45.0, (x0, y0, 0.0), physicsClientId=cid)  # step() follows
+                self._camera_moved = -math.inf
             self.plane, self.obstacles = build(cid, scenario.map)
             model, _ = pybullet_urdf(urdf_path)
             spawn = touch_height(urdf_path) + SPAWN_CLEARANCE
@@ -204,7 +217,7 @@ class PyBulletBackend:
         except BaseException:
             if gui and not p.isConnected(physicsClientId=cid):
                 raise WindowClosed("pybullet's window was closed while the world loaded") from None
-            p.disconnect(physicsClientId=cid)
+            _disconnect(cid)
             raise
 
     def _refuse_overlaps(self) -> None:
@@ -311,13 +324,17 @@ class PyBulletBackend:
     def _follow_camera(self) -> None:
         """Keep the window's camera on the robots' centroid; its distance, yaw and pitch stay the user's (the mouse).
 
-        From the poses the runner read this tick, and only once the centroid has moved FOLLOW_STEP: each pybullet
-        call crosses to the window's thread, which a busy or software-rendered window makes slow.
+        From the poses the runner read this tick, once the centroid has moved FOLLOW_STEP and FOLLOW_PERIOD has
+        passed: each pybullet call crosses to the window's thread (slow when it is busy or renders in software),
+        and each move can lose a frame's mouse input.
         """
+        if time.perf_counter() < self._camera_moved + FOLLOW_PERIOD:
+            return
         xy = np.array([r.read().pose.as_tuple()[:2] for r in self.robots])
         xy = xy[np.isfinite(xy).all(axis=1)]  # a blown-up robot would take the camera with it
         if len(xy) and math.dist(xy.mean(axis=0), self._camera_target) >= FOLLOW_STEP:
             cid = self._cid
+            self._camera_moved = time.perf_counter()
             self._camera_target = x, y = tuple(float(v) for v in xy.mean(axis=0))
             yaw, pitch, distance = p.getDebugVisualizerCamera(physicsClientId=cid)[8:11]
             p.resetDebugVisualizerCamera(distance, yaw, pitch, (x, y, 0.0), physicsClientId=cid)
@@ -326,5 +343,5 @@ class PyBulletBackend:
         if self._cid is not None and p.isConnected(physicsClientId=self._cid):
             for r in self.robots:
                 r.stop()
-            p.disconnect(physicsClientId=self._cid)
+            _disconnect(self._cid)
         self._cid = None

@@ -12,7 +12,7 @@ from csmc.kinematics import WHEELS, MecanumGeometry, encoder_twist, integrate_tw
 from csmc.robot_description import LIDAR_LINK
 from csmc.scenario import RobotSpec
 from csmc.types import LaserScan, Pose2D, RobotState, Twist2D, wrap_angle
-from sim.window import check_window
+from sim.window import WindowClosed, check_window
 from sim.world import BODY, MASKS, ROLLER
 
 HUB_JOINTS = tuple(f"wheel_{w}_joint" for w in WHEELS)
@@ -183,7 +183,10 @@ class PyBulletRobot:
     def stop(self) -> None:
         """Zero the hub targets; nothing to stop once the window, and the simulation with it, is gone."""
         if p.isConnected(physicsClientId=self._cid):
-            self.command(Twist2D())
+            try:
+                self.command(Twist2D())
+            except WindowClosed:  # closed since the check: a finished run must still be written
+                pass
 
     def _check_window(self) -> None:
         if self._gui:

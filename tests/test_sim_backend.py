@@ -49,6 +49,37 @@ def test_registered_as_pybullet_and_satisfies_the_protocols():
         b.close()  # closing twice is harmless
 
 
+def test_realtime_keeps_the_run_to_the_wall_clock_by_waiting(monkeypatch):
+    """realtime=True (a window's default) waits out each tick's lead, never running ahead of the wall clock;
+    headless physics is several times faster than real time, so it must wait at almost every tick."""
+    import time
+
+    import sim.backend as backend_mod
+
+    waits = []
+    sleep = time.sleep
+    monkeypatch.setattr(backend_mod.time, "sleep", lambda s: (waits.append(s), sleep(s))[1])
+    b = PyBulletBackend(scenario(3), realtime=True)
+    try:
+        ahead = []
+        for _ in range(25):
+            b.step(0.02)
+            ahead.append(b.now() - (time.perf_counter() - b._wall))
+        assert max(ahead) <= 1e-3  # never ahead of the wall clock
+        assert len(waits) >= 20 and all(w > 0 for w in waits)
+        assert time.perf_counter() - b._wall < 0.5 + 1.0  # and not far behind it: it waited, it did not stall
+    finally:
+        b.close()
+    unpaced = PyBulletBackend(scenario(3))
+    try:
+        waits.clear()
+        for _ in range(25):
+            unpaced.step(0.02)
+        assert waits == []  # headless runs unpaced by default
+    finally:
+        unpaced.close()
+
+
 def test_engine_settings_of_the_issue(monkeypatch):
     sent = {}
     real = p.setPhysicsEngineParameter

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.backend import FOLLOW_STEP
+from sim.backend import FOLLOW_PERIOD, FOLLOW_STEP
 
 XVFB = shutil.which("Xvfb")
 XDOTOOL = shutil.which("xdotool")
@@ -33,7 +33,7 @@ def display() -> Iterator[str]:
     """A fresh virtual display, its number chosen by Xvfb (-displayfd) so parallel runs do not collide."""
     read, write = os.pipe()
     proc = subprocess.Popen(
-        [XVFB, "-displayfd", str(write), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+        [XVFB, "-displayfd", str(write), "-screen", "0", "1024x768x24", "-nolisten", "tcp", "-noreset"],
         pass_fds=(write,),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -57,11 +57,11 @@ def _run(args: list[str], display: str, cwd: Path) -> subprocess.CompletedProces
 
 
 WINDOW_CHECK = """
-import json, time
+import json, math, time
 import numpy as np
 import pybullet as p
 from csmc.scenario import load_scenario
-from csmc.types import Twist2D
+from csmc.types import Pose2D, Twist2D
 from sim.backend import PyBulletBackend
 
 rendering = [1]
@@ -83,7 +83,8 @@ def loader(real):
     return load
 
 p.configureDebugVisualizer, p.loadURDF, p.createMultiBody = configure, loader(real_urdf), loader(real_body)
-b = PyBulletBackend(load_scenario("sparse-dense"), gui=True)
+starts = [Pose2D(2.0, 1.0, 0.0), Pose2D(2.6, 1.0, 0.0), Pose2D(2.3, 1.5, 0.0)]  # a centroid well off the origin
+b = PyBulletBackend(load_scenario("sparse-dense"), gui=True, starts=starts)
 cid = b._cid
 w, h, view, proj = p.getDebugVisualizerCamera(physicsClientId=cid)[:4]
 seg = np.asarray(p.getCameraImage(w // 4, h // 4, view, proj, physicsClientId=cid)[4]).ravel()
@@ -94,26 +95,37 @@ overview = np.asarray(p.getCameraImage(512, 512, above, fov, physicsClientId=cid
 def centroid():
     return np.mean([r.truth()[0].as_tuple()[:2] for r in b.robots], axis=0).tolist()
 
-start_target, start_centroid = p.getDebugVisualizerCamera(physicsClientId=cid)[11][:2], centroid()
-for _ in range(25):
-    b.step(0.02)
-paced, sim = time.perf_counter() - b._wall, b.now()  # the wall time since t = 0 for 0.5 s of run
+def camera(target=None, view=None, deadline=10.0):  # once it shows them: the window applies a change next frame
+    end = time.perf_counter() + deadline
+    while True:
+        cam = p.getDebugVisualizerCamera(physicsClientId=cid)
+        shown = (target is None or math.dist(cam[11][:2], target) < 1e-3) and (
+            view is None or max(abs(a - v) for a, v in zip(cam[8:11], view)) < 1e-3)
+        if shown or time.perf_counter() > end:
+            return cam
+        time.sleep(0.02)
+
+start_target, start_centroid = camera()[11][:2], centroid()
 p.resetDebugVisualizerCamera(3.0, 30.0, -30.0, (0.0, 0.0, 0.0), physicsClientId=cid)  # as the user's mouse would
-time.sleep(0.5)  # the window's thread applies a camera reset at its next frame
+camera(view=(30.0, -30.0, 3.0))
 moved_from = centroid()
+moves = []
+real_reset = p.resetDebugVisualizerCamera
+p.resetDebugVisualizerCamera = lambda *a, **kw: (moves.append(time.perf_counter()), real_reset(*a, **kw))[1]
 for r in b.robots:
     r.command(Twist2D(0.5, 0.0, 0.0))
-for _ in range(25):
+drive = time.perf_counter()
+for _ in range(75):
     b.step(0.02)
-time.sleep(0.5)
-camera = p.getDebugVisualizerCamera(physicsClientId=cid)
+drive = time.perf_counter() - drive
+last = camera(target=b._camera_target)
 print("RESULT " + json.dumps({
     "method": p.getConnectionInfo(cid)["connectionMethod"] == p.GUI,
     "loads": loads, "rendering": rendering[0], "shadows": shadows[0], "seen": sorted({int(v) for v in seg if v >= 0}),
     "robots": [r.body for r in b.robots], "obstacles": [o.body for o in b.obstacles],
-    "overview": sorted({int(v) for v in overview if v >= 0}), "paced": paced, "sim": sim,
-    "moved_from": moved_from, "start_target": start_target, "start_centroid": start_centroid, "target": camera[11][:2],
-    "centroid": centroid(), "view": camera[8:11],
+    "overview": sorted({int(v) for v in overview if v >= 0}), "moves": len(moves), "drive": drive,
+    "moved_from": moved_from, "start_target": start_target, "start_centroid": start_centroid,
+    "target": last[11][:2], "centroid": centroid(), "view": last[8:11],
 }))
 b.close()
 """
@@ -127,10 +139,10 @@ def _window(display: str) -> dict:
     return json.loads(next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:])
 
 
-def test_the_window_builds_with_rendering_off_then_shows_every_robot_paced_to_real_time(display: str) -> None:
+def test_the_window_builds_with_rendering_off_then_shows_every_robot_and_obstacle(display: str) -> None:
     """The world loads with the renderer off (it built each link's visuals as it loaded: 5.9 s a robot
-    under llvmpipe), rendering is on again for the run, the window's camera sees every robot, every
-    obstacle is drawn (their collision meshes alone were invisible), and the run keeps to the wall clock."""
+    under llvmpipe), rendering is on again for the run, no shadows, the window's camera sees every robot,
+    and every obstacle is drawn (their collision meshes alone were invisible)."""
     result = _window(display)
     assert result["method"], "expected a p.GUI connection"
     assert len(result["loads"]) == 1 + len(result["obstacles"]) + len(result["robots"])  # plane, obstacles, robots
@@ -139,7 +151,6 @@ def test_the_window_builds_with_rendering_off_then_shows_every_robot_paced_to_re
     assert result["shadows"] == 0, "shadows on: a software renderer runs 10 robots 4x slower"
     assert set(result["robots"]) <= set(result["seen"]), f"robots {result['robots']}, seen {result['seen']}"
     assert set(result["obstacles"]) <= set(result["overview"]), "an obstacle without a visual is not drawn"
-    assert result["paced"] >= result["sim"] - 1e-3 and result["sim"] == pytest.approx(0.5, abs=1e-9)
 
 
 def test_the_window_follows_the_robots_and_keeps_the_users_view(display: str) -> None:
@@ -147,9 +158,15 @@ def test_the_window_follows_the_robots_and_keeps_the_users_view(display: str) ->
     distance, yaw and pitch the user set with the mouse are kept."""
     result = _window(display)
     assert result["start_target"] == pytest.approx(result["start_centroid"], abs=0.01)  # the robots settled
-    assert math.dist(result["centroid"], result["moved_from"]) > 0.15  # 0.5 s at 0.5 m/s
-    # followed from the poses read at the start of each tick, once moved FOLLOW_STEP: a tick (1 cm) and that behind
-    assert math.dist(result["target"], result["centroid"]) <= FOLLOW_STEP + 0.5 * 0.02 + 1e-4
+    assert math.hypot(*result["start_centroid"]) > 2.0  # not pybullet's default target, the origin
+    assert math.dist(result["centroid"], result["moved_from"]) > 0.5  # 1.5 s at 0.5 m/s
+    # it followed, at most once per FOLLOW_PERIOD (each move can lose a frame of the user's mouse) and by
+    # FOLLOW_STEP at least, so the last move is at most a period's travel, a tick's and a step behind
+    assert math.dist(result["target"], result["moved_from"]) > 0.3
+    assert 1 <= result["moves"] <= result["drive"] / FOLLOW_PERIOD + 1
+    speed = 0.5  # m/s
+    behind = speed * (FOLLOW_PERIOD + 0.02) + FOLLOW_STEP
+    assert math.dist(result["target"], result["centroid"]) <= behind
     assert result["view"] == pytest.approx([30.0, -30.0, 3.0], abs=1e-4)
 
 
@@ -165,19 +182,48 @@ def test_a_gui_run_writes_what_the_same_headless_run_writes(display: str, tmp_pa
     assert ma == mb and ma["collisions"] == 0
 
 
+TICKING = """
+import sys
+import sim.backend
+from csmc.cli import main
+
+step = sim.backend.PyBulletBackend.step
+
+def ticking(self, dt):
+    step(self, dt)
+    if abs(self.now() - 0.5) < 1e-9:
+        print("TICKING", flush=True)
+
+sim.backend.PyBulletBackend.step = ticking
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _wait_for_line(stream, line: str, timeout: float) -> None:
+    """Read `stream` until `line` (pybullet prints its own lines there too), failing after `timeout` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        ready, _, _ = select.select([stream], [], [], max(0.0, end - time.monotonic()))
+        if ready and stream.readline().strip() == line:
+            return
+    pytest.fail(f"no {line!r} within {timeout:g} s")
+
+
 @pytest.mark.skipif(XDOTOOL is None, reason="xdotool is not installed (make setup installs Debian's xdotool)")
 def test_closing_the_window_stops_the_run_as_ctrl_c_and_keeps_what_it_ran(display: str, tmp_path: Path) -> None:
     """Escape in the window, pybullet's way to close it, ends its physics server with it: the run stops, writes
     the ticks it ran (metrics.json: interrupted) and exits 130 saying why, instead of a traceback and nothing."""
     env = {**os.environ, "DISPLAY": display}
     out = tmp_path / "run"
-    args = [sys.executable, "-m", "csmc.cli", "run", "corridor", "--gui", "--duration", "60", "--out", str(out)]
-    run = subprocess.Popen([*args, "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    args = ["run", "corridor", "--gui", "--duration", "60", "--out", str(out), "--quiet"]
+    run = subprocess.Popen(
+        [sys.executable, "-c", TICKING, *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
+        _wait_for_line(run.stdout, "TICKING", 120.0)  # the run is under way: loading took 1.2-5.1 s here
         found = subprocess.run(
-            [XDOTOOL, "search", "--sync", "--name", "Bullet"], env=env, capture_output=True, text=True, timeout=60
+            [XDOTOOL, "search", "--name", "Bullet"], env=env, capture_output=True, text=True, timeout=60
         )
-        time.sleep(6.0)  # the world loads (about 1 s here) and the run gets under way
         subprocess.run([XDOTOOL, "key", "--window", found.stdout.split()[0], "Escape"], env=env, check=True)
         _, err = run.communicate(timeout=60)
     finally:
