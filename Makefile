@@ -7,6 +7,9 @@ DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drive
 # pybullet publishes wheels for CPython 3.10 and 3.11 only; pip builds it from source on newer ones
 BUILD_DEBS := g++ python3-dev
 SCENARIO ?= open-field
+# on CPython 3.11 on x86-64 Linux, the versions the tests last passed with (constraints.txt); elsewhere, the newest
+# versions pyproject.toml allows (the pins' wheels may not exist there)
+PIN     := $(shell $(PY) -c 'import platform as p, sys; ok = sys.version_info[:2] == (3, 11) and p.machine() == "x86_64" and sys.platform == "linux"; print("-c constraints.txt" if ok else "")' 2>/dev/null)
 PYTEST_ARGS ?=
 
 .PHONY: setup demo test bench lint clean debs
@@ -25,11 +28,11 @@ debs:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml Makefile constraints.txt
 	@$(MAKE) --no-print-directory debs
 	@$(BIN)/python -m pip --version >/dev/null 2>&1 || $(PY) -m venv --clear $(VENV)  # none, or a broken one
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q $(PIN) -e '.[dev]'
 	@touch $@
 
 demo: setup
