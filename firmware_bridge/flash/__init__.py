@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 from firmware_bridge.image import FLASH_BASE, MAX_PAGES, PAGE_SIZE, Descriptor, ImageError, read_descriptor
-from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, ProtocolError, decode, encode
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, ProtocolError, decode, encode
 from firmware_bridge.protocol.params import BOOTLOADER_MAGIC
 from firmware_bridge.transport import Transport
 
 BLOCK = 256
+T = TypeVar("T")
 
 
 class FlashError(RuntimeError):
@@ -81,6 +84,16 @@ def verify_failed(address: int, offset: int, read: bytes, expected: bytes) -> Fl
         " transfer): power them off or use --bootloader-bus. Run the flash again; if it fails at the same"
         " address the part may be write-protected (clear it with a write-unprotect) or worn."
     )
+
+
+def first_heard(transport: Transport, within: float, accept: Callable[[Frame], T | None]) -> T | None:
+    """What `accept` makes of the first frame it accepts (anything but None) within `within` s; else None."""
+    deadline = time.monotonic() + within
+    while (left := deadline - time.monotonic()) > 0:
+        frame = transport.recv(left)
+        if frame is not None and (got := accept(frame)) is not None:
+            return got
+    return None
 
 
 def request_bootloader(transport: Transport, node: int) -> None:

@@ -10,6 +10,7 @@ from firmware_bridge.flash import (
     FlashError,
     FlashResult,
     check_image,
+    first_heard,
     first_mismatch,
     pages_for,
     request_bootloader,
@@ -162,12 +163,8 @@ class An3154Host:
 def bootloader_answers(bus: Transport) -> bool:
     """Send AN3154's sync and listen: a 1-byte answer on id 0x79 is a ROM bootloader (node 9's IMU there has 8)."""
     bus.send(Frame(SYNC_ID, b""))
-    deadline = time.monotonic() + PROBE_S
-    while (left := deadline - time.monotonic()) > 0:
-        f = bus.recv(left)
-        if f is not None and f.arbitration_id == SYNC_ID and len(f.data) == 1:
-            return True
-    return False
+    answer = first_heard(bus, PROBE_S, lambda f: f if f.arbitration_id == SYNC_ID and len(f.data) == 1 else None)
+    return answer is not None
 
 
 def expect_bootloader(bus: Transport, node: int, in_bootloader: bool) -> None:
@@ -193,12 +190,12 @@ def expect_bootloader(bus: Transport, node: int, in_bootloader: bool) -> None:
 def check_target(bus: Transport, node: int, in_bootloader: bool) -> None:
     """ENTER_BOOTLOADER goes only to a node whose application is heard, so a wrong node number strands nothing;
     with `in_bootloader` that application must be silent, or the bootloader waiting is another node's."""
-    deadline = time.monotonic() + (QUIET_S if in_bootloader else HEAR_S)
-    seen = None
-    while seen is None and (left := deadline - time.monotonic()) > 0:
-        f = bus.recv(left)
-        if f is not None and sender(f)[0] == f"node {node}":
-            seen = sender(f)[1]
+
+    def from_target(frame: Frame) -> str | None:
+        who, what = sender(frame)
+        return what if who == f"node {node}" else None
+
+    seen = first_heard(bus, QUIET_S if in_bootloader else HEAR_S, from_target)
     if in_bootloader and seen is not None:
         raise FlashError(
             f"--in-bootloader: node {node} runs its application ({seen} seen on {bus.url.text}), so it is"

@@ -13,13 +13,14 @@ from firmware_bridge.flash import (
     FlashError,
     FlashResult,
     check_image,
+    first_heard,
     first_mismatch,
     pages_for,
     request_bootloader,
     verify_failed,
     wait_version,
 )
-from firmware_bridge.protocol import ProtocolError, decode
+from firmware_bridge.protocol import Frame, ProtocolError, decode
 from firmware_bridge.transport import Transport, open_transport
 
 log = logging.getLogger(__name__)
@@ -105,18 +106,16 @@ def bootloader_port(port: serial.SerialBase, reset: str | None, boot0: str | Non
     return ModemLinePort(port, reset, boot0)
 
 
-def heard_nodes(app: Transport, within: float = HEAR_S) -> set[int]:
-    """The node numbers an application on the link sends with: a UART reaches one robot, so this is its number."""
-    deadline = time.monotonic() + within
-    nodes: set[int] = set()
-    while not nodes and (left := deadline - time.monotonic()) > 0:
-        f = app.recv(left)
+def heard_node(app: Transport, within: float = HEAR_S) -> int | None:
+    """The node number the application on the link sends with (a UART reaches one robot), or None if none is heard."""
+
+    def node_of(frame: Frame) -> int | None:
         try:
-            if f is not None:
-                nodes.add(decode(f).node)
+            return decode(frame).node
         except ProtocolError:
-            continue
-    return nodes
+            return None
+
+    return first_heard(app, within, node_of)
 
 
 def open_bootloader_port(port_url: str, baudrate: int) -> serial.SerialBase:
@@ -144,11 +143,11 @@ def flash_uart(
     desc = check_image(address, data)
     check_lines(reset, boot0)
     with open_transport(f"uart:{port_url}") as app:
-        heard = heard_nodes(app)
-        if heard and node not in heard:
+        heard = heard_node(app)
+        if heard is not None and heard != node:
             raise FlashError(
-                f"{port_url}: the robot there is node {', '.join(map(str, sorted(heard)))}, not node {node}; nothing"
-                " was sent. Give its node number with --node"
+                f"{port_url}: the robot there is node {heard}, not node {node}; nothing was sent. Give its node"
+                " number with --node"
             )
         request_bootloader(app, node)
         time.sleep(0.1)
@@ -169,7 +168,7 @@ def flash_uart(
         why = (
             f"node {node}'s application was heard and sent ENTER_BOOTLOADER: if it refused (ERROR NOT_IDLE while"
             " ARMED, see `fwbridge monitor`), DISARM it; else check the wiring and baud rate"
-            if heard
+            if heard is not None
             else "no application was heard on the port either: check the wiring and baud rate; on a board without"
             " RTS/DTR wiring, hold BOOT0 high and reset by hand"
         )
