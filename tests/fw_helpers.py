@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 
 import can
@@ -13,6 +14,14 @@ from firmware_bridge.emulator.links import CanEmulator
 from firmware_bridge.protocol import Frame, decode
 
 _ids = itertools.count()
+
+
+def until(condition: Callable[[], bool], within: float = 1.0) -> bool:
+    """Poll `condition` (the emulator runs on threads of its own) until it holds or `within` s pass; whether it does."""
+    deadline = time.monotonic() + within
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.002)
+    return condition()
 
 
 def bus_name(tag: str) -> str:

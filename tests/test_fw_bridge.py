@@ -8,7 +8,7 @@ from pathlib import Path
 
 import can
 import pytest
-from fw_helpers import Spy, bus_name, emulated_bus
+from fw_helpers import Spy, bus_name, emulated_bus, until
 
 from csmc.kinematics import MecanumGeometry
 from csmc.types import Pose2D, Twist2D
@@ -523,9 +523,7 @@ def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
         r = robot(url, link=link)
         r.connect()
         drive(r, Twist2D(0.2, 0, 0), 0.5)
-        deadline = time.monotonic() + 2.0
-        while link.reconnects == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        until(lambda: link.reconnects > 0, within=2.0)
         time.sleep(0.3)
         fault = r.read().fault
         r.command(Twist2D(0.2, 0, 0))
@@ -764,9 +762,7 @@ def test_sequence_wraps_end_to_end_without_stale_errors() -> None:
             r.command(Twist2D(0.05, 0, 0))
             time.sleep(0.002)
         fw = emu.devices[0].firmware
-        deadline = time.monotonic() + 2.0
-        while fw.last_seq != r.commands_sent % 256 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        until(lambda: fw.last_seq == r.commands_sent % 256, within=2.0)
         codes = [e["Code"] for e in r.link.view(1).errors]
         last, sent = fw.last_seq, r.commands_sent
         r.stop()

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import serial
-from fw_helpers import emulated_bus
+from fw_helpers import emulated_bus, until
 from stm32loader.bootloader import Stm32Bootloader
 
 from firmware_bridge.emulator.an3154 import An3154
@@ -98,9 +98,7 @@ def test_can_flash_refuses_when_a_node_appears_with_the_target_in_its_bootloader
     with emulated_bus((2,)) as (url, emu), ExitStack() as stack:
 
         def appear() -> None:
-            deadline = time.monotonic() + 2.0
-            while emu.devices[0].mode != "bootloader" and time.monotonic() < deadline:
-                time.sleep(0.002)
+            until(lambda: emu.devices[0].mode == "bootloader", within=2.0)
             stack.enter_context(bystander(url, 5))
 
         watcher = threading.Thread(target=appear)
@@ -124,9 +122,7 @@ def test_why_the_flasher_refuses_bootloader_replies_latch_a_bystanders_estop(sam
         by = emu.devices[1] if same_link else stack.enter_context(bystander(url, 1))
         raw = stack.enter_context(open_transport(url))
         request_bootloader(raw, 2)
-        deadline = time.monotonic() + 1.0
-        while emu.devices[0].mode != "bootloader" and time.monotonic() < deadline:
-            time.sleep(0.01)
+        until(lambda: emu.devices[0].mode == "bootloader")
         assert by.firmware.state.name == "IDLE"
         raw.send(Frame(0x79, b""))  # sync, then Get: what a flasher that ignored the bystander would send
         raw.send(Frame(0x00, b""))
@@ -145,9 +141,7 @@ def test_can_flash_names_a_target_that_refused_to_enter_its_bootloader() -> None
     with emulated_bus((2,)) as (url, emu):
         with open_transport(url) as raw:
             raw.send(encode("CONTROL", 2, Action=choice("CONTROL", "Action", "ARM")))
-        deadline = time.monotonic() + 1.0
-        while emu.devices[0].firmware.state.name != "ARMED" and time.monotonic() < deadline:
-            time.sleep(0.01)
+        until(lambda: emu.devices[0].firmware.state.name == "ARMED")
         with pytest.raises(FlashError, match=r"node 2 still runs its application .*ENTER_BOOTLOADER.*DISARM"):
             flash_can(url, FLASH_BASE, IMAGE, 2)
         assert emu.devices[0].mode == "app" and emu.devices[0].firmware.fw_version == (1, 0, 0)
@@ -344,10 +338,7 @@ def strand(url: str, emu: CanEmulator, node: int) -> Device:
     dev = next(d for d in emu.devices if d.node == node)
     with open_transport(url) as raw:
         request_bootloader(raw, node)
-    deadline = time.monotonic() + 1.0
-    while dev.mode != "bootloader" and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert dev.mode == "bootloader"
+    assert until(lambda: dev.mode == "bootloader")
     return dev
 
 
