@@ -7,9 +7,10 @@ DEBS    := python3-venv libusb-1.0-0 libgl1 libegl1 libvulkan1 mesa-vulkan-drive
 # pybullet publishes wheels for CPython 3.10 and 3.11 only; pip builds it from source on newer ones
 BUILD_DEBS := g++ python3-dev
 SCENARIO ?= open-field
-# on CPython 3.11 on x86-64 Linux, the versions the tests last passed with (constraints.txt); elsewhere, the newest
-# versions pyproject.toml allows (the pins' wheels may not exist there)
-PIN     := $(shell $(PY) -c 'import platform as p, sys; ok = sys.version_info[:2] == (3, 11) and p.machine() == "x86_64" and sys.platform == "linux"; print("-c constraints.txt" if ok else "")' 2>/dev/null)
+# the venv's own interpreter on CPython 3.11, x86-64 Linux with glibc 2.35 or newer gets the versions the tests last
+# passed with (constraints.txt); elsewhere, the newest pyproject.toml allows (the pinned wheels may not exist there)
+PINNED  := import platform as p, sys; c = p.libc_ver(); ok = sys.version_info[:2] == (3, 11) and p.machine() == "x86_64" \
+	and c[0] == "glibc" and tuple(map(int, c[1].split(".")[:2])) >= (2, 35); print("-c constraints.txt" if ok else "")
 PYTEST_ARGS ?=
 
 .PHONY: setup demo test bench lint clean debs
@@ -32,7 +33,7 @@ $(STAMP): pyproject.toml Makefile constraints.txt
 	@$(MAKE) --no-print-directory debs
 	@$(BIN)/python -m pip --version >/dev/null 2>&1 || $(PY) -m venv --clear $(VENV)  # none, or a broken one
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q $(PIN) -e '.[dev]'
+	$(BIN)/python -m pip install -q $$($(BIN)/python -c '$(PINNED)') -e '.[dev]'
 	@touch $@
 
 demo: setup

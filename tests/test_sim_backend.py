@@ -49,33 +49,59 @@ def test_registered_as_pybullet_and_satisfies_the_protocols():
         b.close()  # closing twice is harmless
 
 
-def test_realtime_keeps_the_run_to_the_wall_clock_by_waiting(monkeypatch):
-    """realtime=True (a window's default) waits out each tick's lead, never running ahead of the wall clock;
-    headless physics is several times faster than real time, so it must wait at almost every tick."""
-    import time
+class FakeClock:
+    """sim.backend's time module for a test: the wall clock moves only by sleeps and by `work` (a tick's compute)."""
 
+    def __init__(self) -> None:
+        self.now = 100.0
+        self.sleeps: list[float] = []
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.now += s
+
+    def work(self, s: float) -> None:
+        self.now += s
+
+
+def test_realtime_keeps_the_run_to_the_wall_clock_by_waiting_and_catches_up_after_a_slow_tick(monkeypatch):
+    """realtime=True (a window's default) waits out each tick's lead, so the run is never ahead of the wall clock;
+    after a tick slower than real time it waits no more until the wall clock is caught up."""
     import sim.backend as backend_mod
 
-    waits = []
-    sleep = time.sleep
-    monkeypatch.setattr(backend_mod.time, "sleep", lambda s: (waits.append(s), sleep(s))[1])
+    clock = FakeClock()
+    monkeypatch.setattr(backend_mod, "time", clock)
     b = PyBulletBackend(scenario(3), realtime=True)
+    tick = 5 / 240  # a control step of 1/48 s is 5 physics steps exactly: the physics clock moves by it each tick
     try:
-        ahead = []
-        for _ in range(25):
-            b.step(0.02)
-            ahead.append(b.now() - (time.perf_counter() - b._wall))
-        assert max(ahead) <= 1e-3  # never ahead of the wall clock
-        assert len(waits) >= 20 and all(w > 0 for w in waits)
-        assert time.perf_counter() - b._wall < 0.5 + 1.0  # and not far behind it: it waited, it did not stall
+        start = clock.now
+        for _ in range(10):
+            clock.work(0.005)  # a quarter of the tick
+            b.step(1 / 48)
+            assert clock.now - start == pytest.approx(b.now(), abs=1e-9)  # on the wall clock: waited the rest
+        assert clock.sleeps == pytest.approx([tick - 0.005] * 10, abs=1e-9)
+        clock.work(0.07)  # one slow tick, 0.07 - tick behind after it
+        b.step(1 / 48)
+        clock.sleeps.clear()
+        for _ in range(3):  # tick - 0.005 caught up a tick: still behind after 3 ticks, so no wait
+            clock.work(0.005)
+            b.step(1 / 48)
+        assert clock.sleeps == []
+        clock.work(0.005)
+        b.step(1 / 48)
+        assert clock.sleeps == pytest.approx([4 * (tick - 0.005) - (0.07 - tick)], abs=1e-9)
+        assert clock.now - start == pytest.approx(b.now(), abs=1e-9)
     finally:
         b.close()
     unpaced = PyBulletBackend(scenario(3))
     try:
-        waits.clear()
-        for _ in range(25):
+        clock.sleeps.clear()
+        for _ in range(5):
             unpaced.step(0.02)
-        assert waits == []  # headless runs unpaced by default
+        assert clock.sleeps == []  # headless runs unpaced by default
     finally:
         unpaced.close()
 

@@ -200,11 +200,20 @@ sys.exit(main(sys.argv[1:]))
 
 
 def _wait_for_line(stream, line: str, timeout: float) -> None:
-    """Read `stream` until `line` (pybullet prints its own lines there too), failing after `timeout` s."""
-    end = time.monotonic() + timeout
+    """Read `stream`'s pipe until `line` (pybullet prints its own lines there too), failing after `timeout` s.
+
+    Raw reads of the descriptor: a buffered readline would take several lines from the pipe and hand back one,
+    leaving the awaited line in its buffer while select() waits for more.
+    """
+    end, seen = time.monotonic() + timeout, b""
+    fd = stream.fileno()
     while time.monotonic() < end:
-        ready, _, _ = select.select([stream], [], [], max(0.0, end - time.monotonic()))
-        if ready and stream.readline().strip() == line:
+        ready, _, _ = select.select([fd], [], [], max(0.0, end - time.monotonic()))
+        chunk = os.read(fd, 65536) if ready else b""
+        if ready and not chunk:
+            break  # the process closed its output
+        seen += chunk
+        if line.encode() in seen.splitlines():
             return
     pytest.fail(f"no {line!r} within {timeout:g} s")
 
@@ -216,8 +225,8 @@ def test_closing_the_window_stops_the_run_as_ctrl_c_and_keeps_what_it_ran(displa
     env = {**os.environ, "DISPLAY": display}
     out = tmp_path / "run"
     args = ["run", "corridor", "--gui", "--duration", "60", "--out", str(out), "--quiet"]
-    run = subprocess.Popen(
-        [sys.executable, "-c", TICKING, *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    run = subprocess.Popen(  # stdout unbuffered bytes, read raw by _wait_for_line
+        [sys.executable, "-c", TICKING, *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0
     )
     try:
         _wait_for_line(run.stdout, "TICKING", 120.0)  # the run is under way: loading took 1.2-5.1 s here
@@ -225,9 +234,10 @@ def test_closing_the_window_stops_the_run_as_ctrl_c_and_keeps_what_it_ran(displa
             [XDOTOOL, "search", "--name", "Bullet"], env=env, capture_output=True, text=True, timeout=60
         )
         subprocess.run([XDOTOOL, "key", "--window", found.stdout.split()[0], "Escape"], env=env, check=True)
-        _, err = run.communicate(timeout=60)
+        _, raw = run.communicate(timeout=60)
     finally:
         run.kill()
+    err = raw.decode(errors="replace")
     assert run.returncode == 130, err[-2000:]
     said = re.search(r"csmc run: pybullet's window was closed at t = ([0-9.]+) s; the robots were stopped", err)
     assert said, err[-2000:]
