@@ -332,10 +332,12 @@ class PyBulletBackend:
             return
         xy = np.array([r.read().pose.as_tuple()[:2] for r in self.robots])
         xy = xy[np.isfinite(xy).all(axis=1)]  # a blown-up robot would take the camera with it
-        if len(xy) and math.dist(xy.mean(axis=0), self._camera_target) >= FOLLOW_STEP:
+        if not len(xy):
+            return
+        x, y = (float(v) for v in xy.mean(axis=0))
+        if math.dist((x, y), self._camera_target) >= FOLLOW_STEP:
             cid = self._cid
-            self._camera_moved = time.perf_counter()
-            self._camera_target = x, y = tuple(float(v) for v in xy.mean(axis=0))
+            self._camera_moved, self._camera_target = time.perf_counter(), (x, y)
             yaw, pitch, distance = p.getDebugVisualizerCamera(physicsClientId=cid)[8:11]
             p.resetDebugVisualizerCamera(distance, yaw, pitch, (x, y, 0.0), physicsClientId=cid)
 

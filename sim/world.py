@@ -75,12 +75,11 @@ def _static(
     return body
 
 
-def _box(hx: float, hy: float) -> dict[str, object]:
-    return {"shapeType": p.GEOM_BOX, "halfExtents": (hx, hy, OBSTACLE_HEIGHT / 2)}
-
-
-def _rectangle(hx: float, hy: float) -> list[tuple[float, float]]:
-    return [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+def _static_box(cid: int, hx: float, hy: float, x: float, y: float, yaw: float) -> int:
+    """A wall or a box: a rectangle of half-extents hx, hy, drawn as a box of the same size."""
+    rectangle = [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+    visual = {"shapeType": p.GEOM_BOX, "halfExtents": (hx, hy, OBSTACLE_HEIGHT / 2)}
+    return _static(cid, rectangle, x, y, yaw, visual)
 
 
 def mesh_overshoot(spec: MapSpec | None) -> float:
@@ -100,13 +99,10 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
     for i, w in enumerate(spec.walls):
         (x0, y0), (x1, y1) = w.start, w.to
         hx, hy = math.hypot(x1 - x0, y1 - y0) / 2, w.thickness / 2
-        body = _static(
-            cid, _rectangle(hx, hy), (x0 + x1) / 2, (y0 + y1) / 2, math.atan2(y1 - y0, x1 - x0), _box(hx, hy)
-        )
+        body = _static_box(cid, hx, hy, (x0 + x1) / 2, (y0 + y1) / 2, math.atan2(y1 - y0, x1 - x0))
         obstacles.append(Obstacle(body, f"map.walls[{i}]"))
     for i, b in enumerate(spec.boxes):
-        hx, hy = b.size[0] / 2, b.size[1] / 2
-        body = _static(cid, _rectangle(hx, hy), b.center[0], b.center[1], math.radians(b.yaw), _box(hx, hy))
+        body = _static_box(cid, b.size[0] / 2, b.size[1] / 2, b.center[0], b.center[1], math.radians(b.yaw))
         obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
     for i, c in enumerate(spec.cylinders):
         a = [2 * math.pi * k / CYLINDER_SIDES for k in range(CYLINDER_SIDES)]

@@ -15,7 +15,8 @@ import os
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import pybullet as p
@@ -186,14 +187,21 @@ def measure(n: int, repeats: int = REPEATS) -> dict[str, float]:
     }
 
 
-def run() -> dict[str, dict]:
-    """All figures on one core (the issue's condition): the process is pinned for the measurement."""
+@contextmanager
+def one_core() -> Iterator[None]:
+    """The process pinned to one core (the issue's condition) for a measurement, then released."""
     cores = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {min(cores)})
     try:
-        return _figures()
+        yield
     finally:
         os.sched_setaffinity(0, cores)
+
+
+def run() -> dict[str, dict]:
+    """All figures on one core."""
+    with one_core():
+        return _figures()
 
 
 def _figures() -> dict[str, dict]:
@@ -350,9 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cold", action="store_true", help="pipeline calls right after physics steps, instead")
     args = ap.parse_args(argv)
     if args.cold:
-        cores = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, {min(cores)})
-        for name, us in cold().items():
+        with one_core():
+            found = cold()
+        for name, us in found.items():
             after = ", ".join(f"{t:.0f} us after {n}" for t, n in zip(us, COLD_AFTER, strict=True))
             print(f"{name}: {after} physics steps")
         return 0
