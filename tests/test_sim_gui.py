@@ -6,6 +6,7 @@ pybullet allows one GUI connection per process, so each check runs in a subproce
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import os
@@ -111,7 +112,7 @@ camera(view=(30.0, -30.0, 3.0))
 moved_from = centroid()
 moves = []
 real_reset = p.resetDebugVisualizerCamera
-p.resetDebugVisualizerCamera = lambda *a, **kw: (moves.append(time.perf_counter()), real_reset(*a, **kw))[1]
+p.resetDebugVisualizerCamera = lambda *a, **kw: (moves.append((time.perf_counter(), b.now())), real_reset(*a, **kw))[1]
 for r in b.robots:
     r.command(Twist2D(0.5, 0.0, 0.0))
 drive = time.perf_counter()
@@ -123,7 +124,7 @@ print("RESULT " + json.dumps({
     "method": p.getConnectionInfo(cid)["connectionMethod"] == p.GUI,
     "loads": loads, "rendering": rendering[0], "shadows": shadows[0], "seen": sorted({int(v) for v in seg if v >= 0}),
     "robots": [r.body for r in b.robots], "obstacles": [o.body for o in b.obstacles],
-    "overview": sorted({int(v) for v in overview if v >= 0}), "moves": len(moves), "drive": drive,
+    "overview": sorted({int(v) for v in overview if v >= 0}), "moves": moves, "drive": drive, "end": b.now(),
     "moved_from": moved_from, "start_target": start_target, "start_centroid": start_centroid,
     "target": last[11][:2], "centroid": centroid(), "view": last[8:11],
 }))
@@ -161,11 +162,14 @@ def test_the_window_follows_the_robots_and_keeps_the_users_view(display: str) ->
     assert math.hypot(*result["start_centroid"]) > 2.0  # not pybullet's default target, the origin
     assert math.dist(result["centroid"], result["moved_from"]) > 0.5  # 1.5 s at 0.5 m/s
     # it followed, at most once per FOLLOW_PERIOD (each move can lose a frame of the user's mouse) and by
-    # FOLLOW_STEP at least, so the last move is at most a period's travel, a tick's and a step behind
+    # FOLLOW_STEP at least, so the last move is at most the travel since it, a tick's and a step behind
     assert math.dist(result["target"], result["moved_from"]) > 0.3
-    assert 1 <= result["moves"] <= result["drive"] / FOLLOW_PERIOD + 1
+    moves = result["moves"]  # (wall time, run time) of each camera move
+    assert 1 <= len(moves) <= result["drive"] / FOLLOW_PERIOD + 1
+    assert all(b[0] - a[0] >= FOLLOW_PERIOD for a, b in itertools.pairwise(moves))
+    # in run time, not wall time: a run behind the wall clock (the polls above paused it) catches up unpaced
     speed = 0.5  # m/s
-    behind = speed * (FOLLOW_PERIOD + 0.02) + FOLLOW_STEP
+    behind = speed * (result["end"] - moves[-1][1] + 0.02) + FOLLOW_STEP
     assert math.dist(result["target"], result["centroid"]) <= behind
     assert result["view"] == pytest.approx([30.0, -30.0, 3.0], abs=1e-4)
 
