@@ -213,7 +213,7 @@ def _drive(a: argparse.Namespace) -> int:
             print(f"{target} for {seconds:.1f} s", flush=True)
             end = time.monotonic() + seconds
             while time.monotonic() < end:
-                robot.command(target) if isinstance(target, Twist2D) else robot.command_wheels(target)
+                _drive_once(robot, target)
                 time.sleep(0.02)
         robot.stop()
         s = robot.read()
@@ -222,6 +222,16 @@ def _drive(a: argparse.Namespace) -> int:
         robot.stop()
         link.close()
     return 0
+
+
+def _drive_once(robot, target) -> None:
+    """One command (a Twist2D, or four wheel speeds); a fault ends the drive, since the robot no longer moves."""
+    from csmc.types import Twist2D
+
+    fault = robot.read().fault
+    if fault is not None:
+        raise RuntimeError(f"{robot.name}: {fault}; the wheels were stopped and the drive ends")
+    robot.command(target) if isinstance(target, Twist2D) else robot.command_wheels(target)
 
 
 def _keyboard(robot, v: float) -> int:
@@ -248,7 +258,7 @@ def _keyboard(robot, v: float) -> int:
                 twist, hold = Twist2D(*keys.get(k, (0, 0, 0))), time.monotonic() + 0.3
             if time.monotonic() > hold:
                 twist = Twist2D()
-            robot.command(twist)
+            _drive_once(robot, twist)
     finally:
         termios.tcsetattr(fd, termios.TCSADRAIN, old)
 

@@ -12,14 +12,14 @@ import time
 from pathlib import Path
 
 import pytest
-from fw_helpers import Spy, bus_name, emulated_bus
+from fw_helpers import Spy, bus_name, emulated_bus, until
 
 from firmware_bridge.busload import bus_load, frame_bits
 from firmware_bridge.cli import main
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
 from firmware_bridge.image import build_image
-from firmware_bridge.protocol import Frame, decode
+from firmware_bridge.protocol import Frame, choice, decode, encode
 from firmware_bridge.recording import read_log
 
 
@@ -102,6 +102,26 @@ def test_drive_wheels_turns_each_wheel_forward_in_order() -> None:
     assert turning == ["FL", "FR", "RL", "RR"]
 
 
+def test_drive_ends_with_the_fault_when_the_node_falls_silent(capsys: pytest.CaptureFixture[str]) -> None:
+    with emulated_bus((1,), tag="silent-drive") as (url, emu):
+        fw = emu.devices[0].firmware
+
+        def fall_silent_once_driving() -> None:
+            until(lambda: fw.state == choice("STATUS", "State", "ARMED"), 5.0)
+            time.sleep(0.3)
+            fw._feedback = lambda t: []
+
+        threading.Thread(target=fall_silent_once_driving).start()
+        start = time.monotonic()
+        code = main(["drive", "-t", url, "-n", "1", "--pattern", "wheels", "--speed", "0.2"])
+        took = time.monotonic() - start
+        armed = fw.state == choice("STATUS", "State", "ARMED")
+    err = capsys.readouterr().err
+    assert code == 1 and "node1: link stale: no STATUS from node 1" in err and "the drive ends" in err, err
+    assert took < 2.0, f"the 4 s pattern went on for {took:.1f} s without feedback"
+    assert not armed, "the silent node was disarmed"
+
+
 def test_drive_square_visits_the_corners_in_order_and_closes() -> None:
     poses, _ = drive_and_watch(["--pattern", "square", "--speed", "0.7"])
     corners = ((1, 0), (1, 1), (0, 1))
@@ -145,7 +165,6 @@ def test_record_and_replay_a_can_log(slcan_url: str, tmp_path: Path, capsys: pyt
 def test_replay_leaves_out_the_hosts_commands_unless_asked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A log taken beside a host holds its CLEAR_FAULTS, ARM and WHEEL_CMD: replayed, they would clear an e-stop
     and drive the robot."""
-    from firmware_bridge.protocol import choice, encode
     from firmware_bridge.recording import FramedLogWriter
 
     log = tmp_path / "host.fwlog"
@@ -267,7 +286,6 @@ def test_monitor_shows_rates_and_errors(capsys: pytest.CaptureFixture[str]) -> N
 
     from fw_helpers import emulated_bus
 
-    from firmware_bridge.protocol import encode
     from firmware_bridge.transport import open_transport
 
     with emulated_bus((1,)) as (url, _):
@@ -311,7 +329,6 @@ def test_keyboard_drive_from_a_terminal() -> None:
         os.close(slave)
         emu.stop()
     assert 0.1 < x < 0.35 and abs(y) < 0.02
-    from firmware_bridge.protocol import choice
 
     assert state == choice("STATUS", "State", "IDLE"), "drive stops and disarms on exit"
 
