@@ -45,7 +45,15 @@ def read_fwlog(path: Path) -> Iterator[Frame]:
     from cobs import cobs
 
     layout = "expected COBS(timestamp f64 + id u16 + data + CRC16-CCITT), each ending in 0x00"
-    for n, block in enumerate(data[len(FWLOG_MAGIC) :].split(b"\x00")[:-1], start=1):
+    *blocks, tail = data[len(FWLOG_MAGIC) :].split(b"\x00")
+    if tail:
+        whole = len(data) - len(tail)
+        raise ValueError(
+            f"{path}: record {len(blocks) + 1} is cut off ({len(tail)} bytes and no closing 0x00: the recording "
+            f"stopped mid-record); {layout}. The records before it end at byte {whole}: `truncate -s {whole}`"
+            " on a copy keeps them"
+        )
+    for n, block in enumerate(blocks, start=1):
         try:
             raw = cobs.decode(block)
         except cobs.DecodeError as exc:

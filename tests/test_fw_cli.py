@@ -370,11 +370,19 @@ def test_damaged_fwlog_and_images_say_what_was_expected(tmp_path: Path) -> None:
         b"\x05\x01\x00": r"record 1 is not valid COBS",
         cobs.encode(b"\x01\x02\x03") + b"\x00": r"record 1 has 3 bytes, expected at least 12",
         record + cobs.encode(bytes(flipped)) + b"\x00": r"record 2 is corrupt \(CRC mismatch\)",
+        record + record[:5]: r"record 2 is cut off \(5 bytes and no closing 0x00",
     }
     for body, match in cases.items():
         (tmp_path / "bad.fwlog").write_bytes(FWLOG_MAGIC + body)
         with pytest.raises(ValueError, match=match + r".*expected COBS\(timestamp"):
             list(read_fwlog(tmp_path / "bad.fwlog"))
+    cut = tmp_path / "cut.fwlog"
+    cut.write_bytes(FWLOG_MAGIC + record + record[:5])
+    whole = len(FWLOG_MAGIC) + len(record)
+    with pytest.raises(ValueError, match=rf"records before it end at byte {whole}: `truncate -s {whole}`"):
+        list(read_fwlog(cut))
+    cut.write_bytes(cut.read_bytes()[:whole])
+    assert list(read_fwlog(cut)) == [Frame(0x41, bytes(8), 1.0)], "truncated there, the whole records read"
     (tmp_path / "empty.bin").write_bytes(b"")
     with pytest.raises(ImageError, match=r"empty \(0 bytes\); expected a .bin image starting at 0x08000000"):
         load_image(tmp_path / "empty.bin")
