@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from csmc.controllers import CONTROLLERS
 from csmc.formation import SHAPES, Formation, FormationError, Shape, make_shape
@@ -18,9 +18,18 @@ from csmc.graph import Topology, TopologyError, build_topology
 from csmc.types import LeaderState, LidarSpec, Pose2D, Twist2D, wrap_angle
 from csmc.yamlfile import load_yaml
 
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+def _not_a_boolean(v: Any) -> Any:
+    """YAML reads true/yes/on as booleans, which pydantic would take as 1 (and false as 0)."""
+    if isinstance(v, bool):
+        raise ValueError("expected a number, not a boolean (YAML reads true, yes and on as one)")
+    return v
+
+
+Number = BeforeValidator(_not_a_boolean)
+Positive = Annotated[float, Number, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Number, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Number, Field(allow_inf_nan=False)]
 Point = tuple[Finite, Finite]
 
 
@@ -113,7 +122,7 @@ class ShapeSpec(_Strict):
 
     shape: str = "triangle"
     radius: Positive | None = None
-    count: Annotated[int, Field(ge=1)] | None = None
+    count: Annotated[int, Number, Field(ge=1)] | None = None
     followers: list[Slot] | None = None
 
     @model_validator(mode="before")
@@ -215,8 +224,10 @@ class ScalingSpec(_Strict):
 
 
 class CommSpec(_Strict):
-    delay_ticks: Annotated[int, Field(ge=0)] | list[list[Annotated[int, Field(ge=0)]]] = 0
-    drop_prob: Annotated[float, Field(ge=0, le=1)] | list[list[Annotated[float, Field(ge=0, le=1)]]] = 0.0
+    delay_ticks: Annotated[int, Number, Field(ge=0)] | list[list[Annotated[int, Number, Field(ge=0)]]] = 0
+    drop_prob: Annotated[float, Number, Field(ge=0, le=1)] | list[list[Annotated[float, Number, Field(ge=0, le=1)]]] = (
+        0.0
+    )
 
 
 class RobotSpec(_Strict):
@@ -230,7 +241,7 @@ class RobotSpec(_Strict):
     actuator_noise: NonNegative = 0.0
     odometry_noise: NonNegative = 0.0
     lidar_noise: NonNegative = LidarSpec.noise  # the LiDAR's defaults are LidarSpec's
-    lidar_beams: Annotated[int, Field(ge=1, le=100_000)] = LidarSpec.beams
+    lidar_beams: Annotated[int, Number, Field(ge=1, le=100_000)] = LidarSpec.beams
     lidar_range: tuple[Positive, Positive] = (LidarSpec.range_min, LidarSpec.range_max)
 
     @field_validator("lidar_range")
@@ -275,8 +286,10 @@ class Scenario(_Strict):
     robot: RobotSpec = RobotSpec()
     start: StartSpec = StartSpec()
     state_source: Literal["truth", "odometry"] = "truth"
-    obstacle_aware: bool = True  # false: no adaptive scaling and no APF (s = s_max), for ablations
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
+    obstacle_aware: Annotated[bool, Field(strict=True)] = (
+        True  # false: no adaptive scaling and no APF (s = s_max), for ablations
+    )
+    seed: Annotated[int, Number, Field(ge=0, le=2**63 - 1)] = 0
 
     @field_validator("name")
     @classmethod
@@ -420,7 +433,7 @@ def _format(source: str, exc: ValidationError) -> str:
         loc = ".".join(str(p) for p in err["loc"] if isinstance(p, int) or (p.isidentifier() and not p[0].isupper()))
         msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
-        if not isinstance(got, dict | list) and repr(got) not in msg:
+        if not isinstance(got, dict | list) and f"got {got!r}" not in msg:
             msg += f" (got {got!r})"
         by_key.setdefault(loc, []).append(msg)
     lines = [f"{source}: {len(by_key)} problem(s) in the scenario:"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,15 @@ class _UniqueKeys(yaml.SafeLoader):
                     )
                 seen[key] = key_node.start_mark.line
         super().flatten_mapping(node)
+
+
+# YAML 1.2 floats in exponent form without a dot or an exponent sign (5e-2, 1E6, 1.5e3), which PyYAML's
+# YAML 1.1 resolver leaves as strings
+_UniqueKeys.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
 
 
 def load_yaml(path: Path, what: str) -> Any:

@@ -309,3 +309,37 @@ def test_a_scenario_file_with_a_key_given_twice_or_not_utf8_is_refused_naming_it
 def test_an_override_that_breaks_a_scenario_is_named_as_the_override():
     with pytest.raises(ScenarioError, match=r"(?s)open-field.yaml with duration: 0.001 overridden: .*got 0.001 s"):
         load_scenario("open-field", duration=0.001)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(allow_nan=False, allow_infinity=False), st.sampled_from(["{:e}", "{:E}", "{:.3e}", "{:g}", "{!r}"]))
+def test_yaml_reads_every_float_form_as_a_number(x, form):
+    """YAML 1.2 floats (5e-2, 1.5e3, 1E6), which PyYAML's YAML 1.1 resolver reads as strings."""
+    import tempfile
+    from pathlib import Path
+
+    from csmc.yamlfile import load_yaml
+
+    text = form.format(x)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "f.yaml"
+        path.write_text(f"v: {text}\n")
+        assert load_yaml(path, "test")["v"] == float(text)
+
+
+def test_numbers_in_exponent_form_load_and_booleans_are_refused_as_numbers(tmp_path):
+    path = tmp_path / "exp.yaml"
+    path.write_text("name: e\nduration: 2e1\nleader: {goal: [1, 0], max_speed: 3e-1}\ngains: {csmc: {k: 5e-2}}\n")
+    s = load_scenario(path)
+    assert (s.duration, s.leader.max_speed, s.gains["csmc"]["k"]) == (20.0, 0.3, 0.05)
+    for key, value in [("duration", "true"), ("seed", "yes"), ("robot", "{lidar_beams: on}"),
+                       ("rates", "{physics: true}"), ("formation", "{count: true}")]:  # fmt: skip
+        path.write_text(f"name: b\nleader: {{goal: [1, 0]}}\n{key}: {value}\n")
+        with pytest.raises(ScenarioError, match=r"expected a number, not a boolean .*\(got True\)"):
+            load_scenario(path)
+    path.write_text("name: b\nleader: {goal: [1, 0]}\nobstacle_aware: 'yes'\n")
+    with pytest.raises(ScenarioError, match=r"obstacle_aware: Input should be a valid boolean \(got 'yes'\)"):
+        load_scenario(path)
+    path.write_text("name: b\nleader: {goal: [1, 0]}\nformation: {radius: 0}\n")
+    with pytest.raises(ScenarioError, match=r"formation.radius: Input should be greater than 0 \(got 0\)"):
+        load_scenario(path)
