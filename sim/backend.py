@@ -34,6 +34,10 @@ from sim.world import StartPoseError, build, mesh_overshoot
 # 20), while the step cost is flat up to 8 (contact set-up, not iterations, dominates it) and
 # rises beyond 10. 8 keeps a 1.8 point margin to the 5 % fidelity bound.
 SOLVER_ITERATIONS = 8
+# Hz: the rate whose fidelity tests/test_sim_fidelity.py checks; below it the roller contacts lose the ground's
+# grip within a step (0.3 m/s forward for 2 s drove 0.585 m at 240 Hz, 0.513 m at 60, 0.30 m at 30, and at 5 Hz
+# the robot fell through the plane)
+MIN_PHYSICS_RATE = 240.0
 SETTLE_TIME = 0.2  # s of physics to let the robots settle on their rollers before t = 0 (48 steps at 240 Hz)
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
 # m: Bullet reports a robot's contact with an obstacle's mesh 1.0 mm before the exact shapes touch
@@ -142,6 +146,12 @@ class PyBulletBackend:
         _check_options(gui, realtime, starts, lidar, solver_iterations)
         spec = scenario.robot
         rates = scenario.rates
+        if rates.physics < MIN_PHYSICS_RATE:
+            raise ValueError(
+                f"{scenario.name}: rates.physics {rates.physics:g} Hz: expected at least {MIN_PHYSICS_RATE:g} Hz under"
+                " pybullet, the rate its fidelity is tested at (at lower rates the rollers slip, and the robots"
+                " drive short or sink through the ground)"
+            )
         self.rate = rates.physics
         self.lidar_rate = rates.lidar
         urdf_path = Path(urdf) if urdf is not None else default_urdf_path()

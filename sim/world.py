@@ -12,10 +12,12 @@ from csmc.scenario import MapSpec
 from csmc.worldmap import StartBlockedError
 
 OBSTACLE_HEIGHT = 0.5  # m, above the LiDAR plane (0.2 m) and the robots
-CYLINDER_SIDES = 48  # prism sides for a cylinder: 0.2 % of the radius off a true circle
-# circumscribed: the faces touch the true circle at their midpoints and never cut inside it; the
-# corners lie this many radii from the centre
-CIRCUMSCRIBED = 1.0 / math.cos(math.pi / CYLINDER_SIDES)
+# A cylinder is a circumscribed prism: its faces touch the true circle at their midpoints and never cut inside it,
+# and its corners lie r (1 / cos(pi / n) - 1) beyond it: 0.2 % of the radius at the fewest sides, more sides for
+# a cylinder over 0.47 m in radius, so that the corners stay within PRISM_TOLERANCE of the circle
+CYLINDER_SIDES = 48
+MAX_CYLINDER_SIDES = 4096
+PRISM_TOLERANCE = 1e-3  # m
 OBSTACLE_RGBA = (0.55, 0.57, 0.62, 1.0)  # in the window: grey against the checkered ground
 
 # Collision filter groups. Rollers touch only the ground; robot bodies (the footprint bumper and
@@ -82,10 +84,30 @@ def _static_box(cid: int, hx: float, hy: float, x: float, y: float, yaw: float) 
     return _static(cid, rectangle, x, y, yaw, visual)
 
 
+def cylinder_sides(radius: float, key: str) -> int:
+    """The prism's sides for a cylinder: CYLINDER_SIDES, or the fewest with corners within PRISM_TOLERANCE."""
+    widest = 2.0 * math.asin(math.sqrt(PRISM_TOLERANCE / (2.0 * (radius + PRISM_TOLERANCE))))  # cos = r / (r + tol)
+    needed = math.ceil(math.pi / widest)
+    if needed > MAX_CYLINDER_SIDES:
+        biggest = PRISM_TOLERANCE / (1.0 / math.cos(math.pi / MAX_CYLINDER_SIDES) - 1.0)
+        raise ValueError(
+            f"{key}: radius {radius:g} m: expected at most {math.floor(biggest)} m under pybullet, which builds a"
+            f" cylinder as a prism of at most {MAX_CYLINDER_SIDES} sides within {PRISM_TOLERANCE * 1e3:g} mm of the"
+            " circle; model a larger curve as walls"
+        )
+    return max(CYLINDER_SIDES, needed)
+
+
+def _overshoot(radius: float, sides: int) -> float:
+    return radius * (1.0 / math.cos(math.pi / sides) - 1.0)
+
+
 def mesh_overshoot(spec: MapSpec | None) -> float:
     """How far (m) the built obstacles reach beyond the map's exact shapes: the corners of the cylinders' prisms."""
-    radii = [c.radius for c in spec.cylinders] if spec is not None else []
-    return max(radii, default=0.0) * (CIRCUMSCRIBED - 1.0)
+    cylinders = enumerate(spec.cylinders) if spec is not None else ()
+    return max(
+        (_overshoot(c.radius, cylinder_sides(c.radius, f"map.cylinders[{i}]")) for i, c in cylinders), default=0.0
+    )
 
 
 def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
@@ -105,9 +127,9 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
         body = _static_box(cid, b.size[0] / 2, b.size[1] / 2, b.center[0], b.center[1], math.radians(b.yaw))
         obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
     for i, c in enumerate(spec.cylinders):
-        a = [2 * math.pi * k / CYLINDER_SIDES for k in range(CYLINDER_SIDES)]
-        r = c.radius * CIRCUMSCRIBED
-        poly = [(r * math.cos(t), r * math.sin(t)) for t in a]
+        n = cylinder_sides(c.radius, f"map.cylinders[{i}]")
+        r = c.radius * (1.0 / math.cos(math.pi / n))
+        poly = [(r * math.cos(2 * math.pi * k / n), r * math.sin(2 * math.pi * k / n)) for k in range(n)]
         visual = {"shapeType": p.GEOM_CYLINDER, "radius": c.radius, "length": OBSTACLE_HEIGHT}  # the true circle
         obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0, visual), f"map.cylinders[{i}]"))
     return plane, obstacles

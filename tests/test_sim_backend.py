@@ -17,7 +17,7 @@ from csmc.types import Pose2D, Twist2D
 from csmc.worldmap import StartBlockedError
 from sim.backend import PyBulletBackend
 from sim.collisions import ContactCounter
-from sim.world import StartPoseError, build, mesh_overshoot
+from sim.world import PRISM_TOLERANCE, StartPoseError, build, mesh_overshoot
 from tests.conftest import odometry_twists
 
 
@@ -234,12 +234,12 @@ def test_physics_clock_runs_apart_from_control_and_never_drifts():
 
 @pytest.mark.parametrize(
     ("physics", "control", "lidar", "every"),
-    [(240, 50, 50, 1), (240, 50, 25, 2), (240, 50, 10, 5), (100, 40, 40, 1), (100, 40, 8, 5), (240, 96, 96, 1)],
+    [(240, 50, 50, 1), (240, 50, 25, 2), (240, 50, 10, 5), (240, 96, 96, 1), (240, 96, 19.2, 5), (600, 240, 48, 5)],
 )
 def test_each_scan_is_taken_at_the_physics_step_nearest_its_time_as_control_ticks_are(physics, control, lidar, every):
     """A LiDAR at the control rate (or a divisor of it) gives every (or every n-th) control tick a scan taken
     at that tick's own physics step: none is overwritten unread or read twice, also where a control tick
-    is a half-integer number of physics steps (2.5 at 100/40 Hz) and the two clocks meet at ties."""
+    is a half-integer number of physics steps (2.5 at 240/96 Hz) and the two clocks meet at ties."""
     rates = {"physics": physics, "control": control, "lidar": lidar}
     sc = scenario().model_copy(update={"rates": scenario().rates.model_copy(update=rates)})
     b = PyBulletBackend(sc)
@@ -511,7 +511,7 @@ def test_wheel_speeds_beyond_the_motors_no_load_speed_and_endless_steps_are_refu
         b.close()
 
 
-@pytest.mark.parametrize("radius", [0.05, 0.4, 3.0])
+@pytest.mark.parametrize("radius", [0.05, 0.4, 3.0, 100.0])
 def test_cylinders_reach_beyond_the_map_disc_by_at_most_the_mesh_overshoot(radius):
     spec = scenario(cylinders=[{"center": [0.0, 0.0], "radius": radius}]).map
     cid = p.connect(p.DIRECT)
@@ -526,6 +526,16 @@ def test_cylinders_reach_beyond_the_map_disc_by_at_most_the_mesh_overshoot(radiu
     assert reach.min() > -1e-5  # circumscribed: never inside the map's disc
     assert reach.max() <= mesh_overshoot(spec) + 1e-5
     assert reach.max() > 0.9 * mesh_overshoot(spec)  # the bound is the corners' own reach, not slack
+    assert mesh_overshoot(spec) <= PRISM_TOLERANCE  # more sides for a bigger cylinder
+
+
+def test_a_cylinder_too_big_for_a_prism_within_tolerance_and_too_low_a_physics_rate_are_refused():
+    huge = scenario(cylinders=[{"center": [0.0, 4000.0], "radius": 3500.0}])
+    with pytest.raises(ValueError, match=r"map\.cylinders\[0\]: radius 3500 m: expected at most 3399 m under pybullet"):
+        PyBulletBackend(huge)
+    slow = scenario().model_copy(update={"rates": scenario().rates.model_copy(update={"physics": 60.0})})
+    with pytest.raises(ValueError, match=r"t: rates\.physics 60 Hz: expected at least 240 Hz under pybullet"):
+        PyBulletBackend(slow)
 
 
 def test_bullet_never_finds_a_body_nearer_than_the_horizon_bound_allows():
