@@ -91,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
     options = {"robots": args.robots} if args.robots is not None else {}
     if args.gui:
         options["gui"] = True
-    fresh = not out.exists()
+    made = _top_new_directory(out)
     try:
         if args.quiet:
             result = run(scenario, args.backend, out, backend_options=options)
@@ -102,11 +102,32 @@ def _run(args: argparse.Namespace) -> int:
                 tick = lambda t, _: progress.update(task, completed=t)  # noqa: E731
                 result = run(scenario, args.backend, out, on_tick=tick, backend_options=options)
     except BaseException:
-        if fresh and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # a run that failed before writing leaves no empty run directory behind
+        _remove_empty(out, made)  # a run that failed before writing leaves no empty directory it made behind
         raise
     _summary(result)
     return 0
+
+
+def _top_new_directory(out: Path) -> Path | None:
+    """The outermost directory that making `out` (with its parents) would create; None if `out` exists."""
+    path = out.absolute()
+    if path.exists():
+        return None
+    while not path.parent.exists():
+        path = path.parent
+    return path
+
+
+def _remove_empty(out: Path, top: Path | None) -> None:
+    """Remove `out` and its parents up to `top`, the ones the run made, while they are empty."""
+    if top is None:
+        return
+    path = out.absolute()
+    while path.is_dir() and not any(path.iterdir()):
+        path.rmdir()
+        if path == top:
+            return
+        path = path.parent
 
 
 def _metrics(args: argparse.Namespace) -> int:

@@ -166,7 +166,18 @@ def _load(path: str, _mtime_ns: int):
     """The yourdfpy model, parsed once per file version (yourdfpy takes most of a second)."""
     import yourdfpy
 
-    return yourdfpy.URDF.load(path, build_scene_graph=False, load_meshes=False).robot
+    expected = "expected a URDF robot description (XML with a <robot> of links and joints)"
+    try:
+        robot = yourdfpy.URDF.load(path, build_scene_graph=False, load_meshes=False).robot
+    except (SyntaxError, TypeError, AttributeError, KeyError, IndexError, ValueError) as exc:  # lxml's, yourdfpy's
+        raise ValueError(f"not a readable URDF ({type(exc).__name__}: {exc}); {expected}") from None
+    if robot is None or not robot.links:
+        raise ValueError(f"no links in it; {expected}")
+    for j in robot.joints:
+        for what, v in (("origin", j.origin), ("axis", j.axis)):
+            if v is not None and not np.isfinite(v).all():
+                raise ValueError(f"joint {j.name}: its {what} holds a NaN or an infinity; expected finite numbers")
+    return robot
 
 
 @functools.lru_cache(maxsize=8)
@@ -180,6 +191,8 @@ def _parsed(urdf_path: str | Path | None) -> Iterator[tuple[str, int]]:
     """The description's cache key (path, version); a description the kinematics would misread is an error
     naming the file."""
     path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such robot description; expected a URDF file")
     try:
         yield str(path.resolve()), path.stat().st_mtime_ns
     except ValueError as exc:

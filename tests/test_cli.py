@@ -275,3 +275,18 @@ def test_run_refuses_a_scenario_before_writing_anything(tmp_path, capsys, monkey
     assert main(["run", "w.yaml", "--backend", "kinematic", "--duration", "0.1", "--quiet"]) == 2
     assert expect in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w.yaml"]
+
+
+def test_a_run_refused_after_its_directory_was_made_removes_the_empty_directories_it_made(tmp_path, capsys):
+    """Also the parents `--out` made: they were not there before the run, and hold nothing."""
+    blocked = tmp_path / "blocked.yaml"  # a follower's start, 0.6 m behind the leader at 120 degrees, in a cylinder
+    blocked.write_text(
+        "name: b\nleader: {start: [0, 0, 0], waypoints: [[6, 0]]}\nformation: {shape: triangle, radius: 0.6}\n"
+        "map: {bounds: [[-2, -3], [10, 3]], cylinders: [{center: [-0.3, 0.52], radius: 0.1}]}\n"
+    )
+    (tmp_path / "keep").mkdir()
+    out = tmp_path / "keep" / "a" / "b" / "run"
+    assert main(["run", str(blocked), "--backend", "kinematic", "--out", str(out), "--quiet"]) == 2
+    assert "follower1 starts at (-0.30, 0.52) with -0.250 m clearance" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocked.yaml", "keep"]
+    assert not any((tmp_path / "keep").iterdir()), "keep/a and below were the run's; keep itself was there"

@@ -244,3 +244,17 @@ def _log_with(scale_series):
         return log
 
     return make
+
+
+@pytest.mark.parametrize("backend", ["kinematic", "pybullet"])
+def test_a_leader_faster_than_the_wheels_can_go_is_refused_before_the_first_tick(backend):
+    """robot.max_speed 3 m/s passes the schema's own check, but 20 rad/s wheels of 4 cm reach 0.8 m/s."""
+    from csmc.robot_description import load_geometry
+    from csmc.scenario import parse_scenario
+
+    data = {"name": "fast", "leader": {"waypoints": [[20, 0]], "max_speed": 3.0}, "robot": {"max_speed": 3.0}}
+    top = 20.0 * load_geometry().wheel_radius
+    with pytest.raises(ValueError, match=rf"fast: leader.max_speed 3 m/s: expected at most {top:.3f} m/s, the most"):
+        run(parse_scenario(data), backend)
+    data["leader"]["max_speed"] = round(top - 0.001, 3)
+    assert run(parse_scenario({**data, "duration": 0.1}), backend).metrics.collisions == 0

@@ -308,6 +308,23 @@ def test_a_description_the_kinematics_would_misread_is_refused(tmp_path, old, ne
         load_geometry(bad)
 
 
+def test_a_description_that_is_not_a_readable_urdf_is_refused_naming_the_file(tmp_path):
+    cases = {
+        "": r"empty.urdf: not a readable URDF \(XMLSyntaxError: .*\); expected a URDF robot description",
+        "not xml at all": r"text.urdf: not a readable URDF \(TypeError: .*\); expected a URDF robot description",
+        '<robot name="x"></robot>': r"nolinks.urdf: no links in it; expected a URDF robot description",
+    }
+    for (text, match), name in zip(cases.items(), ("empty", "text", "nolinks"), strict=True):
+        (tmp_path / f"{name}.urdf").write_text(text)
+        with pytest.raises(ValueError, match=match):
+            load_geometry(tmp_path / f"{name}.urdf")
+    nan = _edited(tmp_path, "nan", ('<origin xyz="0 0 0.16" rpy="0 0 0"/>', '<origin xyz="nan 0 0.16" rpy="0 0 0"/>'))
+    with pytest.raises(ValueError, match=r"nan.urdf: joint lidar_joint: its origin holds a NaN or an infinity"):
+        load_geometry(nan)
+    with pytest.raises(FileNotFoundError, match=r"none.urdf: no such robot description; expected a URDF file"):
+        load_geometry(tmp_path / "none.urdf")
+
+
 def _footprint_as_mesh(tmp_path: Path) -> Path:
     """The robot with its footprint box as an OBJ mesh beside it, named by a relative filename."""
     (tmp_path / "meshes").mkdir()
