@@ -38,6 +38,9 @@ SOLVER_ITERATIONS = 8
 # grip within a step (0.3 m/s forward for 2 s drove 0.585 m at 240 Hz, 0.513 m at 60, 0.30 m at 30, and at 5 Hz
 # the robot fell through the plane)
 MIN_PHYSICS_RATE = 240.0
+# m from the origin: within it pybullet's ray tests read as at the origin (0.03 mm apart at 10 and 30 km); beyond it
+# they drift (2.2 mm at 100 km, 6 mm at 1,000 km, 0.36 m at 10,000 km, where the scans saw robots that were not there)
+MAX_EXTENT = 10_000.0
 SETTLE_TIME = 0.2  # s of physics to let the robots settle on their rollers before t = 0 (48 steps at 240 Hz)
 SPAWN_CLEARANCE = 2e-4  # m between the lowest roller and the ground at spawn
 # m: Bullet reports a robot's contact with an obstacle's mesh 1.0 mm before the exact shapes touch
@@ -117,6 +120,25 @@ def _gaps(xy: np.ndarray) -> np.ndarray:
     return gaps
 
 
+def _check_extent(scenario: Scenario, starts: Sequence[Pose2D]) -> None:
+    """Refuse a world that reaches beyond MAX_EXTENT, naming the first key that does."""
+    m = scenario.map
+    points = [("leader path", q) for q in scenario.given_path()]
+    points += [(f"follower{i}'s start", (q.x, q.y)) for i, q in enumerate(starts)]
+    if m is not None:
+        points += [("map.bounds", q) for q in m.bounds]
+        points += [(f"map.walls[{i}]", q) for i, w in enumerate(m.walls) for q in (w.start, w.to)]
+        points += [(f"map.boxes[{i}]", b.center) for i, b in enumerate(m.boxes)]
+        points += [(f"map.cylinders[{i}]", c.center) for i, c in enumerate(m.cylinders)]
+    for key, (x, y) in points:
+        if not max(abs(x), abs(y)) <= MAX_EXTENT:
+            raise ValueError(
+                f"{scenario.name}: {key} at ({x:g}, {y:g}): expected within {MAX_EXTENT:g} m of the origin under"
+                " pybullet, whose ray tests lose precision beyond it (at 10,000 km the scans saw robots that were not"
+                " there); move the scenario nearer the origin"
+            )
+
+
 class PyBulletBackend:
     """A world of URDF Mecanum robots. step(dt) advances the physics clock to the next control deadline.
 
@@ -146,6 +168,7 @@ class PyBulletBackend:
         _check_options(gui, realtime, starts, lidar, solver_iterations)
         spec = scenario.robot
         rates = scenario.rates
+        _check_extent(scenario, starts)
         if rates.physics < MIN_PHYSICS_RATE:
             raise ValueError(
                 f"{scenario.name}: rates.physics {rates.physics:g} Hz: expected at least {MIN_PHYSICS_RATE:g} Hz under"
