@@ -220,7 +220,7 @@ class PyBulletBackend:
                 PyBulletRobot(cid, n, model, s, spawn, self.geometry, spec, rng_act, rng_odo, source=urdf_path, gui=gui)
                 for n, s in zip(names, starts, strict=True)
             ]
-            self._refuse_overlaps()
+            self._refuse_overlaps(scenario.name)
             self._reach = max(r.reach for r in self.robots)
             k = self.geometry.lx + self.geometry.ly
             # any point of the body within reach moves at most r w max(1, reach / k) with every wheel at
@@ -253,7 +253,7 @@ class PyBulletBackend:
             _disconnect(cid)
             raise
 
-    def _refuse_overlaps(self) -> None:
+    def _refuse_overlaps(self, source: str) -> None:
         """The exact check after placement: no robot's collision shapes may touch an obstacle or a robot."""
         p.performCollisionDetection(physicsClientId=self._cid)
         name = {r.body: r.name for r in self.robots}
@@ -263,7 +263,7 @@ class PyBulletBackend:
             if d < 0 and a != b and a in name and (b in name or b in key):
                 other = name.get(b) or key[b]
                 raise StartPoseError(
-                    f"{name[a]} starts overlapping {other} by {-d:.3f} m (its collision shapes, not just the "
+                    f"{source}: {name[a]} starts overlapping {other} by {-d:.3f} m (its collision shapes, not just the "
                     "footprint disc); expected clear start poses"
                 )
 

@@ -343,3 +343,8 @@ def test_numbers_in_exponent_form_load_and_booleans_are_refused_as_numbers(tmp_p
     path.write_text("name: b\nleader: {goal: [1, 0]}\nformation: {radius: 0}\n")
     with pytest.raises(ScenarioError, match=r"formation.radius: Input should be greater than 0 \(got 0\)"):
         load_scenario(path)
+
+
+def test_a_directory_given_as_the_scenario_is_named_as_one(tmp_path):
+    with pytest.raises(ScenarioError, match=r": a directory; expected a scenario YAML file or a built-in's name"):
+        load_scenario(tmp_path)

@@ -440,10 +440,10 @@ def test_a_clear_start_next_to_an_obstacle_is_accepted():
 
 def test_collision_shapes_that_overlap_where_the_discs_do_not_are_refused():
     corner = [{"center": [0.155, 0.13], "radius": 0.02}]  # 0.03 m clear of the disc, over the footprint box's corner
-    with pytest.raises(StartPoseError, match=r"follower0 starts overlapping map\.cylinders\[0\] by 0\.0"):
+    with pytest.raises(StartPoseError, match=r"^t: follower0 starts overlapping map\.cylinders\[0\] by 0\.0"):
         PyBulletBackend(scenario(cylinders=corner), starts=[Pose2D(0, 0, 0)])
     turned = [Pose2D(0, 0, math.pi / 4), Pose2D(0.31, 0, math.pi / 4)]  # discs clear (0.30), boxes' corners not
-    with pytest.raises(StartPoseError, match="follower0 starts overlapping follower1"):
+    with pytest.raises(StartPoseError, match="^t: follower0 starts overlapping follower1"):
         PyBulletBackend(scenario(n=2), starts=turned)
 
 
