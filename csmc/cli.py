@@ -91,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
     options = {"robots": args.robots} if args.robots is not None else {}
     if args.gui:
         options["gui"] = True
-    made = _top_new_directory(out)
+    chain, before = _directories_before(out)
     try:
         if args.quiet:
             result = run(scenario, args.backend, out, backend_options=options)
@@ -102,32 +102,28 @@ def _run(args: argparse.Namespace) -> int:
                 tick = lambda t, _: progress.update(task, completed=t)  # noqa: E731
                 result = run(scenario, args.backend, out, on_tick=tick, backend_options=options)
     except BaseException:
-        _remove_empty(out, made)  # a run that failed before writing leaves no empty directory it made behind
+        _remove_made(chain, before)  # a run that failed before writing leaves no empty directory it made
         raise
     _summary(result)
     return 0
 
 
-def _top_new_directory(out: Path) -> Path | None:
-    """The outermost directory that making `out` (with its parents) would create; None if `out` exists."""
-    path = out.absolute()
-    if path.exists():
-        return None
-    while not path.parent.exists():
-        path = path.parent
-    return path
+def _directories_before(out: Path) -> tuple[list[Path], set[Path]]:
+    """`out` and its parents as written, deepest first, and the real directories among them before the run."""
+    chain = [out.absolute(), *out.absolute().parents]
+    return chain, {real for real in map(Path.resolve, chain) if real.exists()}
 
 
-def _remove_empty(out: Path, top: Path | None) -> None:
-    """Remove `out` and its parents up to `top`, the ones the run made, while they are empty."""
-    if top is None:
-        return
-    path = out.absolute()
-    while path.is_dir() and not any(path.iterdir()):
-        path.rmdir()
-        if path == top:
+def _remove_made(chain: list[Path], before: set[Path]) -> None:
+    """Remove the directories the run made (resolved now, as `..` and links then lead), deepest first, while empty."""
+    for path in chain:
+        real = path.resolve()
+        if real in before or not real.is_dir():
+            continue
+        try:
+            real.rmdir()
+        except OSError:  # a file was written in it; never mask the run's own error
             return
-        path = path.parent
 
 
 def _metrics(args: argparse.Namespace) -> int:

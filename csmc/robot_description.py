@@ -170,7 +170,7 @@ def _load(path: str, _mtime_ns: int):
     try:
         robot = yourdfpy.URDF.load(path, build_scene_graph=False, load_meshes=False).robot
     except (SyntaxError, TypeError, AttributeError, KeyError, IndexError, ValueError) as exc:  # lxml's, yourdfpy's
-        raise ValueError(f"not a readable URDF ({type(exc).__name__}: {exc}); {expected}") from None
+        raise ValueError(f"not a readable URDF ({type(exc).__name__}: {exc}); {expected}") from exc
     if robot is None or not robot.links:
         raise ValueError(f"no links in it; {expected}")
     for j in robot.joints:
@@ -192,7 +192,8 @@ def _parsed(urdf_path: str | Path | None) -> Iterator[tuple[str, int]]:
     naming the file."""
     path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such robot description; expected a URDF file")
+        what = "a directory" if path.is_dir() else "no such robot description"
+        raise FileNotFoundError(f"{path}: {what}; expected a URDF file")
     try:
         yield str(path.resolve()), path.stat().st_mtime_ns
     except ValueError as exc:

@@ -459,7 +459,7 @@ def load_scenario(name_or_path: str | Path, **overrides: Any) -> Scenario:
     path = Path(name_or_path)
     builtins = builtin_scenarios()
     if not path.is_file():
-        if path.is_dir():
+        if str(name_or_path) not in builtins and path.is_dir():
             raise ScenarioError(f"{name_or_path}: a directory; expected a scenario YAML file or a built-in's name")
         if str(name_or_path) not in builtins:
             raise ScenarioError(

@@ -43,7 +43,7 @@ class _UniqueKeys(yaml.SafeLoader):
 # YAML 1.1 resolver leaves as strings
 _UniqueKeys.add_implicit_resolver(
     "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"),
     list("-+0123456789."),
 )
 
@@ -58,7 +58,7 @@ def load_yaml(path: Path, what: str) -> Any:
     loader.name = str(path)  # the marks in its errors name the file, not "<unicode string>"
     try:
         return loader.get_single_data()
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, ValueError) as exc:  # ValueError: a scalar resolved as a date that is none (2026-13-45)
         raise ValueError(f"{path}: not valid YAML: {exc}") from None
     finally:
         loader.dispose()

@@ -121,19 +121,20 @@ def _gaps(xy: np.ndarray) -> np.ndarray:
 
 
 def _check_extent(scenario: Scenario, starts: Sequence[Pose2D]) -> None:
-    """Refuse a world that reaches beyond MAX_EXTENT, naming the first key that does."""
+    """Refuse a world that reaches beyond MAX_EXTENT (in x or y), naming the first key that does."""
     m = scenario.map
-    points = [("leader path", q) for q in scenario.given_path()]
-    points += [(f"follower{i}'s start", (q.x, q.y)) for i, q in enumerate(starts)]
+    reach = [("the leader's path", max(abs(c) for q in scenario.given_path() for c in q))]
+    reach += [(f"follower{i}'s start", max(abs(q.x), abs(q.y))) for i, q in enumerate(starts)]
     if m is not None:
-        points += [("map.bounds", q) for q in m.bounds]
-        points += [(f"map.walls[{i}]", q) for i, w in enumerate(m.walls) for q in (w.start, w.to)]
-        points += [(f"map.boxes[{i}]", b.center) for i, b in enumerate(m.boxes)]
-        points += [(f"map.cylinders[{i}]", c.center) for i, c in enumerate(m.cylinders)]
-    for key, (x, y) in points:
-        if not max(abs(x), abs(y)) <= MAX_EXTENT:
+        reach += [("map.bounds", max(abs(c) for q in m.bounds for c in q))]
+        reach += [(f"map.walls[{i}]", max(abs(c) for c in (*w.start, *w.to)) + w.thickness / 2)
+                  for i, w in enumerate(m.walls)]  # fmt: skip
+        reach += [(f"map.boxes[{i}]", max(map(abs, b.center)) + math.hypot(*b.size) / 2) for i, b in enumerate(m.boxes)]
+        reach += [(f"map.cylinders[{i}]", max(map(abs, c.center)) + c.radius) for i, c in enumerate(m.cylinders)]
+    for key, far in reach:
+        if not far <= MAX_EXTENT:
             raise ValueError(
-                f"{scenario.name}: {key} at ({x:g}, {y:g}): expected within {MAX_EXTENT:g} m of the origin under"
+                f"{scenario.name}: {key} reaches {far:g} m from the origin: expected within {MAX_EXTENT:g} m under"
                 " pybullet, whose ray tests lose precision beyond it (at 10,000 km the scans saw robots that were not"
                 " there); move the scenario nearer the origin"
             )
@@ -168,7 +169,6 @@ class PyBulletBackend:
         _check_options(gui, realtime, starts, lidar, solver_iterations)
         spec = scenario.robot
         rates = scenario.rates
-        _check_extent(scenario, starts)
         if rates.physics < MIN_PHYSICS_RATE:
             raise ValueError(
                 f"{scenario.name}: rates.physics {rates.physics:g} Hz: expected at least {MIN_PHYSICS_RATE:g} Hz under"
@@ -184,6 +184,7 @@ class PyBulletBackend:
         self._map_margin = mesh_overshoot(scenario.map) + CONTACT_MARGIN
         self.footprint = spec.footprint_radius
         check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
+        _check_extent(scenario, starts)
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,

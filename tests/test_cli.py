@@ -290,3 +290,15 @@ def test_a_run_refused_after_its_directory_was_made_removes_the_empty_directorie
     assert "follower1 starts at (-0.30, 0.52) with -0.250 m clearance" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocked.yaml", "keep"]
     assert not any((tmp_path / "keep").iterdir()), "keep/a and below were the run's; keep itself was there"
+    roundabout = tmp_path / "nothere" / ".." / "keep" / "run"  # the OS makes nothere/, then keep/run in keep
+    assert main(["run", str(blocked), "--backend", "kinematic", "--out", str(roundabout), "--quiet"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocked.yaml", "keep"], "nothere/ went, keep/ stayed"
+
+
+def test_a_directory_named_like_a_built_in_does_not_hide_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "corridor").mkdir()  # as `--out corridor` leaves it
+    (tmp_path / "other").mkdir()
+    assert main(["run", "corridor", "--backend", "kinematic", "--duration", "0.1", "--out", "k", "--quiet"]) == 0
+    assert main(["run", "other", "--backend", "kinematic", "--quiet"]) == 2
+    assert "other: a directory; expected a scenario YAML file or a built-in's name" in capsys.readouterr().err

@@ -348,3 +348,10 @@ def test_numbers_in_exponent_form_load_and_booleans_are_refused_as_numbers(tmp_p
 def test_a_directory_given_as_the_scenario_is_named_as_one(tmp_path):
     with pytest.raises(ScenarioError, match=r": a directory; expected a scenario YAML file or a built-in's name"):
         load_scenario(tmp_path)
+
+
+def test_a_scalar_yaml_takes_for_a_date_that_is_none_names_the_file(tmp_path):
+    path = tmp_path / "date.yaml"
+    path.write_text("name: d\nleader: {goal: [1, 0]}\ndescription: 2026-13-45\n")
+    with pytest.raises(ScenarioError, match=r"date.yaml: not valid YAML: month must be in 1..12"):
+        load_scenario(path)

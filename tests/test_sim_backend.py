@@ -534,13 +534,20 @@ def test_a_cylinder_too_big_for_a_prism_a_world_too_far_out_and_too_low_a_physic
     with pytest.raises(ValueError, match=r"map\.cylinders\[0\]: radius 3500 m: expected at most 3399 m under pybullet"):
         PyBulletBackend(huge)
     far = parse_scenario({"name": "far", "leader": {"start": [1e7, 0, 0], "waypoints": [[1e7 + 6, 0]]}})
-    with pytest.raises(ValueError, match=r"far: leader path at \(1e\+07, 0\): expected within 10000 m of the origin"):
+    with pytest.raises(
+        ValueError, match=r"far: the leader's path reaches 1e\+07 m from the origin: expected within 10000 m"
+    ):
         PyBulletBackend(far)
     wide = parse_scenario({"name": "wide", "leader": {"waypoints": [[6, 0]]}, "scaling": {"s_max": 1e300}})
-    with pytest.raises(ValueError, match=r"wide: follower0's start at \(6e\+299, .*\): expected within 10000 m"):
+    with pytest.raises(
+        ValueError, match=r"wide: follower0's start reaches 6e\+299 m from the origin: expected within 10000 m"
+    ):
         PyBulletBackend(wide)
+    box = scenario(boxes=[{"center": [3.0, 4.0], "size": [1.0, 3e4]}])  # its centre near, its far end 15 km out
+    with pytest.raises(ValueError, match=r"t: map.boxes\[0\] reaches 15004 m from the origin"):
+        PyBulletBackend(box)
     wall = scenario(walls=[{"from": [0.0, 3.0], "to": [2e4, 3.0]}])
-    with pytest.raises(ValueError, match=r"t: map.walls\[0\] at \(20000, 3\): expected within 10000 m"):
+    with pytest.raises(ValueError, match=r"t: map.walls\[0\] reaches 20000 m from the origin: expected within 10000 m"):
         PyBulletBackend(wall)
     slow = scenario().model_copy(update={"rates": scenario().rates.model_copy(update={"physics": 60.0})})
     with pytest.raises(ValueError, match=r"t: rates\.physics 60 Hz: expected at least 240 Hz under pybullet"):

@@ -473,3 +473,8 @@ def test_a_lidar_on_a_joint_that_can_move_is_refused(tmp_path):
         r"'lidar_joint' between them is continuous",
     ):
         PyBulletBackend(scenario(), urdf=spinning)
+
+
+def test_a_directory_given_as_the_robot_description_is_named_as_one(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r": a directory; expected a URDF file"):
+        load_geometry(tmp_path)
