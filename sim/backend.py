@@ -371,9 +371,10 @@ class PyBulletBackend:
         x, y = (float(v) for v in xy.mean(axis=0))
         if math.dist((x, y), self._camera_target) >= FOLLOW_STEP:
             cid = self._cid
-            self._camera_moved, self._camera_target = time.perf_counter(), (x, y)
+            self._camera_target = (x, y)
             yaw, pitch, distance = p.getDebugVisualizerCamera(physicsClientId=cid)[8:11]
             p.resetDebugVisualizerCamera(distance, yaw, pitch, (x, y, 0.0), physicsClientId=cid)
+            self._camera_moved = time.perf_counter()  # after the move: the window thread may have kept it waiting
 
     def close(self) -> None:
         if self._cid is not None and p.isConnected(physicsClientId=self._cid):
