@@ -424,3 +424,18 @@ def test_a_wall_stays_one_beta_agent_with_a_beam_dropping_out_or_range_noise():
     push, push_holed, push_noisy = (_flocking_command(r).vx - _flocking_command(None).vx for r in (clean, holed, noisy))
     assert push_holed == pytest.approx(push, rel=0.02)
     assert push_noisy == pytest.approx(push, rel=0.25)  # one agent near the foot, 1 cm nearer or farther
+
+
+@given(st.floats(0.0, 1e3), st.floats(1e-300, 1e3))
+def test_the_sigma_norm_keeps_its_digits_for_any_epsilon(z, eps):
+    """(sqrt(1 + eps z^2) - 1) / eps, Olfati-Saber's Eq. 8, without its cancellation at small eps."""
+    from fractions import Fraction
+
+    from csmc.controllers.flocking import sigma_norm
+
+    exact_sq = 1 + Fraction(eps) * Fraction(z) ** 2  # sqrt to float precision, then the rest exactly
+    root = Fraction(math.sqrt(exact_sq))
+    root -= (root * root - exact_sq) / (2 * root)  # one Newton step: far below a float's precision
+    exact = float((root - 1) / Fraction(eps)) if z else 0.0
+    assert sigma_norm(z, eps) == pytest.approx(exact, rel=1e-12, abs=1e-300)
+    assert sigma_norm(np.array([z]), eps)[0] == sigma_norm(z, eps)

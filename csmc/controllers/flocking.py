@@ -54,8 +54,12 @@ class FlockingGains:
 
 
 def sigma_norm(z, eps: float):
-    """||z||_sigma = (sqrt(1 + eps z^2) - 1) / eps, differentiable everywhere; floats or arrays."""
-    return ((1.0 + eps * z * z) ** 0.5 - 1.0) / eps
+    """||z||_sigma = (sqrt(1 + eps z^2) - 1) / eps, differentiable everywhere; floats or arrays.
+
+    Computed as z^2 / (sqrt(1 + eps z^2) + 1), the same value without the cancellation: the form above
+    lost every digit for a small eps (1e-300 gave 0, and a lattice range of 0 divided by zero).
+    """
+    return z * z / ((1.0 + eps * z * z) ** 0.5 + 1.0)
 
 
 def bump(z: float, h: float) -> float:
