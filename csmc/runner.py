@@ -149,14 +149,7 @@ def run(
             spec.max_wheel_speed,
             getattr(world, "geometry", MecanumGeometry()),
         )
-        top_speed = spec.max_wheel_speed * limits.geometry.wheel_radius
-        if scenario.leader.max_speed > top_speed:
-            raise ValueError(
-                f"{scenario.name}: leader.max_speed {scenario.leader.max_speed:g} m/s: expected at most "
-                f"{top_speed:.3f} m/s, the most the wheels give (robot.max_wheel_speed {spec.max_wheel_speed:g} rad/s "
-                f"x the {backend_name} robots' wheel radius {limits.geometry.wheel_radius:.4f} m), or the followers "
-                "could not keep up"
-            )
+        scenario.check_leader_speed(limits.geometry.wheel_radius, backend_name)
         lidar_offset = getattr(world, "lidar_offset", Pose2D())
         controllers = make_controllers(
             scenario.controller, topology, limits, dt, scenario.controller_gains(), lidar_offset

@@ -394,6 +394,16 @@ class Scenario(_Strict):
         x, y, yaw = self.leader.start
         return Pose2D(x, y, wrap_angle(math.radians(yaw)))
 
+    def check_leader_speed(self, wheel_radius: float, robots: str) -> None:
+        """Refuse a leader faster than the followers' wheels can go: robot.max_wheel_speed x the wheel radius (m)."""
+        top = self.robot.max_wheel_speed * wheel_radius
+        if self.leader.max_speed > top:
+            raise ValueError(
+                f"{self.name}: leader.max_speed {self.leader.max_speed:g} m/s: expected at most {top:.3f} m/s, the"
+                f" most the wheels give (robot.max_wheel_speed {self.robot.max_wheel_speed:g} rad/s x the {robots}"
+                f" robots' wheel radius {wheel_radius:.4f} m), or the followers could not keep up"
+            )
+
     def given_path(self) -> list[tuple[float, float]]:
         """The leader's polyline: the start, then the waypoints or, without them, the goal."""
         start = (self.leader.start[0], self.leader.start[1])

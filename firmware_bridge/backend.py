@@ -51,6 +51,7 @@ class BridgeBackend:
     ) -> None:
         spec = robots if isinstance(robots, RobotsFile) else RobotsFile(tuple(robots))
         self.geometry = geometry or default_geometry()
+        scenario.check_leader_speed(self.geometry.wheel_radius, "bridge")  # before any robot is armed
         self.emulators: list[EmulatorLink] = []
         self.links: dict[str, HostLink] = {}
         self._t0 = time.monotonic()
