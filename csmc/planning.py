@@ -255,7 +255,10 @@ def plan_for_scenario(scenario: Scenario, resolution: float = 0.05, **options: f
     if scenario.map is None:
         raise PlanningError(f"scenario {scenario.name!r}: expected a map to plan on (or give leader.waypoints)")
     start = (ls.start[0], ls.start[1])
-    return plan_path(scenario.map, start, tuple(ls.goal), footprint_radius(scenario), resolution, **options)
+    try:
+        return plan_path(scenario.map, start, tuple(ls.goal), footprint_radius(scenario), resolution, **options)
+    except PlanningError as exc:
+        raise PlanningError(f"scenario {scenario.name!r}: {exc}") from None
 
 
 def path_clearance(spec: MapSpec, path: Sequence[Point], step: float = 0.02) -> float:
