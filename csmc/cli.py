@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return handlers[args.cmd](args)
     except (ScenarioError, UnknownBackendError, ValueError, OSError, RuntimeError) as exc:
-        print(f"csmc {args.cmd}: error: {exc}", file=sys.stderr)
+        print(f"csmc {args.cmd}: error: {exc}", *getattr(exc, "__notes__", ()), sep="\n  ", file=sys.stderr)
         return 2
     except KeyboardInterrupt as stop:
         from csmc.runner import RunInterrupted

@@ -139,6 +139,7 @@ def run(
     controllers: list[FollowerController] | None = None
     interrupted: float | None = None  # the time of a Ctrl-C
     reason = ""  # what interrupted, if not Ctrl-C
+    failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -196,17 +197,31 @@ def run(
         if controllers is None or not log.t:  # before the first tick: nothing to keep
             raise
         interrupted, reason = log.t[-1], str(stop)
+    except Exception as exc:  # a failure mid-run: the ticks before it are kept as an interrupted run's
+        log.trim()
+        if controllers is None or not log.t or out is None:
+            raise
+        failed, interrupted = exc, log.t[-1]
     finally:
         for r in robots:
             r.stop()
         world.close()
-    result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
-    faults = sum(c.fault_count for c in controllers)
-    if out is not None:
-        for name in RUN_FILES:  # an earlier run's file must not pass for this run's
-            (out / name).unlink(missing_ok=True)
-        scans.save(out)
-        write_run(out, scenario, log, result_metrics, backend_name, faults, interrupted is not None)
+    try:
+        result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
+        faults = sum(c.fault_count for c in controllers)
+        if out is not None:
+            for name in RUN_FILES:  # an earlier run's file must not pass for this run's
+                (out / name).unlink(missing_ok=True)
+            scans.save(out)
+            write_run(out, scenario, log, result_metrics, backend_name, faults, interrupted is not None)
+    except Exception as exc:
+        if failed is None:
+            raise
+        failed.add_note(f"the {len(log.t)} ticks before it could not be written either: {exc}")
+        raise failed from None
+    if failed is not None:
+        failed.add_note(f"the {len(log.t)} ticks before it (to t = {interrupted:.2f} s) are in {out}, as interrupted")
+        raise failed
     if interrupted is not None:
         raise RunInterrupted(interrupted, out, reason)
     return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)

@@ -302,3 +302,21 @@ def test_a_directory_named_like_a_built_in_does_not_hide_it(tmp_path, monkeypatc
     assert main(["run", "corridor", "--backend", "kinematic", "--duration", "0.1", "--out", "k", "--quiet"]) == 0
     assert main(["run", "other", "--backend", "kinematic", "--quiet"]) == 2
     assert "other: a directory; expected a scenario YAML file or a built-in's name" in capsys.readouterr().err
+
+
+def test_a_run_that_fails_mid_way_says_where_the_ticks_before_it_are(tmp_path, capsys, monkeypatch):
+    from csmc.kinematic_backend import KinematicBackend
+
+    step = KinematicBackend.step
+
+    def failing_step(self, dt):
+        if self.now() >= 0.5 - 1e-9:
+            raise RuntimeError("transport lost (injected)")
+        step(self, dt)
+
+    monkeypatch.setattr(KinematicBackend, "step", failing_step)
+    out = tmp_path / "run"
+    assert main(["run", "open-field", "--backend", "kinematic", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"error: transport lost (injected)\n  the 26 ticks before it (to t = 0.50 s) are in {out}" in err, err
+    assert (out / "metrics.json").is_file() and (out / "trajectory.csv").is_file()

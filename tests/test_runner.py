@@ -162,6 +162,42 @@ def test_the_leader_start_yaw_is_written_wrapped(tmp_path):
         assert {r["theta_d"] for r in csv.DictReader(f)} == {"-1.570796"}
 
 
+def test_a_failure_mid_run_keeps_the_ticks_before_it_and_is_raised_again(tmp_path):
+    """Nothing is lost: the robots stop, the whole ticks are written as an interrupted run's, and the
+    error itself (a bug, a link) goes on to the caller, its note saying where the ticks are."""
+    import json
+
+    from csmc.kinematic_backend import KinematicBackend
+
+    scenario = make_scenario(duration=10)
+
+    def failing_world() -> KinematicBackend:
+        world = KinematicBackend(scenario)
+        step = world.step
+
+        def failing_step(dt):
+            if world.now() >= 1.0 - 1e-9:
+                raise RuntimeError("transport lost (injected)")
+            step(dt)
+
+        world.step = failing_step
+        return world
+
+    world = failing_world()
+    with pytest.raises(RuntimeError, match=r"transport lost \(injected\)") as failed:
+        run(scenario, world, tmp_path / "run")
+    assert failed.value.__notes__ == [
+        f"the 51 ticks before it (to t = 1.00 s) are in {tmp_path / 'run'}, as interrupted"
+    ]
+    assert all(r.cmd == Twist2D() for r in world.robots)  # stopped
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["interrupted"] is True and m["success"] is False and m["duration"] == pytest.approx(1.0)
+    assert read_trajectory(tmp_path / "run" / "trajectory.csv")["poses"].shape == (51, 3, 3)
+    with pytest.raises(RuntimeError, match="injected") as unsaved:  # no run directory: nothing to keep it in
+        run(scenario, failing_world())
+    assert not getattr(unsaved.value, "__notes__", None)
+
+
 def test_ctrl_c_stops_the_robots_and_keeps_the_run_so_far(tmp_path):
     """A KeyboardInterrupt mid-run: robots stopped, every whole tick written, an earlier run's files gone."""
     import json
