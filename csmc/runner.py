@@ -137,7 +137,7 @@ def run(
     backend_name = backend if isinstance(backend, str) else type(backend).__name__
     robots = list(world.robots)
     controllers: list[FollowerController] | None = None
-    interrupted: float | None = None  # the time of a Ctrl-C
+    interrupted: float | None = None  # the last whole tick's time, after a Ctrl-C or a failure
     reason = ""  # what interrupted, if not Ctrl-C
     failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
@@ -192,20 +192,25 @@ def run(
                 break
             leader.advance(dt)
             world.step(dt)
-    except KeyboardInterrupt as stop:
+    except (KeyboardInterrupt, Exception) as stop:  # Ctrl-C, or a failure mid-run (a bug, a backend's error)
         log.trim()  # the ticks logged whole; the robots stop below
-        if controllers is None or not log.t:  # before the first tick: nothing to keep
+        if not log.t or not isinstance(stop, KeyboardInterrupt) and out is None:  # nothing to keep, or nowhere
             raise
-        interrupted, reason = log.t[-1], str(stop)
-    except Exception as exc:  # a failure mid-run: the ticks before it are kept as an interrupted run's
-        log.trim()
-        if controllers is None or not log.t or out is None:
-            raise
-        failed, interrupted = exc, log.t[-1]
+        interrupted = log.t[-1]
+        scans.frames = [f for f in scans.frames if f.stamp <= interrupted]  # none of the tick cut short
+        if isinstance(stop, KeyboardInterrupt):
+            reason = str(stop)
+        else:
+            failed = stop
     finally:
-        for r in robots:
-            r.stop()
-        world.close()
+        try:
+            for r in robots:
+                r.stop()
+            world.close()
+        except Exception as exc:
+            if failed is None:
+                raise
+            _note(failed, f"stopping the robots or closing the backend failed too: {exc!r}")
     try:
         result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
         faults = sum(c.fault_count for c in controllers)
@@ -217,14 +222,19 @@ def run(
     except Exception as exc:
         if failed is None:
             raise
-        failed.add_note(f"the {len(log.t)} ticks before it could not be written either: {exc}")
+        _note(failed, f"the {len(log.t)} ticks before it could not be written either: {exc!r}")
         raise failed from None
     if failed is not None:
-        failed.add_note(f"the {len(log.t)} ticks before it (to t = {interrupted:.2f} s) are in {out}, as interrupted")
+        _note(failed, f"the {len(log.t)} ticks before it (to t = {interrupted:.2f} s) are in {out}, as interrupted")
         raise failed
     if interrupted is not None:
         raise RunInterrupted(interrupted, out, reason)
     return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
+
+
+def _note(exc: BaseException, text: str) -> None:
+    """A note on the exception, as BaseException.add_note (Python 3.11) keeps one; also on 3.10, which has none."""
+    exc.__notes__ = [*getattr(exc, "__notes__", ()), text]
 
 
 def _run_directory(out_dir: str | Path | None) -> Path | None:

@@ -804,19 +804,18 @@ def test_an_emulated_port_without_emulation_is_refused_naming_the_robot() -> Non
         BridgeBackend(load_scenario("open-field"), robots)
 
 
-def test_a_leader_faster_than_the_wheels_is_refused_before_any_robot_is_armed() -> None:
+def test_a_leader_faster_than_the_wheels_is_refused_before_any_robot_is_armed(monkeypatch) -> None:
     from csmc.scenario import load_scenario
     from firmware_bridge.backend import BridgeBackend, default_geometry
 
-    with emulated_bus((1, 2, 3), tag="fast") as (url, emu):
-        robots = parse_robots({"robots": [{"name": f"follower{i}", "transport": url, "node": i + 1} for i in range(3)]})
-        fast = load_scenario("open-field").model_copy(
-            update={"leader": load_scenario("open-field").leader.model_copy(update={"max_speed": 3.0})}
-        )
-        top = fast.robot.max_wheel_speed * default_geometry().wheel_radius
-        with pytest.raises(ValueError, match=rf"leader.max_speed 3 m/s: expected at most {top:.3f} m/s.* the bridge"):
-            BridgeBackend(fast, robots)
-        assert all(d.firmware.state == choice("STATUS", "State", "IDLE") for d in emu.devices), "no node was armed"
+    slow_wheels = load_scenario("open-field", robot={"max_wheel_speed": 5.0})  # 0.20 m/s against the leader's 0.3
+    top = 5.0 * default_geometry().wheel_radius
+    monkeypatch.setattr(BridgeRobot, "connect", lambda *a, **kw: pytest.fail("a robot was connected and armed"))
+    robots = parse_robots(
+        {"robots": [{"name": f"f{i}", "transport": "can:virtual:nobody", "node": i + 1} for i in range(3)]}
+    )
+    with pytest.raises(ValueError, match=rf"leader.max_speed 0.3 m/s: expected at most {top:.3f} m/s.* the bridge"):
+        BridgeBackend(slow_wheels, robots)
 
 
 def test_backend_refuses_a_robots_file_that_does_not_fit_the_formation(tmp_path: Path) -> None:

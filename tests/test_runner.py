@@ -198,6 +198,36 @@ def test_a_failure_mid_run_keeps_the_ticks_before_it_and_is_raised_again(tmp_pat
     assert not getattr(unsaved.value, "__notes__", None)
 
 
+def test_a_failure_mid_tick_keeps_no_scan_of_that_tick_and_a_failing_close_is_noted(tmp_path, monkeypatch):
+    """The scans end with the trajectory's last whole tick; stopping or closing that fails as well is a note
+    on the first error, which is still the one raised, and the ticks are still written."""
+    from csmc.comm import Comm
+    from csmc.kinematic_backend import KinematicBackend
+
+    exchange, calls = Comm.exchange, []
+
+    def failing_exchange(self, msgs):
+        calls.append(1)
+        if len(calls) == 51:  # tick 50, t = 1.0 s: a LiDAR tick, its scan already recorded
+            raise ValueError("a controller's message (injected)")
+        return exchange(self, msgs)
+
+    monkeypatch.setattr(Comm, "exchange", failing_exchange)
+    monkeypatch.setattr(KinematicBackend, "close", lambda self: (_ for _ in ()).throw(OSError("close (injected)")))
+    scenario = load_scenario("corridor", duration=5)
+    with pytest.raises(ValueError, match=r"a controller's message \(injected\)") as failed:
+        run(scenario, "kinematic", tmp_path / "run")
+    assert (
+        failed.value.__notes__[0]
+        == "stopping the robots or closing the backend failed too: OSError('close (injected)')"
+    )
+    assert failed.value.__notes__[1].startswith("the 50 ticks before it (to t = 0.98 s) are in")
+    trajectory = read_trajectory(tmp_path / "run" / "trajectory.csv")
+    with np.load(tmp_path / "run" / "scans.npz") as z:
+        stamps = z["stamp"]
+    assert trajectory["t"][-1] == pytest.approx(0.98) and stamps.max() <= trajectory["t"][-1] + 1e-9
+
+
 def test_ctrl_c_stops_the_robots_and_keeps_the_run_so_far(tmp_path):
     """A KeyboardInterrupt mid-run: robots stopped, every whole tick written, an earlier run's files gone."""
     import json
