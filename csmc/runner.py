@@ -140,6 +140,7 @@ def run(
     interrupted: float | None = None  # the last whole tick's time, after a Ctrl-C or a failure
     reason = ""  # what interrupted, if not Ctrl-C
     failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
+    stopped_by: str | None = None  # metrics.json's word for what cut the run short
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -200,8 +201,10 @@ def run(
         scans.frames = [f for f in scans.frames if f.stamp <= interrupted]  # none of the tick cut short
         if isinstance(stop, KeyboardInterrupt):
             reason = str(stop)
+            stopped_by = reason or "Ctrl-C"
         else:
             failed = stop
+            stopped_by = f"{type(stop).__name__}: {stop}"
     finally:
         try:
             for r in robots:
@@ -218,7 +221,7 @@ def run(
             for name in RUN_FILES:  # an earlier run's file must not pass for this run's
                 (out / name).unlink(missing_ok=True)
             scans.save(out)
-            write_run(out, scenario, log, result_metrics, backend_name, faults, interrupted is not None)
+            write_run(out, scenario, log, result_metrics, backend_name, faults, stopped_by)
     except Exception as exc:
         if failed is None:
             raise
@@ -286,10 +289,11 @@ def write_run(
     m: metrics_mod.Metrics,
     backend: str,
     faults: int,
-    interrupted: bool = False,
+    stopped_by: str | None = None,
 ) -> None:
     """trajectory.csv (one row per robot per tick), scenario.json and last metrics.json, as DESIGN.md
-    specifies; each renamed into place whole, so a directory with metrics.json holds a finished set."""
+    specifies; each renamed into place whole, so a directory with metrics.json holds a finished set.
+    stopped_by names what cut the run short (Ctrl-C, a closed window, an error); None for a finished run."""
     out.mkdir(parents=True, exist_ok=True)
     with replaced(out / "trajectory.csv") as part, part.open("w", newline="") as f:
         w = csv.writer(f)
@@ -314,7 +318,8 @@ def write_run(
         "seed": scenario.seed,
         "duration": log.t[-1] if log.t else 0.0,
         "controller_faults": faults,
-        "interrupted": interrupted,
+        "interrupted": stopped_by is not None,
+        "stopped_by": stopped_by,
     }
     for name, text in (
         ("scenario.json", scenario.model_dump_json(indent=2, by_alias=True)),

@@ -43,6 +43,7 @@ def run_dir(tmp_path_factory):
 def test_run_writes_trajectory_and_metrics(run_dir):
     m = json.loads((run_dir / "metrics.json").read_text())
     assert REQUIRED_METRICS <= set(m) and m["seed"] == 3 and m["controller"] == "csmc"
+    assert m["interrupted"] is False and m["stopped_by"] is None  # ran its whole --duration
     with (run_dir / "trajectory.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert list(rows[0])[:9] == ["t", "robot", "x", "y", "theta", "x_d", "y_d", "theta_d", "scale"]
@@ -94,13 +95,19 @@ def test_metrics_command_reads_the_map_from_the_runs_scenario(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    ("stop", "told"),
+    ("stop", "told", "stopped_by"),
     [
-        (KeyboardInterrupt(), "csmc run: interrupted at t = 0.50 s"),
-        (WindowClosed("pybullet's window was closed"), "csmc run: pybullet's window was closed at t = 0.50 s"),
+        (KeyboardInterrupt(), "csmc run: interrupted at t = 0.50 s", "Ctrl-C"),
+        (
+            WindowClosed("pybullet's window was closed"),
+            "csmc run: pybullet's window was closed at t = 0.50 s",
+            "pybullet's window was closed",
+        ),
     ],
 )
-def test_ctrl_c_exits_130_naming_the_run_directory_that_holds_the_run_so_far(tmp_path, capsys, monkeypatch, stop, told):
+def test_ctrl_c_exits_130_naming_the_run_directory_that_holds_the_run_so_far(
+    tmp_path, capsys, monkeypatch, stop, told, stopped_by
+):
     """Ctrl-C, or the user closing pybullet's window (which the sim backend raises as WindowClosed), stops the run
     alike; the message says which."""
     from csmc.kinematic_backend import KinematicBackend
@@ -117,7 +124,8 @@ def test_ctrl_c_exits_130_naming_the_run_directory_that_holds_the_run_so_far(tmp
     assert main(["run", "open-field", "--backend", "kinematic", "--out", str(out), "--quiet"]) == 130
     said = capsys.readouterr().err
     assert f"{told}; the robots were stopped; the run so far is in" in said and str(out) in said
-    assert json.loads((out / "metrics.json").read_text())["interrupted"] is True
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["interrupted"] is True and m["stopped_by"] == stopped_by
 
 
 def test_a_run_that_fails_before_writing_leaves_no_empty_run_directory(tmp_path, capsys):
@@ -319,4 +327,5 @@ def test_a_run_that_fails_mid_way_says_where_the_ticks_before_it_are(tmp_path, c
     assert main(["run", "open-field", "--backend", "kinematic", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert f"error: transport lost (injected)\n  the 26 ticks before it (to t = 0.50 s) are in {out}" in err, err
-    assert (out / "metrics.json").is_file() and (out / "trajectory.csv").is_file()
+    assert json.loads((out / "metrics.json").read_text())["stopped_by"] == "RuntimeError: transport lost (injected)"
+    assert (out / "trajectory.csv").is_file()
