@@ -185,6 +185,12 @@ class PyBulletBackend:
         self.footprint = spec.footprint_radius
         check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
         _check_extent(scenario, starts)
+        lidar = lidar or spec.lidar()
+        if lidar.range_max > MAX_EXTENT:
+            raise ValueError(
+                f"{scenario.name}: robot.lidar_range up to {lidar.range_max:g} m: expected at most {MAX_EXTENT:g} m"
+                " under pybullet, whose ray tests lose precision beyond it (a tilted beam meets the ground that far)"
+            )
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,
@@ -232,7 +238,7 @@ class PyBulletBackend:
                 p.stepSimulation(physicsClientId=cid)
             for r in self.robots:
                 r.reset_odometry()
-            self.lidar = Lidar(cid, lidar or spec.lidar(), np.random.default_rng([seed, 4]), self._clearance)
+            self.lidar = Lidar(cid, lidar, np.random.default_rng([seed, 4]), self._clearance)
             self.lidar_offset = lidar_mount(urdf_path)
             self.contacts = ContactCounter(
                 cid, [r.body for r in self.robots], [o.body for o in self.obstacles], self.plane

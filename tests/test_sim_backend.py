@@ -549,6 +549,11 @@ def test_a_cylinder_too_big_for_a_prism_a_world_too_far_out_and_too_low_a_physic
     wall = scenario(walls=[{"from": [0.0, 3.0], "to": [2e4, 3.0]}])
     with pytest.raises(ValueError, match=r"t: map.walls\[0\] reaches 20000 m from the origin: expected within 10000 m"):
         PyBulletBackend(wall)
+    far_sight = scenario(robot={"lidar_range": [0.12, 1e9]})
+    with pytest.raises(
+        ValueError, match=r"t: robot.lidar_range up to 1e\+09 m: expected at most 10000 m under pybullet"
+    ):
+        PyBulletBackend(far_sight)
     slow = scenario().model_copy(update={"rates": scenario().rates.model_copy(update={"physics": 60.0})})
     with pytest.raises(ValueError, match=r"t: rates\.physics 60 Hz: expected at least 240 Hz under pybullet"):
         PyBulletBackend(slow)
