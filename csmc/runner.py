@@ -140,7 +140,6 @@ def run(
     interrupted: float | None = None  # the last whole tick's time, after a Ctrl-C or a failure
     reason = ""  # what interrupted, if not Ctrl-C
     failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
-    stopped_by: str | None = None  # metrics.json's word for what cut the run short
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -201,10 +200,8 @@ def run(
         scans.frames = [f for f in scans.frames if f.stamp <= interrupted]  # none of the tick cut short
         if isinstance(stop, KeyboardInterrupt):
             reason = str(stop)
-            stopped_by = reason or "Ctrl-C"
         else:
             failed = stop
-            stopped_by = f"{type(stop).__name__}: {stop}"
     finally:
         try:
             for r in robots:
@@ -221,7 +218,9 @@ def run(
             for name in RUN_FILES:  # an earlier run's file must not pass for this run's
                 (out / name).unlink(missing_ok=True)
             scans.save(out)
-            write_run(out, scenario, log, result_metrics, backend_name, faults, stopped_by)
+            write_run(
+                out, scenario, log, result_metrics, backend_name, faults, _stopped_by(interrupted, failed, reason)
+            )
     except Exception as exc:
         if failed is None:
             raise
@@ -233,6 +232,13 @@ def run(
     if interrupted is not None:
         raise RunInterrupted(interrupted, out, reason)
     return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
+
+
+def _stopped_by(interrupted: float | None, failed: Exception | None, reason: str) -> str | None:
+    """metrics.json's word for what cut the run short: the error, the interrupt's reason, or Ctrl-C; None if none."""
+    if interrupted is None:
+        return None
+    return f"{type(failed).__name__}: {failed}" if failed is not None else reason or "Ctrl-C"
 
 
 def _note(exc: BaseException, text: str) -> None:

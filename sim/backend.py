@@ -120,15 +120,22 @@ def _gaps(xy: np.ndarray) -> np.ndarray:
     return gaps
 
 
-def _check_extent(scenario: Scenario, starts: Sequence[Pose2D]) -> None:
-    """Refuse a world that reaches beyond MAX_EXTENT (in x or y), naming the first key that does."""
+def _check_reach(scenario: Scenario, starts: Sequence[Pose2D], lidar: LidarSpec) -> None:
+    """Refuse what reaches beyond MAX_EXTENT, where the ray tests lose precision: the world (in x or y, naming the
+    first key that does) and the LiDAR's range."""
+    if lidar.range_max > MAX_EXTENT:
+        raise ValueError(
+            f"{scenario.name}: robot.lidar_range up to {lidar.range_max:g} m: expected at most {MAX_EXTENT:g} m"
+            " under pybullet, whose ray tests lose precision beyond it (a tilted beam meets the ground that far)"
+        )
     m = scenario.map
     reach = [("the leader's path", max(abs(c) for q in scenario.given_path() for c in q))]
     reach += [(f"follower{i}'s start", max(abs(q.x), abs(q.y))) for i, q in enumerate(starts)]
     if m is not None:
         reach += [("map.bounds", max(abs(c) for q in m.bounds for c in q))]
-        reach += [(f"map.walls[{i}]", max(abs(c) for c in (*w.start, *w.to)) + w.thickness / 2)
-                  for i, w in enumerate(m.walls)]  # fmt: skip
+        reach += [
+            (f"map.walls[{i}]", max(map(abs, (*w.start, *w.to))) + w.thickness / 2) for i, w in enumerate(m.walls)
+        ]
         reach += [(f"map.boxes[{i}]", max(map(abs, b.center)) + math.hypot(*b.size) / 2) for i, b in enumerate(m.boxes)]
         reach += [(f"map.cylinders[{i}]", max(map(abs, c.center)) + c.radius) for i, c in enumerate(m.cylinders)]
     for key, far in reach:
@@ -184,13 +191,8 @@ class PyBulletBackend:
         self._map_margin = mesh_overshoot(scenario.map) + CONTACT_MARGIN
         self.footprint = spec.footprint_radius
         check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
-        _check_extent(scenario, starts)
         lidar = lidar or spec.lidar()
-        if lidar.range_max > MAX_EXTENT:
-            raise ValueError(
-                f"{scenario.name}: robot.lidar_range up to {lidar.range_max:g} m: expected at most {MAX_EXTENT:g} m"
-                " under pybullet, whose ray tests lose precision beyond it (a tilted beam meets the ground that far)"
-            )
+        _check_reach(scenario, starts, lidar)
         self.solver_iterations = solver_iterations
         self.engine_parameters = {
             "fixedTimeStep": 1.0 / self.rate,

@@ -84,12 +84,17 @@ def _static_box(cid: int, hx: float, hy: float, x: float, y: float, yaw: float) 
     return _static(cid, rectangle, x, y, yaw, visual)
 
 
+def _corners(sides: int) -> float:
+    """How many radii from the centre a circumscribed prism of this many sides has its corners."""
+    return 1.0 / math.cos(math.pi / sides)
+
+
 def cylinder_sides(radius: float, key: str) -> int:
     """The prism's sides for a cylinder: CYLINDER_SIDES, or the fewest with corners within PRISM_TOLERANCE."""
     widest = 2.0 * math.asin(math.sqrt(PRISM_TOLERANCE / (2.0 * (radius + PRISM_TOLERANCE))))  # cos = r / (r + tol)
     needed = math.ceil(math.pi / widest)
     if needed > MAX_CYLINDER_SIDES:
-        biggest = PRISM_TOLERANCE / (1.0 / math.cos(math.pi / MAX_CYLINDER_SIDES) - 1.0)
+        biggest = PRISM_TOLERANCE / (_corners(MAX_CYLINDER_SIDES) - 1.0)
         raise ValueError(
             f"{key}: radius {radius:g} m: expected at most {math.floor(biggest)} m under pybullet, which builds a"
             f" cylinder as a prism of at most {MAX_CYLINDER_SIDES} sides within {PRISM_TOLERANCE * 1e3:g} mm of the"
@@ -98,15 +103,12 @@ def cylinder_sides(radius: float, key: str) -> int:
     return max(CYLINDER_SIDES, needed)
 
 
-def _overshoot(radius: float, sides: int) -> float:
-    return radius * (1.0 / math.cos(math.pi / sides) - 1.0)
-
-
 def mesh_overshoot(spec: MapSpec | None) -> float:
     """How far (m) the built obstacles reach beyond the map's exact shapes: the corners of the cylinders' prisms."""
     cylinders = enumerate(spec.cylinders) if spec is not None else ()
     return max(
-        (_overshoot(c.radius, cylinder_sides(c.radius, f"map.cylinders[{i}]")) for i, c in cylinders), default=0.0
+        (c.radius * (_corners(cylinder_sides(c.radius, f"map.cylinders[{i}]")) - 1.0) for i, c in cylinders),
+        default=0.0,
     )
 
 
@@ -128,7 +130,7 @@ def build(cid: int, spec: MapSpec | None) -> tuple[int, list[Obstacle]]:
         obstacles.append(Obstacle(body, f"map.boxes[{i}]"))
     for i, c in enumerate(spec.cylinders):
         n = cylinder_sides(c.radius, f"map.cylinders[{i}]")
-        r = c.radius * (1.0 / math.cos(math.pi / n))
+        r = c.radius * _corners(n)
         poly = [(r * math.cos(2 * math.pi * k / n), r * math.sin(2 * math.pi * k / n)) for k in range(n)]
         visual = {"shapeType": p.GEOM_CYLINDER, "radius": c.radius, "length": OBSTACLE_HEIGHT}  # the true circle
         obstacles.append(Obstacle(_static(cid, poly, c.center[0], c.center[1], 0.0, visual), f"map.cylinders[{i}]"))
