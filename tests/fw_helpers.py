@@ -29,10 +29,16 @@ def bus_name(tag: str) -> str:
 
 
 @contextmanager
-def emulated_bus(nodes=(1,), tag: str = "bus", **device_kw):
-    """A unique virtual CAN channel with emulated nodes on it; yields (url, emulator)."""
+def emulated_bus(nodes=(1,), tag: str = "bus", prepare: Callable[[list[Device]], None] | None = None, **device_kw):
+    """A unique virtual CAN channel with emulated nodes on it; yields (url, emulator).
+
+    `prepare` changes the devices before the emulator's thread runs, so no frame of the state before is in flight.
+    """
     url = f"can:virtual:{bus_name(tag)}"
-    emu = CanEmulator([Device(n, "can", time.monotonic(), **device_kw) for n in nodes], url)
+    devices = [Device(n, "can", time.monotonic(), **device_kw) for n in nodes]
+    if prepare is not None:
+        prepare(devices)
+    emu = CanEmulator(devices, url)
     emu.start()
     try:
         yield url, emu

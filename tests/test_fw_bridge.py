@@ -13,6 +13,7 @@ from fw_helpers import Spy, bus_name, emulated_bus, until
 from csmc.kinematics import MecanumGeometry
 from csmc.types import Pose2D, Twist2D
 from firmware_bridge.bridge_robot import BridgeRobot
+from firmware_bridge.emulator.device import Device
 from firmware_bridge.host import HandshakeError, HostLink
 from firmware_bridge.odometry import Odometry
 from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, decode, wrap_i16
@@ -273,10 +274,12 @@ def test_a_wheel_limit_beyond_the_firmwares_is_refused_before_arming() -> None:
 def test_handshake_refuses_a_protocol_mismatch() -> None:
     from firmware_bridge.image import FLASH_BASE, build_image
 
-    with emulated_bus((1,)) as (url, emu):
+    def flash_another_hash(devices: list[Device]) -> None:
+        devices[0].flash.program_image(FLASH_BASE, build_image((9, 9, 9), proto_hash=0x00BEEF))
+        devices[0].reset(time.monotonic())
+
+    with emulated_bus((1,), prepare=flash_another_hash) as (url, emu):
         dev = emu.devices[0]
-        dev.flash.program_image(FLASH_BASE, build_image((9, 9, 9), proto_hash=0x00BEEF))
-        dev.reset(time.monotonic())
         r = robot(url)
         with pytest.raises(HandshakeError, match=r"hash 0x00BEEF.*refusing to drive"):
             r.connect()
@@ -287,9 +290,11 @@ def test_handshake_refuses_a_protocol_mismatch() -> None:
 
 
 def test_handshake_refuses_another_protocol_major_with_the_same_hash() -> None:
-    with emulated_bus((1,)) as (url, emu):
+    def another_major(devices: list[Device]) -> None:
+        devices[0].firmware.proto = (PROTO_MAJOR + 1, 0, PROTOCOL_HASH)  # only the major version differs
+
+    with emulated_bus((1,), prepare=another_major) as (url, emu):
         fw = emu.devices[0].firmware
-        fw.proto = (PROTO_MAJOR + 1, 0, PROTOCOL_HASH)  # only the major version differs
         r = robot(url)
         with pytest.raises(
             HandshakeError, match=rf"protocol {PROTO_MAJOR + 1}\.0 hash 0x{PROTOCOL_HASH:06X}.*refusing"
