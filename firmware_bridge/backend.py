@@ -81,12 +81,22 @@ class BridgeBackend:
                 robot = BridgeRobot(
                     r.name, link, r.node, self.geometry, start, scenario.robot.max_wheel_speed, self.now
                 )
-                robot.connect(connect_timeout)
-                self.robots.append(robot)
+                robot.prepare(connect_timeout)
+                self.robots.append(robot)  # a refused node, maybe speaking another protocol, gets no frames
+            self._arm_together(connect_timeout)
         except BaseException:
             self.close()
             raise
         atexit.register(self.close)
+
+    def _arm_together(self, timeout: float) -> None:
+        """ARM every robot, then wait for all: armed one by one, the first would wait out its 200 ms watchdog
+        while the rest connect (about 20 ms each) and latch TIMEOUT before the run's first command."""
+        for robot in self.robots:
+            robot.request_arm()
+        deadline = time.monotonic() + timeout
+        for robot in self.robots:
+            robot.confirm_armed(max(0.0, deadline - time.monotonic()))
 
     def _start_emulators(self, specs: list[RobotSpec]) -> list[RobotSpec]:
         now = time.monotonic()

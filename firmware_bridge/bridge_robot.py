@@ -65,6 +65,12 @@ class BridgeRobot:
 
     def connect(self, timeout: float = 2.0) -> None:
         """Handshake (refusing a protocol mismatch), clear a stale TIMEOUT, arm; an e-stop is never cleared here."""
+        self.prepare(timeout)
+        self.request_arm()
+        self.confirm_armed(timeout)
+
+    def prepare(self, timeout: float = 2.0) -> None:
+        """Everything connect() checks before arming, so several robots can be armed together after it."""
         self.version = self.link.handshake(self.node, timeout)
         firmware_cap = self.link.read_param(self.node, "MAX_WHEEL_SPEED")
         if self.max_wheel_speed is None:
@@ -89,7 +95,13 @@ class BridgeRobot:
             )
         if faults & 1:
             self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])
+
+    def request_arm(self) -> None:
+        """Send ARM; the node's watchdog then wants a WHEEL_CMD within WATCHDOG_MS (200 ms by default)."""
         self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
+
+    def confirm_armed(self, timeout: float = 2.0) -> None:
+        """Wait for a STATUS saying ARMED; a node that does not arm is an error naming its state."""
         if not self.link.wait_for(self.node, lambda v: v.status and v.status["State"] == STATE_ARMED, timeout):
             state = label("STATUS", "State", self._view.status["State"])
             raise RuntimeError(f"{self.name}: node {self.node} did not arm (state {state}); see `fwbridge monitor`")

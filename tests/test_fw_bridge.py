@@ -719,6 +719,35 @@ def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
     assert seen["states"] == [choice("STATUS", "State", "IDLE")] * 3, "every node got the stop and disarmed"
 
 
+def test_backend_arms_the_robots_together_so_none_waits_out_its_watchdog(tmp_path: Path, monkeypatch) -> None:
+    """Connecting takes about 20 ms a robot, more on a slow link; armed one by one as each connected, the first
+    robot waited for the rest without a WHEEL_CMD and latched TIMEOUT (200 ms) before the run's first tick."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    real = HostLink.handshake
+
+    def slow_handshake(self: HostLink, node: int, timeout: float = 1.0) -> dict:
+        time.sleep(0.06)  # a slow link: 5 robots then take longer to connect than the 200 ms watchdog
+        return real(self, node, timeout)
+
+    monkeypatch.setattr(HostLink, "handshake", slow_handshake)
+    bus = bus_name("arm")
+    p = tmp_path / "robots.yaml"
+    p.write_text("emulate: true\nrobots:\n" + "".join(
+        f"  - {{name: r{n}, transport: 'can:virtual:{bus}', node: {n}}}\n" for n in range(1, 6)))  # fmt: skip
+    five = load_scenario("open-field", formation={"shape": "polygon", "radius": 1.0, "count": 5})
+    started = time.monotonic()
+    backend = create(five, robots=p)
+    took = time.monotonic() - started
+    try:
+        states = [d.firmware.state for d in backend.emulators[0].devices]
+    finally:
+        backend.close()
+    assert took > 0.3, "the connections take longer than the watchdog, as the test means them to"
+    assert states == [choice("STATUS", "State", "ARMED")] * 5, "no robot latched TIMEOUT before the first command"
+
+
 def test_backend_close_disarms_and_estops_with_host_exit_a_node_that_stays_armed(tmp_path: Path) -> None:
     from csmc.scenario import load_scenario
     from firmware_bridge.backend import create
@@ -815,7 +844,8 @@ def test_a_leader_faster_than_the_wheels_is_refused_before_any_robot_is_armed(mo
 
     slow_wheels = load_scenario("open-field", robot={"max_wheel_speed": 5.0})  # 0.20 m/s against the leader's 0.3
     top = 5.0 * default_geometry().wheel_radius
-    monkeypatch.setattr(BridgeRobot, "connect", lambda *a, **kw: pytest.fail("a robot was connected and armed"))
+    for step in ("connect", "prepare", "request_arm"):
+        monkeypatch.setattr(BridgeRobot, step, lambda *a, **kw: pytest.fail("a robot was connected and armed"))
     robots = parse_robots(
         {"robots": [{"name": f"f{i}", "transport": "can:virtual:nobody", "node": i + 1} for i in range(3)]}
     )
