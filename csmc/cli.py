@@ -76,6 +76,8 @@ def _summary(result) -> None:
         )
     console = Console()
     console.print(table)
+    for e in result.log.fault_episodes():  # a latched robot fault does not stop the run; say so where it is read
+        Console(stderr=True).print(f"warning: robot {e['robot']} faulted at t = {e['t']:.2f} s: {e['fault']}")
     if result.out_dir is not None:
         console.print(f"run files: {result.out_dir}")
 

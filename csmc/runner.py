@@ -31,11 +31,12 @@ from csmc.worldmap import WorldMap
 
 COLUMNS = (
     "t", "robot", "x", "y", "theta", "x_d", "y_d", "theta_d", "scale",
-    "vx_cmd", "vy_cmd", "omega_cmd", "vx", "vy", "omega", "fault",
+    "vx_cmd", "vy_cmd", "omega_cmd", "vx", "vy", "omega", "fault", "robot_fault",
 )  # fmt: skip
 
 
-LOG_SERIES = ("t", "poses", "targets", "scale", "commands", "twists", "faults")
+ARRAY_SERIES = ("t", "poses", "targets", "scale", "commands", "twists", "faults")
+LOG_SERIES = (*ARRAY_SERIES, "robot_faults")
 RUN_FILES = ("metrics.json", "trajectory.csv", "scenario.json", SCANS_FILE)  # metrics.json goes last
 
 
@@ -59,6 +60,7 @@ class RunLog:
     commands: list[list[tuple[float, float, float]]] = field(default_factory=list)
     twists: list[list[tuple[float, float, float]]] = field(default_factory=list)
     faults: list[list[int]] = field(default_factory=list)
+    robot_faults: list[list[str | None]] = field(default_factory=list)  # RobotState.fault, None when healthy
 
     def trim(self) -> None:
         """Cut every series to the ticks logged whole (an interrupt can fall between two appends)."""
@@ -67,7 +69,20 @@ class RunLog:
             del getattr(self, k)[n:]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(getattr(self, k), dtype=float) for k in LOG_SERIES}
+        return {k: np.asarray(getattr(self, k), dtype=float) for k in ARRAY_SERIES}
+
+    def fault_episodes(self) -> list[dict[str, Any]]:
+        """Each time a robot reported a fault it had not the tick before: robot index, time and the fault's words."""
+        before: list[str | None] = [None] * (len(self.robot_faults[0]) if self.robot_faults else 0)
+        episodes = []
+        for t, now in zip(self.t, self.robot_faults, strict=True):
+            episodes += [
+                {"robot": i, "t": t, "fault": f}
+                for i, (f, b) in enumerate(zip(now, before, strict=True))
+                if f and f != b
+            ]
+            before = now
+        return episodes
 
 
 @dataclass
@@ -185,6 +200,7 @@ def run(
             log.commands.append([u.as_tuple() for u in cmds])
             log.twists.append([s.twist.as_tuple() for s in states])
             log.faults.append([int(c.fault is not None) for c in controllers])
+            log.robot_faults.append([s.fault for s in states])
             if on_tick is not None:
                 on_tick(t, scenario.duration)
             if leader.reached and _settled(states, desired, scenario.leader.goal_tolerance * 2):
@@ -305,17 +321,26 @@ def write_run(
         w = csv.writer(f)
         w.writerow(COLUMNS)
         for k, t in enumerate(log.t):
-            for i, (pose, tgt, u, v, flt) in enumerate(
+            for i, (pose, tgt, u, v, flt, robot_flt) in enumerate(
                 zip(
                     log.poses[k],
                     log.targets[k],
                     log.commands[k],
                     log.twists[k],
                     log.faults[k],
+                    log.robot_faults[k],
                     strict=True,
                 )
             ):
-                w.writerow([f"{t:.6f}", i, *(f"{x:.6f}" for x in (*pose, *tgt, log.scale[k], *u, *v)), flt])
+                w.writerow(
+                    [
+                        f"{t:.6f}",
+                        i,
+                        *(f"{x:.6f}" for x in (*pose, *tgt, log.scale[k], *u, *v)),
+                        flt,
+                        int(robot_flt is not None),
+                    ]
+                )
     info = {
         **m.to_dict(),
         "scenario": scenario.name,
@@ -324,6 +349,7 @@ def write_run(
         "seed": scenario.seed,
         "duration": log.t[-1] if log.t else 0.0,
         "controller_faults": faults,
+        "robot_faults": log.fault_episodes(),
         "interrupted": stopped_by is not None,
         "stopped_by": stopped_by,
     }

@@ -624,6 +624,41 @@ def test_runner_drives_a_formation_of_emulated_robots(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "trajectory.csv").is_file()
 
 
+def test_the_run_files_say_which_robot_faulted_when(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A lost link latches a fault and the run goes on; trajectory.csv and metrics.json keep when and what it was."""
+    import csv
+    import json
+
+    from csmc.cli import _summary
+    from csmc.runner import run
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import BridgeBackend
+    from firmware_bridge.robots_file import load_robots
+
+    sc = load_scenario("open-field", duration=2)
+    backend = BridgeBackend(sc, load_robots(_robots_yaml(tmp_path)))
+    lost = next(d.firmware for e in backend.emulators for d in e.devices if d.firmware.node == 2)
+    real_feedback = lost._feedback
+
+    def silenced(t: float, _: float) -> None:
+        if t >= 1.0:
+            lost._feedback = lambda _t: []  # node 2 (follower1) falls silent a second into the run
+        else:
+            lost._feedback = real_feedback
+
+    result = run(sc, backend, tmp_path / "run", on_tick=silenced)
+    _summary(result)
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    rows = list(csv.DictReader((tmp_path / "run" / "trajectory.csv").open()))
+    [episode] = metrics["robot_faults"]
+    assert episode["robot"] == 1 and 1.0 + 0.1 <= episode["t"] <= 1.0 + 0.3, episode
+    assert episode["fault"].startswith("link stale: no STATUS from node 2"), episode
+    flagged = {(float(r["t"]), int(r["robot"])) for r in rows if r["robot_fault"] == "1"}
+    assert flagged and min(t for t, _ in flagged) == episode["t"] and {i for _, i in flagged} == {1}
+    assert max(t for t, _ in flagged) == float(rows[-1]["t"]), "the fault stays latched to the end of the run"
+    assert f"warning: robot 1 faulted at t = {episode['t']:.2f} s: link stale" in capsys.readouterr().err
+
+
 def test_the_robots_file_of_the_docs_runs_open_field_on_emulated_robots(tmp_path: Path) -> None:
     """docs/bridge.md's example, with each transport swapped for an emulated one: its start poses fit the formation."""
     import re

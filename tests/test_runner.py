@@ -74,6 +74,28 @@ def test_success_ends_the_run_early_and_writes_files(tmp_path):
     np.testing.assert_allclose(written["t"], result.log.t, atol=1e-6)
     np.testing.assert_allclose(written["poses"], result.log.arrays()["poses"], atol=1e-6)
     assert load_scenario(tmp_path / "scenario.json") == scenario  # the validated scenario, loaded back as it ran
+    import json
+
+    with (tmp_path / "trajectory.csv").open() as f:
+        assert {row["robot_fault"] for row in csv.DictReader(f)} == {"0"}, "a simulated robot never faults"
+    assert json.loads((tmp_path / "metrics.json").read_text())["robot_faults"] == []
+
+
+def test_fault_episodes_are_each_onset_of_a_robot_fault_and_each_change_of_its_words():
+    from csmc.runner import RunLog
+
+    stale, estop = "link stale: no STATUS from node 2 for 104 ms", "firmware fault: ESTOP"
+    log = RunLog(
+        t=[0.0, 0.02, 0.04, 0.06, 0.08, 0.1],
+        robot_faults=[[None, None], [None, stale], [None, stale], [None, None], [stale, stale], [stale, estop]],
+    )
+    assert log.fault_episodes() == [
+        {"robot": 1, "t": 0.02, "fault": stale},
+        {"robot": 0, "t": 0.08, "fault": stale},
+        {"robot": 1, "t": 0.08, "fault": stale},  # cleared at 0.06 (clear_fault), then lost again
+        {"robot": 1, "t": 0.1, "fault": estop},
+    ]
+    assert RunLog().fault_episodes() == []
 
 
 def test_no_success_when_time_runs_out():
