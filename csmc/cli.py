@@ -76,10 +76,17 @@ def _summary(result) -> None:
         )
     console = Console()
     console.print(table)
-    for e in result.log.fault_episodes():  # a latched robot fault does not stop the run; say so where it is read
-        Console(stderr=True).print(f"warning: robot {e['robot']} faulted at t = {e['t']:.2f} s: {e['fault']}")
+    _warn_robot_faults(result.robot_faults)
     if result.out_dir is not None:
         console.print(f"run files: {result.out_dir}")
+
+
+def _warn_robot_faults(episodes: list[dict]) -> None:
+    """A latched robot fault does not stop the run, so say so after it: one line each, the words as they are."""
+    from csmc.runner import fault_warning
+
+    for e in episodes:
+        print(fault_warning(e), file=sys.stderr)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -202,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
             if stop.out_dir is not None:
                 said += f"; the run so far is in {stop.out_dir} (metrics.json: interrupted true)"
         print(said, file=sys.stderr)
+        if isinstance(stop, RunInterrupted):
+            _warn_robot_faults(stop.robot_faults)
         return 130
 
 

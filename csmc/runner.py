@@ -42,16 +42,19 @@ RUN_FILES = ("metrics.json", "trajectory.csv", "scenario.json", SCANS_FILE)  # m
 
 class RunInterrupted(KeyboardInterrupt):
     """Ctrl-C during a run (or another interrupt, `reason` saying which, such as a closed pybullet window):
-    the robots were stopped and the ticks run so far written to `out_dir`."""
+    the robots were stopped and the ticks run so far written to `out_dir`; `robot_faults` as metrics.json's."""
 
-    def __init__(self, t: float, out_dir: Path | None, reason: str = "") -> None:
+    def __init__(
+        self, t: float, out_dir: Path | None, reason: str = "", robot_faults: list[dict[str, Any]] | None = None
+    ) -> None:
         super().__init__(t, out_dir, reason)
-        self.t, self.out_dir, self.reason = t, out_dir, reason
+        self.t, self.out_dir, self.reason, self.robot_faults = t, out_dir, reason, robot_faults or []
 
 
 @dataclass
 class RunLog:
-    """Arrays of a run, one row per control tick: poses and targets (T, N, 3), commands, twists."""
+    """A run, one row per control tick: poses and targets (T, N, 3), commands, twists, and the faults of the
+    controllers (0/1) and of the robots (RobotState.fault)."""
 
     t: list[float] = field(default_factory=list)
     poses: list[list[tuple[float, float, float]]] = field(default_factory=list)
@@ -77,9 +80,9 @@ class RunLog:
         episodes = []
         for t, now in zip(self.t, self.robot_faults, strict=True):
             episodes += [
-                {"robot": i, "t": t, "fault": f}
+                {"robot": i, "t": round(t, 6), "fault": f}  # t as trajectory.csv writes it
                 for i, (f, b) in enumerate(zip(now, before, strict=True))
-                if f and f != b
+                if f is not None and f != b
             ]
             before = now
         return episodes
@@ -96,6 +99,7 @@ class RunResult:
     out_dir: Path | None
     faults: int
     controllers: list[FollowerController]
+    robot_faults: list[dict[str, Any]]  # metrics.json's: each onset of a robot's fault
 
 
 # Young objects allowed between cyclic-GC passes during a run (CPython's default is 700). A
@@ -230,12 +234,20 @@ def run(
     try:
         result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
         faults = sum(c.fault_count for c in controllers)
+        robot_faults = log.fault_episodes()
         if out is not None:
             for name in RUN_FILES:  # an earlier run's file must not pass for this run's
                 (out / name).unlink(missing_ok=True)
             scans.save(out)
             write_run(
-                out, scenario, log, result_metrics, backend_name, faults, _stopped_by(interrupted, failed, reason)
+                out,
+                scenario,
+                log,
+                result_metrics,
+                backend_name,
+                faults,
+                _stopped_by(interrupted, failed, reason),
+                robot_faults,
             )
     except Exception as exc:
         if failed is None:
@@ -244,10 +256,19 @@ def run(
         raise failed from None
     if failed is not None:
         _note(failed, f"the {len(log.t)} ticks before it (to t = {interrupted:.2f} s) are in {out}, as interrupted")
+        for e in robot_faults:
+            _note(failed, fault_warning(e))
         raise failed
     if interrupted is not None:
-        raise RunInterrupted(interrupted, out, reason)
-    return RunResult(scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers)
+        raise RunInterrupted(interrupted, out, reason, robot_faults)
+    return RunResult(
+        scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers, robot_faults
+    )
+
+
+def fault_warning(episode: dict[str, Any]) -> str:
+    """One line for the operator about one onset of a robot's fault (RunLog.fault_episodes)."""
+    return f"warning: robot {episode['robot']} faulted at t = {episode['t']:.2f} s: {episode['fault']}"
 
 
 def _stopped_by(interrupted: float | None, failed: Exception | None, reason: str) -> str | None:
@@ -312,6 +333,7 @@ def write_run(
     backend: str,
     faults: int,
     stopped_by: str | None = None,
+    robot_faults: list[dict[str, Any]] | None = None,
 ) -> None:
     """trajectory.csv (one row per robot per tick), scenario.json and last metrics.json, as DESIGN.md
     specifies; each renamed into place whole, so a directory with metrics.json holds a finished set.
@@ -349,7 +371,7 @@ def write_run(
         "seed": scenario.seed,
         "duration": log.t[-1] if log.t else 0.0,
         "controller_faults": faults,
-        "robot_faults": log.fault_episodes(),
+        "robot_faults": log.fault_episodes() if robot_faults is None else robot_faults,
         "interrupted": stopped_by is not None,
         "stopped_by": stopped_by,
     }

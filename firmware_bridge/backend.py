@@ -13,8 +13,9 @@ from csmc.kinematics import MecanumGeometry
 from csmc.robot import check_step
 from csmc.robot_description import load_geometry
 from csmc.scenario import Scenario
+from csmc.types import Twist2D
 from csmc.worldmap import WorldMap, check_starts
-from firmware_bridge.bridge_robot import BridgeRobot
+from firmware_bridge.bridge_robot import STATE_ARMED, BridgeRobot
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import CanEmulator, EmulatorLink, UartPtyEmulator
 from firmware_bridge.host import HostLink, NodeView
@@ -25,7 +26,8 @@ log = logging.getLogger(__name__)
 
 STOP_CONFIRM_S = 0.15
 """How long close() waits for every robot's STATUS to leave ARMED before it escalates to ESTOP."""
-STATE_ARMED = choice("STATUS", "State", "ARMED")
+FEED_PERIOD_S = 0.01
+"""How often armed robots get a zero WHEEL_CMD while others are still arming: once a STATUS period."""
 
 
 def _disarmed_since(t: float) -> Callable[[NodeView], bool]:
@@ -90,13 +92,25 @@ class BridgeBackend:
         atexit.register(self.close)
 
     def _arm_together(self, timeout: float) -> None:
-        """ARM every robot, then wait for all: armed one by one, the first would wait out its 200 ms watchdog
-        while the rest connect (about 20 ms each) and latch TIMEOUT before the run's first command."""
+        """ARM every robot, then wait for all, feeding each armed one's watchdog with zero setpoints meanwhile.
+
+        Armed one by one as each connected, the first robot waited for the rest to connect with no WHEEL_CMD and
+        latched TIMEOUT (200 ms) before the run's first command; so would an armed one waiting for a slow other.
+        """
         for robot in self.robots:
             robot.request_arm()
         deadline = time.monotonic() + timeout
+        waiting = list(self.robots)
+        while True:
+            waiting = [r for r in waiting if not r.reports_armed()]
+            if not waiting or time.monotonic() >= deadline:
+                break
+            for robot in self.robots:
+                if robot not in waiting:
+                    robot.command(Twist2D())
+            time.sleep(FEED_PERIOD_S)
         for robot in self.robots:
-            robot.confirm_armed(max(0.0, deadline - time.monotonic()))
+            robot.confirm_armed(0.0)  # the first that is not armed now is the error, naming its state
 
     def _start_emulators(self, specs: list[RobotSpec]) -> list[RobotSpec]:
         now = time.monotonic()

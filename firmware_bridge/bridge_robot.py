@@ -36,7 +36,7 @@ class BridgeRobot:
         max_wheel_speed: float | None = None,
         clock=time.monotonic,
     ) -> None:
-        """max_wheel_speed (rad/s) None takes the node's own MAX_WHEEL_SPEED at connect()."""
+        """max_wheel_speed (rad/s) None takes the node's own MAX_WHEEL_SPEED at prepare()."""
         wire = message("WHEEL_CMD").get_signal_by_name("WheelFL").maximum
         if max_wheel_speed is not None and not 0 < max_wheel_speed <= wire:
             raise ValueError(
@@ -95,10 +95,17 @@ class BridgeRobot:
             )
         if faults & 1:
             self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])
+        if self.reports_armed():  # left armed by a host that died: it would latch TIMEOUT before ARM comes
+            self.link.send("CONTROL", self.node, Action=ACTION["DISARM"])
 
     def request_arm(self) -> None:
         """Send ARM; the node's watchdog then wants a WHEEL_CMD within WATCHDOG_MS (200 ms by default)."""
         self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
+
+    def reports_armed(self) -> bool:
+        """Whether the node's latest STATUS says ARMED (no waiting)."""
+        status = self._view.status
+        return status is not None and status["State"] == STATE_ARMED
 
     def confirm_armed(self, timeout: float = 2.0) -> None:
         """Wait for a STATUS saying ARMED; a node that does not arm is an error naming its state."""
@@ -110,7 +117,7 @@ class BridgeRobot:
     def clear_fault(self) -> None:
         """Operator acknowledgement after a link fault: clear firmware faults and arm again."""
         self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])
-        self.link.send("CONTROL", self.node, Action=ACTION["ARM"])
+        self.request_arm()
         self._acknowledge()
 
     def _acknowledge(self) -> None:

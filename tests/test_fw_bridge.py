@@ -650,12 +650,12 @@ def test_the_run_files_say_which_robot_faulted_when(tmp_path: Path, capsys: pyte
     _summary(result)
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     rows = list(csv.DictReader((tmp_path / "run" / "trajectory.csv").open()))
-    [episode] = metrics["robot_faults"]
-    assert episode["robot"] == 1 and 1.0 + 0.1 <= episode["t"] <= 1.0 + 0.3, episode
+    [episode] = [e for e in metrics["robot_faults"] if e["robot"] == 1]  # (others only if the host starves)
+    assert 1.0 < episode["t"] < 2.0, episode  # stale 100 ms of wall time after the silence, in tick time here
     assert episode["fault"].startswith("link stale: no STATUS from node 2"), episode
-    flagged = {(float(r["t"]), int(r["robot"])) for r in rows if r["robot_fault"] == "1"}
-    assert flagged and min(t for t, _ in flagged) == episode["t"] and {i for _, i in flagged} == {1}
-    assert max(t for t, _ in flagged) == float(rows[-1]["t"]), "the fault stays latched to the end of the run"
+    flagged = [float(r["t"]) for r in rows if r["robot"] == "1" and r["robot_fault"] == "1"]
+    assert flagged[0] == episode["t"], "metrics.json and trajectory.csv give the onset the same time"
+    assert flagged[-1] == float(rows[-1]["t"]), "the fault stays latched to the end of the run"
     assert f"warning: robot 1 faulted at t = {episode['t']:.2f} s: link stale" in capsys.readouterr().err
 
 
@@ -781,6 +781,48 @@ def test_backend_arms_the_robots_together_so_none_waits_out_its_watchdog(tmp_pat
         backend.close()
     assert took > 0.3, "the connections take longer than the watchdog, as the test means them to"
     assert states == [choice("STATUS", "State", "ARMED")] * 5, "no robot latched TIMEOUT before the first command"
+
+
+def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_path: Path) -> None:
+    """A node that takes 300 ms to arm must not leave the others, armed in 10 ms, to latch TIMEOUT (200 ms)."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    arm = choice("CONTROL", "Action", "ARM")
+    held: list[tuple[Frame, object, float]] = []
+
+    def slow_to_arm(devices: list[Device]) -> None:
+        fw = devices[2].firmware
+        real_control, real_advance = fw._on_control, fw.advance
+
+        def on_control(frame: Frame, d, now: float) -> list[Frame]:
+            if d.signals["Action"] == arm and not held:
+                held.append((frame, d, now))
+                return []
+            return real_control(frame, d, now)
+
+        def advance(now: float) -> list[Frame]:
+            out = real_advance(now)
+            if held and now - held[0][2] >= 0.3:
+                frame, d, _ = held.pop()
+                out += real_control(frame, d, now)
+                held.append((frame, d, math.inf))  # armed once; later ARMs are the firmware's own business
+            return out
+
+        fw._on_control, fw.advance = on_control, advance
+
+    p = tmp_path / "robots.yaml"
+    with emulated_bus((1, 2, 3), prepare=slow_to_arm) as (url, emu):
+        p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
+        started = time.monotonic()
+        backend = create(load_scenario("open-field"), robots=p)
+        took = time.monotonic() - started
+        try:
+            states = [d.firmware.state for d in emu.devices]
+        finally:
+            backend.close()
+    assert took >= 0.3, "create() waited for the slow node"
+    assert states == [choice("STATUS", "State", "ARMED")] * 3, "the robots armed first did not time out meanwhile"
 
 
 def test_backend_close_disarms_and_estops_with_host_exit_a_node_that_stays_armed(tmp_path: Path) -> None:

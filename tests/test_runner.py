@@ -84,18 +84,28 @@ def test_success_ends_the_run_early_and_writes_files(tmp_path):
 def test_fault_episodes_are_each_onset_of_a_robot_fault_and_each_change_of_its_words():
     from csmc.runner import RunLog
 
-    stale, estop = "link stale: no STATUS from node 2 for 104 ms", "firmware fault: ESTOP"
+    stale, estop = "link stale: no STATUS from node 2 for 104 ms", "firmware fault ESTOP"
     log = RunLog(
-        t=[0.0, 0.02, 0.04, 0.06, 0.08, 0.1],
-        robot_faults=[[None, None], [None, stale], [None, stale], [None, None], [stale, stale], [stale, estop]],
+        t=[k * 0.02 for k in range(55, 61)],  # 57 * 0.02 is 1.1400000000000001: the episodes say 1.14, as the CSV
+        robot_faults=[[None, None], [None, None], [None, stale], [stale, None], [stale, stale], [stale, estop]],
     )
     assert log.fault_episodes() == [
-        {"robot": 1, "t": 0.02, "fault": stale},
-        {"robot": 0, "t": 0.08, "fault": stale},
-        {"robot": 1, "t": 0.08, "fault": stale},  # cleared at 0.06 (clear_fault), then lost again
-        {"robot": 1, "t": 0.1, "fault": estop},
+        {"robot": 1, "t": 1.14, "fault": stale},
+        {"robot": 0, "t": 1.16, "fault": stale},
+        {"robot": 1, "t": 1.18, "fault": stale},  # cleared at 1.16 (clear_fault), then lost again
+        {"robot": 1, "t": 1.2, "fault": estop},
     ]
     assert RunLog().fault_episodes() == []
+
+
+def test_the_robot_fault_warnings_print_the_words_as_they_are(tmp_path, capsys):
+    """A fault's words can hold brackets (a port, a python-can error); printed through rich they were markup."""
+    from csmc.cli import _summary
+
+    result = run(make_scenario(duration=0.1), "kinematic", tmp_path)
+    result.robot_faults = [{"robot": 0, "t": 0.04, "fault": "link error [/dev/ttyACM0] [bold]gone"}]
+    _summary(result)
+    assert capsys.readouterr().err == "warning: robot 0 faulted at t = 0.04 s: link error [/dev/ttyACM0] [bold]gone\n"
 
 
 def test_no_success_when_time_runs_out():
@@ -346,3 +356,32 @@ def test_a_leader_faster_than_the_wheels_can_go_is_refused_before_the_first_tick
         run(parse_scenario(data), backend)
     data["leader"]["max_speed"] = round(top - 0.001, 3)
     assert run(parse_scenario({**data, "duration": 0.1}), backend).metrics.collisions == 0
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, RuntimeError])
+def test_a_run_cut_short_still_warns_of_the_robot_faults_before_it(tmp_path, capsys, monkeypatch, stop):
+    """Ctrl-C comes most often just when a robot has stopped; the warning must not need the run to finish."""
+    from dataclasses import replace
+
+    from csmc.cli import main
+    from csmc.kinematic_backend import KinematicBackend, KinematicRobot
+
+    real_read, real_step, steps = KinematicRobot.read, KinematicBackend.step, []
+
+    def read(self):
+        s = real_read(self)
+        return replace(s, fault="link stale: no STATUS from node 1 for 101 ms") if self.name == "follower0" else s
+
+    def step(self, dt):
+        steps.append(dt)
+        if len(steps) == 10:
+            raise stop("cut short")
+        real_step(self, dt)
+
+    monkeypatch.setattr(KinematicRobot, "read", read)
+    monkeypatch.setattr(KinematicBackend, "step", step)
+    code = main(["run", "open-field", "--backend", "kinematic", "--quiet", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == (130 if stop is KeyboardInterrupt else 2), err
+    assert "warning: robot 0 faulted at t = 0.00 s: link stale: no STATUS from node 1 for 101 ms" in err, err
+    assert "robot 1 faulted" not in err and "robot 2 faulted" not in err
