@@ -825,6 +825,33 @@ def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_pat
     assert states == [choice("STATUS", "State", "ARMED")] * 3, "the robots armed first did not time out meanwhile"
 
 
+def test_a_node_left_armed_by_a_host_that_died_is_disarmed_then_armed_with_the_others(tmp_path: Path, monkeypatch):
+    """Still armed when checked, it would latch TIMEOUT while the others are, and then refuse the ARM."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    real = HostLink.handshake
+    arm = choice("CONTROL", "Action", "ARM")
+
+    def slow_handshake(self: HostLink, node: int, timeout: float = 1.0) -> dict:
+        if node == 1:  # the host before this one armed node 1 and died
+            self.send("CONTROL", 1, Action=arm)
+            assert self.wait_for(1, lambda v: v.status and v.status["State"] == choice("STATUS", "State", "ARMED"), 1)
+        time.sleep(0.15)  # nodes 2 and 3 then take longer to check than node 1's 200 ms watchdog
+        return real(self, node, timeout)
+
+    monkeypatch.setattr(HostLink, "handshake", slow_handshake)
+    p = tmp_path / "robots.yaml"
+    with emulated_bus((1, 2, 3)) as (url, emu):
+        p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
+        backend = create(load_scenario("open-field"), robots=p)
+        try:
+            states = [d.firmware.state for d in emu.devices]
+        finally:
+            backend.close()
+    assert states == [choice("STATUS", "State", "ARMED")] * 3
+
+
 def test_backend_close_disarms_and_estops_with_host_exit_a_node_that_stays_armed(tmp_path: Path) -> None:
     from csmc.scenario import load_scenario
     from firmware_bridge.backend import create
