@@ -86,9 +86,12 @@ def test_can_flash_refuses_while_another_node_is_on_the_bus(other: int) -> None:
 
 
 def test_can_flash_refuses_a_node_on_the_bootloader_bus_before_enter_bootloader() -> None:
-    """With --bootloader-bus the application bus may be shared; the bootloader bus is checked before anything."""
+    """With --bootloader-bus the application bus may be shared; the bootloader bus is checked before anything.
+
+    Node 5's messages are listed as first heard: its boot FW_VERSION comes first when the listening starts early.
+    """
     with emulated_bus((2,)) as (url, emu), bystander(url, 5) as by:
-        with pytest.raises(FlashError, match=r"on the bootloader bus before ENTER_BOOTLOADER.*node 5 \(STATUS"):
+        with pytest.raises(FlashError, match=r"before ENTER_BOOTLOADER.*node 5 \([A-Z_, ]*STATUS"):
             flash_can(url, FLASH_BASE, IMAGE, 2, bootloader_url=url)
         assert emu.devices[0].mode == "app", "refused before ENTER_BOOTLOADER: node 2 is not stranded"
         assert by.firmware.state.name == "IDLE" and int(by.firmware.faults) == 0
