@@ -185,6 +185,7 @@ def _backends(_: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from csmc.scenario import ScenarioError
+    from csmc.termination import exit_code, interrupt_on_termination
 
     args = _parser().parse_args(argv)
     handlers = {
@@ -195,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         "backends": _backends,
     }
     try:
-        return handlers[args.cmd](args)
+        with interrupt_on_termination():
+            return handlers[args.cmd](args)
     except (ScenarioError, UnknownBackendError, ValueError, OSError, RuntimeError) as exc:
         print(f"csmc {args.cmd}: error: {exc}", *getattr(exc, "__notes__", ()), sep="\n  ", file=sys.stderr)
         return 2
@@ -211,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         print(said, file=sys.stderr)
         if isinstance(stop, RunInterrupted):
             _warn_robot_faults(stop.robot_faults)
-        return 130
+        return exit_code(stop)
 
 
 if __name__ == "__main__":

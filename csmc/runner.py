@@ -158,6 +158,7 @@ def run(
     controllers: list[FollowerController] | None = None
     interrupted: float | None = None  # the last whole tick's time, after a Ctrl-C or a failure
     reason = ""  # what interrupted, if not Ctrl-C
+    interrupt: KeyboardInterrupt | None = None  # the interrupt itself, the cause of RunInterrupted
     failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
@@ -219,7 +220,7 @@ def run(
         interrupted = log.t[-1]
         scans.frames = [f for f in scans.frames if f.stamp <= interrupted]  # none of the tick cut short
         if isinstance(stop, KeyboardInterrupt):
-            reason = str(stop)
+            reason, interrupt = str(stop), stop
         else:
             failed = stop
     finally:
@@ -260,7 +261,7 @@ def run(
             _note(failed, fault_warning(e))
         raise failed
     if interrupted is not None:
-        raise RunInterrupted(interrupted, out, reason, robot_faults)
+        raise RunInterrupted(interrupted, out, reason, robot_faults) from interrupt
     return RunResult(
         scenario, scenario.controller, backend_name, seed, result_metrics, log, out, faults, controllers, robot_faults
     )

@@ -392,13 +392,15 @@ HANDLERS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    from csmc.termination import Terminated, exit_code, interrupt_on_termination
     from firmware_bridge.flash import FlashError
     from firmware_bridge.host import HandshakeError
 
     args = _parser().parse_args(argv)
     try:
-        code = HANDLERS[args.cmd](args)
-        sys.stdout.flush()
+        with interrupt_on_termination():
+            code = HANDLERS[args.cmd](args)
+            sys.stdout.flush()
         return code
     except BrokenPipeError:
         # the reader of our output left (`| head`): as Python's signal docs advise, send the rest to devnull
@@ -410,9 +412,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, HandshakeError, FlashError, TimeoutError, RuntimeError) as e:  # the link, robot or flash failed
         print(f"fwbridge {args.cmd}: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"fwbridge {args.cmd}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        print(f"fwbridge {args.cmd}: {stop if isinstance(stop, Terminated) else 'interrupted'}", file=sys.stderr)
+        return exit_code(stop)
 
 
 if __name__ == "__main__":

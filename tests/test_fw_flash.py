@@ -53,6 +53,25 @@ def test_uart_flash_through_stm32loader_on_a_pty() -> None:
         emu.stop()
 
 
+def test_uart_flash_erases_a_large_image_at_a_real_f103s_page_erase_time(monkeypatch) -> None:
+    """40 ms a page (F103's datasheet maximum): all 40 pages in one Erase outlasted stm32loader's 1 s wait."""
+    from firmware_bridge.emulator.flash import FlashMemory
+
+    real_erase = FlashMemory.erase_pages
+    monkeypatch.setattr(
+        FlashMemory, "erase_pages", lambda self, pages: (time.sleep(0.04 * len(pages)), real_erase(self, pages))[1]
+    )
+    image = build_image((2, 6, 0), 40 * 1024)
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    try:
+        result = flash_uart(emu.path, FLASH_BASE, image, 1)
+        assert emu.devices[0].flash.read(FLASH_BASE, len(image)) == image
+        assert result.pages == tuple(range(40)) and emu.devices[0].firmware.fw_version == (2, 6, 0)
+    finally:
+        emu.stop()
+
+
 def test_can_flash_with_the_an3154_host() -> None:
     with emulated_bus((2,)) as (url, emu):
         result = flash_can(url, FLASH_BASE, IMAGE, 2)

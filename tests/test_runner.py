@@ -385,3 +385,30 @@ def test_a_run_cut_short_still_warns_of_the_robot_faults_before_it(tmp_path, cap
     assert code == (130 if stop is KeyboardInterrupt else 2), err
     assert "warning: robot 0 faulted at t = 0.00 s: link stale: no STATUS from node 1 for 101 ms" in err, err
     assert "robot 1 faulted" not in err and "robot 2 faulted" not in err
+
+
+def test_sigterm_stops_a_run_as_ctrl_c_does_and_exits_143(tmp_path, capsys, monkeypatch):
+    """kill, timeout(1) and systemd send SIGTERM; it used to end the process with nothing written or stopped."""
+    import json
+    import os
+    import signal
+
+    from csmc.cli import main
+    from csmc.kinematic_backend import KinematicBackend
+
+    real_step, steps = KinematicBackend.step, []
+
+    def step(self, dt):
+        steps.append(dt)
+        if len(steps) == 25:
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler raises in this thread, at the next bytecode
+        real_step(self, dt)
+
+    monkeypatch.setattr(KinematicBackend, "step", step)
+    code = main(["run", "open-field", "--backend", "kinematic", "--quiet", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert code == 143, err
+    assert "csmc run: SIGTERM at t = 0.48 s; the robots were stopped" in err, err
+    assert m["interrupted"] and m["stopped_by"] == "SIGTERM" and m["duration"] == pytest.approx(0.48)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL, "the handler before is back"

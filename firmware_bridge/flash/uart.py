@@ -118,6 +118,11 @@ def heard_node(app: Transport, within: float = HEAR_S) -> int | None:
     return first_heard(app, within, node_of)
 
 
+ERASE_CHUNK = 16
+"""Pages per AN3155 Erase: stm32loader waits one port timeout (1 s) for its single ACK, and an F103 erases a page
+in 20-40 ms, so all the pages of a 40 KiB image in one command timed out (one command names 255 at most too)."""
+
+
 def open_bootloader_port(port_url: str, baudrate: int) -> serial.SerialBase:
     """8E1 as AN3155 requires; a pty refuses parity settings (and ignores parity), so it gets 8N1."""
     try:
@@ -157,7 +162,8 @@ def flash_uart(
         bl = Stm32Bootloader(bootloader_port(ser, reset, boot0), device_family="F1", verbosity=0)
         bl.reset_from_system_memory()
         bl.get()
-        bl.erase_memory(list(pages))
+        for i in range(0, len(pages), ERASE_CHUNK):
+            bl.erase_memory(list(pages[i : i + ERASE_CHUNK]))
         bl.write_memory_data(address, data)
         read = bytes(bl.read_memory_data(address, len(data)))
         bad = first_mismatch(read, data)
