@@ -68,13 +68,43 @@ def test_virtual_can_round_trip_and_standard_ids_only() -> None:
         assert b.recv(0.2) == Frame(0x123, b"\x01\x02")
         raw.send(can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=b"\x00"))
         assert b.recv(0.05) is None and b.bad_frames() == 1, "extended frames are not ours"
-        raw.send(can.Message(is_error_frame=True))
-        with pytest.raises(TransportError, match="error frame"):
+        raw.send(can.Message(is_error_frame=True, arbitration_id=0x004, data=bytes([0, 0x04, 0, 0, 0, 0, 0, 0])))
+        raw.send(can.Message(is_error_frame=True))  # an interface that carries no error class
+        a.send(Frame(0x124, b"\x03"))
+        assert b.recv(0.2) == Frame(0x124, b"\x03"), "a controller's error warning is counted, not a lost link"
+        assert b.bad_frames() == 3
+        raw.send(can.Message(is_error_frame=True, arbitration_id=0x040 | 0x004))
+        with pytest.raises(TransportError, match="error frame: bus-off"):
             b.recv(0.2)
     finally:
         for x in (a, b):
             x.close()
         raw.shutdown()
+
+
+def test_a_full_transmit_queue_is_waited_out_and_a_lasting_one_fails() -> None:
+    """SocketCAN queues 10 frames and then refuses at once (ENOBUFS): the stops to many robots at exit burst."""
+    import errno
+
+    class Queue(can.BusABC):
+        def __init__(self, full_for: int) -> None:
+            super().__init__(channel="x")
+            self.full_for, self.sent = full_for, []
+
+        def send(self, msg, timeout=None) -> None:
+            if self.full_for:
+                self.full_for -= 1
+                raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
+            self.sent.append(msg.arbitration_id)
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    busy = Queue(full_for=3)
+    CanTransport(parse_url("can:virtual:x"), bus=busy).send(Frame(0x021, b"\x00" * 8))
+    assert busy.sent == [0x021] and busy.full_for == 0
+    with pytest.raises(TransportError, match="No buffer space"):
+        CanTransport(parse_url("can:virtual:x"), bus=Queue(full_for=10**6)).send(Frame(0x021, b"\x00" * 8))
 
 
 def test_bus_state_error_raises() -> None:

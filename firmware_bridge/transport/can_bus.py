@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import time
 
 import can
@@ -11,6 +12,15 @@ from firmware_bridge.transport.base import Transport, TransportError, TransportU
 
 DEFAULT_BITRATE = 1_000_000
 SEND_TIMEOUT_S = 0.2
+SEND_RETRY_S = 0.001
+"""Wait between tries while the interface's transmit queue is full (ENOBUFS; SocketCAN queues 10 by default)."""
+
+LINK_LOST_ERRORS = {0x001: "TX timeout", 0x020: "no ACK (no other node on the bus?)", 0x040: "bus-off"}
+"""SocketCAN's error classes (linux/can/error.h, in an error frame's id; gs_usb reports the same) that mean the
+link is gone. The others (error warning and passive, protocol violations, lost arbitration, a restarted
+controller, an RX overflow) CAN's own retransmission handles: they are counted, and a node whose STATUS stops
+anyway goes stale after 100 ms. Error frames of interfaces that carry no class bits are counted the same way;
+their bus-off is BusState.ERROR."""
 _NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "canalystii", "nican"}
 
 
@@ -32,11 +42,18 @@ class CanTransport(Transport):
             raise TransportError(f"{url.text}: cannot open CAN interface {url.interface!r}: {exc}") from exc
 
     def send(self, frame: Frame) -> None:
+        """One frame; a full transmit queue (a burst of stops to many robots) is waited out for SEND_TIMEOUT_S."""
         msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False)
-        try:
-            self.bus.send(msg, timeout=SEND_TIMEOUT_S)
-        except (can.CanError, OSError) as exc:
-            raise TransportError(f"{self.url.text}: send failed: {exc}") from exc
+        deadline = time.monotonic() + SEND_TIMEOUT_S
+        while True:
+            try:
+                self.bus.send(msg, timeout=SEND_TIMEOUT_S)
+                return
+            except (can.CanError, OSError) as exc:
+                full = getattr(exc, "error_code", None) == errno.ENOBUFS or getattr(exc, "errno", None) == errno.ENOBUFS
+                if not full or time.monotonic() >= deadline:
+                    raise TransportError(f"{self.url.text}: send failed: {exc}") from exc
+            time.sleep(SEND_RETRY_S)
 
     def recv(self, timeout: float | None) -> Frame | None:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -54,7 +71,10 @@ class CanTransport(Transport):
                 return None
             if msg.is_error_frame:
                 self._error_frames += 1
-                raise TransportError(f"{self.url.text}: CAN error frame received")
+                lost = [what for bit, what in LINK_LOST_ERRORS.items() if msg.arbitration_id & bit]
+                if lost:
+                    raise TransportError(f"{self.url.text}: CAN error frame: {', '.join(lost)}")
+                continue
             if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
                 self._error_frames += 1
                 continue
