@@ -27,6 +27,8 @@ from firmware_bridge.transport import Transport, TransportError, open_transport
 log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 0.1
+REQUEST_RETRY_S = 0.25
+"""How long the host waits for FW_VERSION or PARAM_RESP before asking again, within the request's timeout."""
 STALE_AFTER_S = 0.1
 RECONNECT_PERIOD_S = 0.2
 
@@ -149,13 +151,26 @@ class HostLink:
                 v.changed.wait(left)
         return True
 
+    def _ask(self, node: int, name: str, answered: Callable[[NodeView], bool], timeout: float, **signals) -> bool:
+        """Send a request and wait for its answer, asking again every REQUEST_RETRY_S within `timeout`.
+
+        The requests are idempotent, and one lost on the line (the first bytes after a UART opens, a CAN frame
+        lost to a bus error) would otherwise cost the whole timeout, or the handshake.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            self.send(name, node, **signals)
+            if self.wait_for(node, answered, max(0.0, min(REQUEST_RETRY_S, deadline - time.monotonic()))):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+
     def handshake(self, node: int, timeout: float = 1.0) -> dict[str, Any]:
         """Ask for FW_VERSION; refuse (HandshakeError) on silence or a protocol major/hash mismatch."""
         v = self.view(node)
         with v.changed:
             v.version = None
-        self.send("FW_VERSION_REQ", node)
-        if not self.wait_for(node, lambda n: n.version is not None, timeout):
+        if not self._ask(node, "FW_VERSION_REQ", lambda n: n.version is not None, timeout):
             raise HandshakeError(
                 f"{self.url} node {node}: no FW_VERSION within {timeout:.1f} s; check the transport, the node"
                 " number and power (or flash firmware with `fwbridge flash`)"
@@ -176,8 +191,8 @@ class HostLink:
         with v.changed:
             v.params.pop(spec.id, None)
         op = choice("PARAM_REQ", "Op", "READ" if value is None else "WRITE")
-        self.send("PARAM_REQ", node, Op=op, ParamId=spec.id, Value=0.0 if value is None else float(value))
-        if not self.wait_for(node, lambda n: spec.id in n.params, timeout):
+        signals = {"Op": op, "ParamId": spec.id, "Value": 0.0 if value is None else float(value)}
+        if not self._ask(node, "PARAM_REQ", lambda n: spec.id in n.params, timeout, **signals):
             raise TimeoutError(
                 f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s; expected one answer per"
                 " PARAM_REQ. Check the node number and that the firmware runs (`fwbridge monitor`)"

@@ -306,6 +306,39 @@ def test_handshake_refuses_another_protocol_major_with_the_same_hash() -> None:
     assert state == choice("STATUS", "State", "IDLE"), "a refused node is never armed"
 
 
+def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
+    """A request lost on the line (a UART's first bytes after open) cost the whole timeout: the handshake failed
+    unless the node's 1 Hz FW_VERSION happened to come within it."""
+    lost = {"FW_VERSION_REQ": 1, "PARAM_REQ": 1}
+
+    def deaf_at_first(devices: list[Device]) -> None:
+        fw = devices[0].firmware
+        fw._next_version = math.inf  # no periodic FW_VERSION: only an answer can end the handshake
+        for name in lost:
+            real = getattr(fw, f"_on_{name.lower()}")
+
+            def once_deaf(frame: Frame, d, now: float, name=name, real=real) -> list[Frame]:
+                if lost[name]:
+                    lost[name] -= 1
+                    return []
+                return real(frame, d, now)
+
+            setattr(fw, f"_on_{name.lower()}", once_deaf)
+
+    with emulated_bus((1,), prepare=deaf_at_first) as (url, _):
+        spy = Spy(url)
+        link = HostLink(url)
+        try:
+            version = link.handshake(1, timeout=1.0)
+            cap = link.read_param(1, "MAX_WHEEL_SPEED", timeout=0.5)
+            asked = [d.name for d in spy.drain() if d.name in lost]
+        finally:
+            link.close()
+            spy.close()
+    assert version["ProtoMajor"] == PROTO_MAJOR and cap > 0
+    assert asked == ["FW_VERSION_REQ", "FW_VERSION_REQ", "PARAM_REQ", "PARAM_REQ"], asked
+
+
 def test_handshake_times_out_on_a_silent_node() -> None:
     with emulated_bus((1,)) as (url, _):
         link = HostLink(url)

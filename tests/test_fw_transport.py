@@ -159,3 +159,30 @@ def test_emulated_adapter_drops_output_when_nobody_reads() -> None:
         assert pty.overruns == 1 and time.monotonic() - start < 1.0
     finally:
         pty.close()
+
+
+def test_a_uart_drops_what_the_port_held_before_it_opened_and_starts_with_a_delimiter() -> None:
+    """Stale bytes at open are old frames (a pty keeps 20 KiB of them), which pyserial's open drops; noise before
+    the first frame would merge with it at the node, so it goes out behind 0x00, which the framing reads as an
+    empty frame."""
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stale = encode_frame(encode("STATUS", 1, State=1, HostSeen=0, Faults=0, LastSeq=0, Uptime=5))
+    os.write(master, stale)
+    t = open_transport(f"uart:{os.ttyname(slave)}")
+    try:
+        assert t.recv(0.1) is None, "the frame from before the open was dropped"
+        first, second = Frame(0x091, b""), Frame(0x091, b"")
+        t.send(first)
+        t.send(second)
+        time.sleep(0.05)
+        assert os.read(master, 100) == b"\x00" + encode_frame(first) + encode_frame(second)
+        os.write(master, stale)
+        assert t.recv(0.2) is not None, "frames after the open are read"
+    finally:
+        t.close()
+        os.close(master)
+        os.close(slave)

@@ -156,6 +156,9 @@ COBS( hdr_hi hdr_lo  data[0..DLC-1]  crc_hi crc_lo )  0x00
   mismatch, a frame shorter than 4 decoded bytes, or a header whose DLC disagrees with the length or
   whose bit 11 is set is counted as bad and dropped, never acted on. Empty frames (two 0x00 in a
   row) are ignored.
+- The host sends one 0x00 before its first frame after opening the port, which ends whatever
+  partial bytes the line carried before (noise at open, a frame cut off by the last host); opening
+  the port (pyserial) drops what it held from before.
 
 Example: WHEEL_CMD of the first example above on the UART is {uart_example}.
 

@@ -7,7 +7,7 @@ from collections import deque
 
 import serial
 
-from firmware_bridge.framing import FrameDecoder, encode_frame
+from firmware_bridge.framing import DELIMITER, FrameDecoder, encode_frame
 from firmware_bridge.protocol import Frame
 from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
 
@@ -21,6 +21,7 @@ class UartTransport(Transport):
         self.url = url
         self.decoder = FrameDecoder()
         self._pending: deque[Frame] = deque()
+        self._started = False  # the first frame sent after opening goes out behind a delimiter
         if port is not None:
             self.port = port
             return
@@ -40,8 +41,11 @@ class UartTransport(Transport):
             ) from exc
 
     def send(self, frame: Frame) -> None:
+        """One frame; the first after opening is preceded by 0x00, ending any partial bytes the node saw at open."""
+        data = encode_frame(frame) if self._started else DELIMITER + encode_frame(frame)
+        self._started = True
         try:
-            self.port.write(encode_frame(frame))
+            self.port.write(data)
         except (serial.SerialException, OSError) as exc:
             raise TransportError(f"{self.url.text}: write failed: {exc}") from exc
 
