@@ -449,6 +449,22 @@ def test_uart_flash_of_another_node_number_names_the_robots_own() -> None:
         emu.stop()
 
 
+def test_uart_flash_with_wired_lines_talks_to_the_application_with_them_at_run_levels(monkeypatch) -> None:
+    """The links before ENTER_BOOTLOADER and after Go opened with pyserial's defaults, which hold such a board in
+    reset: after a good flash, "no FW_VERSION within 3 s after Go"."""
+    import firmware_bridge.flash.uart as flash_uart_mod
+
+    real_open, opened = flash_uart_mod.open_transport, []
+    monkeypatch.setattr(flash_uart_mod, "open_transport", lambda url: (opened.append(url), real_open(url))[1])
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    try:
+        flash_uart(emu.path, FLASH_BASE, IMAGE, 1, "dtr", "rts")  # a pty: the lines themselves are no-ops
+    finally:
+        emu.stop()
+    assert opened == [f"uart:{emu.path}?reset=dtr&boot0=rts"] * 2
+
+
 @pytest.mark.parametrize(("reset", "boot0"), [("dtr", None), (None, "rts")])
 def test_uart_flash_refuses_one_modem_line_without_the_other(reset, boot0) -> None:
     with pytest.raises(ValueError, match=r"without --(boot0|reset): expected both .* or neither"):

@@ -186,3 +186,27 @@ def test_a_uart_drops_what_the_port_held_before_it_opened_and_starts_with_a_deli
         t.close()
         os.close(master)
         os.close(slave)
+
+
+def test_a_uart_wired_for_flashing_opens_with_its_board_running() -> None:
+    """pyserial asserts DTR and RTS at open, which on a board wired for `fwbridge flash --reset dtr --boot0 rts`
+    holds NRST low: the link saw a silent node. reset= and boot0= open at the run levels instead."""
+    import os
+
+    master, slave = os.openpty()
+    try:
+        plain = open_transport(f"uart:{os.ttyname(slave)}")
+        wired = open_transport(f"uart:{os.ttyname(slave)}?reset=dtr&boot0=rts")
+        swapped = open_transport(f"uart:{os.ttyname(slave)}?reset=rts&boot0=dtr")
+        assert (plain.port.dtr, plain.port.rts) == (True, True), "pyserial's default, without the options"
+        assert (wired.port.dtr, wired.port.rts) == (False, True), "NRST released, BOOT0 low"
+        assert (swapped.port.dtr, swapped.port.rts) == (True, False)
+        for t in (plain, wired, swapped):
+            t.close()
+        for bad, said in (("reset=dtr", "reset without boot0: expected both"), ("reset=dtr&boot0=dtr", "both 'dtr'"),
+                          ("reset=cts&boot0=rts", "reset 'cts': expected one of dtr, rts")):  # fmt: skip
+            with pytest.raises(TransportError, match=said):
+                open_transport(f"uart:{os.ttyname(slave)}?{bad}")
+    finally:
+        os.close(master)
+        os.close(slave)

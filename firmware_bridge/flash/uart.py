@@ -22,9 +22,9 @@ from firmware_bridge.flash import (
 )
 from firmware_bridge.protocol import Frame, ProtocolError, decode
 from firmware_bridge.transport import Transport, open_transport
+from firmware_bridge.transport.uart import check_lines
 
 log = logging.getLogger(__name__)
-LINES = ("dtr", "rts")
 HEAR_S = 0.2
 """How long the robot's application gets to be heard (STATUS every 10 ms) before ENTER_BOOTLOADER."""
 
@@ -80,21 +80,6 @@ def has_modem_lines(port: serial.SerialBase) -> bool:
     return True
 
 
-def check_lines(reset: str | None, boot0: str | None) -> None:
-    """stm32loader drives NRST and BOOT0 as a pair: one line alone would silently drive neither."""
-    for name, line in (("reset", reset), ("boot0", boot0)):
-        if line is not None and line not in LINES:
-            raise ValueError(f"--{name} {line!r}: expected one of {', '.join(LINES)}")
-    if (reset is None) != (boot0 is None):
-        given, missing = ("--reset", "--boot0") if boot0 is None else ("--boot0", "--reset")
-        raise ValueError(
-            f"{given} without {missing}: expected both (the lines wired to NRST and BOOT0), or neither"
-            " (the application's ENTER_BOOTLOADER then does the reset)"
-        )
-    if reset is not None and reset == boot0:
-        raise ValueError(f"--reset and --boot0 are both {reset!r}: expected two different lines")
-
-
 def bootloader_port(port: serial.SerialBase, reset: str | None, boot0: str | None) -> BootloaderPort:
     """Reset/BOOT0 on modem lines when asked and present; otherwise both are no-ops (a pty, a socket)."""
     check_lines(reset, boot0)
@@ -147,7 +132,9 @@ def flash_uart(
     """Enter the bootloader, erase, write, verify, go, then wait for the new version on the framed link."""
     desc = check_image(address, data)
     check_lines(reset, boot0)
-    with open_transport(f"uart:{port_url}") as app:
+    joint = "&" if "?" in port_url else "?"
+    app_url = f"uart:{port_url}" if reset is None else f"uart:{port_url}{joint}reset={reset}&boot0={boot0}"
+    with open_transport(app_url) as app:  # the lines at their run levels, else it would hold a wired board in reset
         heard = heard_node(app)
         if heard is not None and heard != node:
             raise FlashError(
@@ -183,6 +170,6 @@ def flash_uart(
         ) from exc
     finally:
         ser.close()
-    with open_transport(f"uart:{port_url}") as app:
+    with open_transport(app_url) as app:
         version = wait_version(app, node, desc)
     return FlashResult(address, len(data), pages, version)

@@ -12,6 +12,26 @@ from firmware_bridge.protocol import Frame
 from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
 
 DEFAULT_BAUDRATE = 115200
+LINES = ("dtr", "rts")
+
+
+def check_lines(reset: str | None, boot0: str | None, option: str = "--{}") -> None:
+    """stm32loader drives NRST and BOOT0 as a pair: one line alone would silently drive neither.
+
+    `option` spells the setting's name as the user gave it: `--reset` on fwbridge flash, `reset=` in a URL.
+    """
+    name = option.format
+    for key, line in (("reset", reset), ("boot0", boot0)):
+        if line is not None and line not in LINES:
+            raise ValueError(f"{name(key)} {line!r}: expected one of {', '.join(LINES)}")
+    if (reset is None) != (boot0 is None):
+        given, missing = (name("reset"), name("boot0")) if boot0 is None else (name("boot0"), name("reset"))
+        raise ValueError(
+            f"{given} without {missing}: expected both (the lines wired to NRST and BOOT0), or neither"
+            " (the application's ENTER_BOOTLOADER then does the reset)"
+        )
+    if reset is not None and reset == boot0:
+        raise ValueError(f"{name('reset')} and {name('boot0')} are both {reset!r}: expected two different lines")
 
 
 class UartTransport(Transport):
@@ -30,14 +50,24 @@ class UartTransport(Transport):
                 f"{url.text}: the transport sets the port's timeout itself; expected no timeout option"
             )
         options = {"baudrate": DEFAULT_BAUDRATE, **url.options}
+        reset, boot0 = options.pop("reset", None), options.pop("boot0", None)
         try:
-            self.port = serial.serial_for_url(url.channel, timeout=0, **options)
+            check_lines(reset, boot0, "{}")
+        except ValueError as exc:
+            raise TransportError(f"{url.text}: {exc}") from None
+        try:
+            self.port = serial.serial_for_url(url.channel, timeout=0, do_not_open=True, **options)
+            if reset is not None:  # pyserial asserts both lines at open, which holds such a board in reset
+                setattr(self.port, reset, False)  # NRST released
+                setattr(self.port, boot0, True)  # BOOT0 low: run from flash (both active low, as stm32loader)
+            self.port.open()
         except (serial.SerialException, OSError) as exc:
             raise TransportError(f"{url.text}: cannot open serial port {url.channel!r}: {exc}") from exc
         except ValueError as exc:  # pyserial's word for an option it does not know or a value it refuses
             raise TransportError(
                 f"{url.text}: {exc}; expected options among pyserial's (baudrate, bytesize, parity, stopbits, "
-                "xonxoff, rtscts, dsrdtr, exclusive) with values it accepts"
+                "xonxoff, rtscts, dsrdtr, exclusive, and reset and boot0 for the lines fwbridge flash drives) with "
+                "values it accepts"
             ) from exc
 
     def send(self, frame: Frame) -> None:
