@@ -57,6 +57,7 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
     if not isinstance(entries, list) or not entries:
         raise fail("robots", "expected a non-empty list of robots")
     robots, seen, names = [], set(), set()
+    uarts: dict[str, str] = {}  # a UART port, without its options, and the robot that has it
     for i, e in enumerate(entries):
         where = f"robots[{i}]"
         if not isinstance(e, dict):
@@ -82,6 +83,14 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
         key = (transport, node)
         if key in seen and transport != "uart:pty":
             raise fail(where, f"node {node} on {transport} appears twice")
+        port = transport.partition("?")[0]
+        if port.startswith("uart:") and port != "uart:pty" and port in uarts:
+            raise fail(
+                f"{where}.transport",
+                f"{port} is {uarts[port]}'s too; a UART reaches one robot (and one robot's feedback is 49 % of "
+                "115200 baud), so expected a port of its own",
+            )
+        uarts.setdefault(port, name)
         seen.add(key)
         start = e.get("start")
         pose = None

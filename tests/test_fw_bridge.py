@@ -613,7 +613,18 @@ def test_robots_file_validation_names_entry_and_key() -> None:
             {"robots": one()["robots"] + [{"name": "a", "transport": "can:virtual:x", "node": 2}]},
             r"robots\[1\].name: 'a' appears twice; expected one name per robot",
         ),
+        (
+            {
+                "robots": [
+                    {"name": "a", "transport": "uart:/dev/ttyUSB0", "node": 1},
+                    {"name": "b", "transport": "uart:/dev/ttyUSB0?baudrate=230400", "node": 2},
+                ]
+            },  # fmt: skip
+            r"robots\[1\].transport: uart:/dev/ttyUSB0 is a's too; a UART reaches one robot",
+        ),
     ]
+    pty = [{"name": n, "transport": "uart:pty", "node": 1} for n in "ab"]
+    assert len(parse_robots({"emulate": True, "robots": pty}).robots) == 2, "each emulated robot gets its own pty"
     for data, match in cases:
         with pytest.raises(RobotsFileError, match=match):
             parse_robots(data, "robots.yaml")
