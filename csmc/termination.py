@@ -7,6 +7,7 @@ ended the process at once, and an armed robot drove on its last setpoint until i
 from __future__ import annotations
 
 import signal
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -23,12 +24,25 @@ class Terminated(KeyboardInterrupt):
 
 @contextmanager
 def interrupt_on_termination() -> Iterator[None]:
-    """Within the block, SIGTERM and SIGHUP raise Terminated; the handlers before are restored after it."""
+    """Within the block, the first SIGTERM or SIGHUP raises Terminated; the handlers before are restored after it.
+
+    Only the first: a dropped ssh session sends SIGHUP more than once, and systemd SIGTERM then SIGHUP, and a
+    second raise would cut short the stopping and the writing the first began. A signal ignored when the block
+    began (nohup) stays ignored, one with a handler from C is left alone, and outside the main thread, where
+    Python runs no handlers, nothing is changed.
+    """
+    raised = False
 
     def handler(signum: int, _frame: object) -> None:
-        raise Terminated(signum)
+        nonlocal raised
+        if not raised:
+            raised = True
+            raise Terminated(signum)
 
-    previous = {s: signal.signal(s, handler) for s in SIGNALS}
+    ours = [s for s in SIGNALS if signal.getsignal(s) not in (signal.SIG_IGN, None)]
+    if threading.current_thread() is not threading.main_thread():
+        ours = []
+    previous = {s: signal.signal(s, handler) for s in ours}
     try:
         yield
     finally:

@@ -314,6 +314,7 @@ def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
     def deaf_at_first(devices: list[Device]) -> None:
         fw = devices[0].firmware
         fw._next_version = math.inf  # no periodic FW_VERSION: only an answer can end the handshake
+        fw._boot_pending = False  # nor the one at boot
         for name in lost:
             real = getattr(fw, f"_on_{name.lower()}")
 

@@ -123,28 +123,34 @@ def test_drive_ends_with_the_fault_when_the_node_falls_silent(capsys: pytest.Cap
 
 
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
-def test_drive_stopped_by_kill_or_a_dropped_session_disarms_the_robot(signame, capsys) -> None:
+def test_drive_stopped_by_kill_or_a_dropped_session_disarms_the_robot(signame, capsys, monkeypatch) -> None:
     """Python's default for these signals ended the process at once: the robot drove on until its watchdog."""
     import os
     import signal
 
+    from firmware_bridge import cli
+
     sig = getattr(signal, signame)
+    before = signal.getsignal(sig)
+    real_once, commands = cli._drive_once, []
+
+    def once(robot, target) -> None:
+        commands.append(target)
+        if len(commands) == 15:  # 0.3 s into the pattern, from the main thread, where the handler runs
+            os.kill(os.getpid(), sig)
+            os.kill(os.getpid(), sig)  # a dropped session sends more than one: the stop must still finish
+        real_once(robot, target)
+
+    monkeypatch.setattr(cli, "_drive_once", once)
     with emulated_bus((1,), tag="term-drive") as (url, emu):
         fw = emu.devices[0].firmware
-
-        def kill_once_driving() -> None:
-            until(lambda: fw.state == choice("STATUS", "State", "ARMED"), 5.0)
-            time.sleep(0.3)
-            os.kill(os.getpid(), sig)
-
-        threading.Thread(target=kill_once_driving).start()
         code = main(["drive", "-t", url, "-n", "1", "--pattern", "wheels", "--speed", "0.2"])
         time.sleep(0.05)
         state, faults = fw.state, int(fw.faults)
-    assert code == 128 + sig, capsys.readouterr().err
-    assert f"fwbridge drive: {signame}" in capsys.readouterr().err
+    assert code == 128 + sig and f"fwbridge drive: {signame}" in capsys.readouterr().err
+    assert len(commands) == 15, "the pattern ended at the signal"
     assert state == choice("STATUS", "State", "IDLE") and faults == 0, "stopped and disarmed, not timed out"
-    assert signal.getsignal(sig) is signal.SIG_DFL or signame == "SIGHUP", "the handler before is back"
+    assert signal.getsignal(sig) is before, "the handler before is back"
 
 
 def test_drive_square_visits_the_corners_in_order_and_closes() -> None:

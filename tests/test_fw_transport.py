@@ -210,3 +210,27 @@ def test_a_uart_wired_for_flashing_opens_with_its_board_running() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_error_frames_of_an_interface_with_its_own_codes_are_only_counted() -> None:
+    """PCAN puts its own codes in an error frame's id (1 = a bit error): read as SocketCAN's, that was a TX timeout."""
+
+    class Pcan(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="PCAN_USBBUS1")
+            self.queue = [
+                can.Message(is_error_frame=True, arbitration_id=0x001),
+                can.Message(arbitration_id=0x041, is_extended_id=False),
+            ]
+
+        def send(self, msg, timeout=None) -> None:
+            pass
+
+        def _recv_internal(self, timeout):
+            return (self.queue.pop(0) if self.queue else None), False
+
+    t = CanTransport(parse_url("can:pcan:PCAN_USBBUS1"), bus=Pcan())
+    try:
+        assert t.recv(0.1).arbitration_id == 0x041 and t.bad_frames() == 1
+    finally:
+        t.close()

@@ -397,12 +397,19 @@ def test_sigterm_stops_a_run_as_ctrl_c_does_and_exits_143(tmp_path, capsys, monk
     from csmc.kinematic_backend import KinematicBackend
 
     real_step, steps = KinematicBackend.step, []
+    real_close = KinematicBackend.close
 
     def step(self, dt):
         steps.append(dt)
         if len(steps) == 25:
             os.kill(os.getpid(), signal.SIGTERM)  # the handler raises in this thread, at the next bytecode
         real_step(self, dt)
+
+    def close(self):
+        os.kill(os.getpid(), signal.SIGHUP)  # systemd sends SIGHUP after SIGTERM: the stopping must go on
+        real_close(self)
+
+    monkeypatch.setattr(KinematicBackend, "close", close)
 
     monkeypatch.setattr(KinematicBackend, "step", step)
     code = main(["run", "open-field", "--backend", "kinematic", "--quiet", "--out", str(tmp_path / "run")])

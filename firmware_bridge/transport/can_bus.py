@@ -16,11 +16,14 @@ SEND_RETRY_S = 0.001
 """Wait between tries while the interface's transmit queue is full (ENOBUFS; SocketCAN queues 10 by default)."""
 
 LINK_LOST_ERRORS = {0x001: "TX timeout", 0x020: "no ACK (no other node on the bus?)", 0x040: "bus-off"}
-"""SocketCAN's error classes (linux/can/error.h, in an error frame's id; gs_usb reports the same) that mean the
-link is gone. The others (error warning and passive, protocol violations, lost arbitration, a restarted
-controller, an RX overflow) CAN's own retransmission handles: they are counted, and a node whose STATUS stops
-anyway goes stale after 100 ms. Error frames of interfaces that carry no class bits are counted the same way;
-their bus-off is BusState.ERROR."""
+"""SocketCAN's error classes (linux/can/error.h, in an error frame's id) that mean the link is gone. The others
+(error warning and passive, protocol violations, lost arbitration, a restarted controller, an RX overflow)
+CAN's own retransmission handles: they are counted, and a node whose STATUS stops anyway goes stale after
+100 ms."""
+ERROR_CLASS_INTERFACES = {"socketcan", "gs_usb", "virtual"}
+"""Interfaces whose error frames carry those classes in their id (python-can 4.6.1). PCAN's carries its own codes
+(1 = a bit error), so other interfaces' error frames are only counted: their lost links go stale, or their
+drivers raise."""
 _NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "canalystii", "nican"}
 
 
@@ -47,10 +50,13 @@ class CanTransport(Transport):
         deadline = time.monotonic() + SEND_TIMEOUT_S
         while True:
             try:
-                self.bus.send(msg, timeout=SEND_TIMEOUT_S)
+                self.bus.send(msg, timeout=max(0.0, deadline - time.monotonic()))
                 return
             except (can.CanError, OSError) as exc:
-                full = getattr(exc, "error_code", None) == errno.ENOBUFS or getattr(exc, "errno", None) == errno.ENOBUFS
+                full = self.url.interface in ("socketcan", "virtual") and errno.ENOBUFS in (
+                    getattr(exc, "error_code", None),
+                    getattr(exc, "errno", None),
+                )  # another driver's error_code is its own numbering
                 if not full or time.monotonic() >= deadline:
                     raise TransportError(f"{self.url.text}: send failed: {exc}") from exc
             time.sleep(SEND_RETRY_S)
@@ -72,7 +78,7 @@ class CanTransport(Transport):
             if msg.is_error_frame:
                 self._error_frames += 1
                 lost = [what for bit, what in LINK_LOST_ERRORS.items() if msg.arbitration_id & bit]
-                if lost:
+                if lost and self.url.interface in ERROR_CLASS_INTERFACES:
                     raise TransportError(f"{self.url.text}: CAN error frame: {', '.join(lost)}")
                 continue
             if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
