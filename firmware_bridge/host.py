@@ -151,16 +151,20 @@ class HostLink:
                 v.changed.wait(left)
         return True
 
-    def _ask(self, node: int, name: str, answered: Callable[[NodeView], bool], timeout: float, **signals) -> bool:
-        """Send a request and wait for its answer, asking again every REQUEST_RETRY_S within `timeout`.
+    def _ask(
+        self, node: int, name: str, answered: Callable[[NodeView], bool], timeout: float, again: bool, **signals
+    ) -> bool:
+        """Send a request and wait for its answer; `again` asks again every REQUEST_RETRY_S within `timeout`.
 
-        The requests are idempotent, and one lost on the line (the first bytes after a UART opens, a CAN frame
-        lost to a bus error) would otherwise cost the whole timeout, or the handshake.
+        A query lost on the line (the first bytes after a UART opens, a CAN frame lost to a bus error) would
+        otherwise cost the whole timeout, or the handshake. A PARAM write is sent once: PARAM_RESP does not say
+        which request it answers, so a late second answer to a repeated write A could pass for a later write B's.
         """
         deadline = time.monotonic() + timeout
         while True:
             self.send(name, node, **signals)
-            if self.wait_for(node, answered, max(0.0, min(REQUEST_RETRY_S, deadline - time.monotonic()))):
+            every = REQUEST_RETRY_S if again else timeout
+            if self.wait_for(node, answered, max(0.0, min(every, deadline - time.monotonic()))):
                 return True
             if time.monotonic() >= deadline:
                 return False
@@ -170,7 +174,7 @@ class HostLink:
         v = self.view(node)
         with v.changed:
             v.version = None
-        if not self._ask(node, "FW_VERSION_REQ", lambda n: n.version is not None, timeout):
+        if not self._ask(node, "FW_VERSION_REQ", lambda n: n.version is not None, timeout, True):
             raise HandshakeError(
                 f"{self.url} node {node}: no FW_VERSION within {timeout:.1f} s; check the transport, the node"
                 " number and power (or flash firmware with `fwbridge flash`)"
@@ -192,7 +196,7 @@ class HostLink:
             v.params.pop(spec.id, None)
         op = choice("PARAM_REQ", "Op", "READ" if value is None else "WRITE")
         signals = {"Op": op, "ParamId": spec.id, "Value": 0.0 if value is None else float(value)}
-        if not self._ask(node, "PARAM_REQ", lambda n: spec.id in n.params, timeout, **signals):
+        if not self._ask(node, "PARAM_REQ", lambda n: spec.id in n.params, timeout, value is None, **signals):
             raise TimeoutError(
                 f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s; expected one answer per"
                 " PARAM_REQ. Check the node number and that the firmware runs (`fwbridge monitor`)"

@@ -333,11 +333,16 @@ def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
             version = link.handshake(1, timeout=1.0)
             cap = link.read_param(1, "MAX_WHEEL_SPEED", timeout=0.5)
             asked = [d.name for d in spy.drain() if d.name in lost]
+            lost["PARAM_REQ"] = 1
+            with pytest.raises(TimeoutError, match="no PARAM_RESP for WATCHDOG_MS"):
+                link.write_param(1, "WATCHDOG_MS", 300.0, timeout=0.5)
+            writes = [d for d in spy.drain() if d.name == "PARAM_REQ"]
         finally:
             link.close()
             spy.close()
     assert version["ProtoMajor"] == PROTO_MAJOR and cap > 0
     assert asked == ["FW_VERSION_REQ", "FW_VERSION_REQ", "PARAM_REQ", "PARAM_REQ"], asked
+    assert len(writes) == 1, "a write is sent once: a late answer to a second could pass for a later write's"
 
 
 def test_handshake_times_out_on_a_silent_node() -> None:
