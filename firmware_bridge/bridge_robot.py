@@ -72,7 +72,7 @@ class BridgeRobot:
     def prepare(self, timeout: float = 2.0) -> None:
         """Everything connect() checks before arming, so several robots can be armed together after it."""
         self.version = self.link.handshake(self.node, timeout)
-        firmware_cap = self.link.read_param(self.node, "MAX_WHEEL_SPEED")
+        firmware_cap = self.link.read_param(self.node, "MAX_WHEEL_SPEED", timeout)
         if self.max_wheel_speed is None:
             self.max_wheel_speed = firmware_cap
         elif np.float32(self.max_wheel_speed) > np.float32(firmware_cap):  # PARAM_RESP carries a float32

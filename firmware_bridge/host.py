@@ -90,11 +90,12 @@ class HostLink:
         url: str,
         opener: Callable[[str], Transport] = open_transport,
         heartbeat: bool = True,
-        stale_after: float = STALE_AFTER_S,
+        stale_after: float | None = None,
     ) -> None:
+        """stale_after (s) None takes STALE_AFTER_S."""
         self.url = url
         self._opener = opener
-        self.stale_after = stale_after
+        self.stale_after = STALE_AFTER_S if stale_after is None else stale_after
         self.nodes: dict[int, NodeView] = {}
         self.fault: str | None = None
         self.last_fault: str | None = None  # the latest link fault, kept after the link is back

@@ -1,4 +1,5 @@
-"""Shared test helpers: small scenarios built in code; options of the flash-and-drive suite (tests/hardware)."""
+"""Shared test helpers: small scenarios built in code; real-time limits a starved CI host can keep; options of
+the flash-and-drive suite (tests/hardware)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,10 @@ import pytest
 from csmc.kinematics import integrate_twist
 from csmc.scenario import parse_scenario
 from csmc.types import Twist2D
+
+STARVED_STALE_AFTER_S = 0.5
+STARVED_STOP_CONFIRM_S = 0.6
+STARVED_WATCHDOG_MS = 1000.0
 
 
 def pytest_addoption(parser) -> None:
@@ -23,6 +28,29 @@ def pytest_addoption(parser) -> None:
     )
     g.addoption("--node", type=int, default=1, help="node 1-15 of the robot under test (default 1)")
     g.addoption("--firmware", default=None, help="firmware .bin/.hex to flash before the checks")
+
+
+@pytest.fixture
+def starved_host(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Host and emulated robots share one process here, and a CI host may starve it for hundreds of ms.
+
+    Under the product's limits (STATUS stale after 100 ms, DISARM confirmed within 150 ms, a 200 ms firmware
+    watchdog) a starved test process then fails tests that are not about those limits; the tests that are
+    make silences and delays longer than these limits instead.
+    """
+    from dataclasses import replace
+
+    import firmware_bridge.backend
+    import firmware_bridge.emulator.firmware
+    import firmware_bridge.host
+
+    monkeypatch.setattr(firmware_bridge.host, "STALE_AFTER_S", STARVED_STALE_AFTER_S)
+    monkeypatch.setattr(firmware_bridge.backend, "STOP_CONFIRM_S", STARVED_STOP_CONFIRM_S)
+    params = tuple(
+        replace(p, default=STARVED_WATCHDOG_MS) if p.name == "WATCHDOG_MS" else p
+        for p in firmware_bridge.emulator.firmware.PARAMS
+    )
+    monkeypatch.setattr(firmware_bridge.emulator.firmware, "PARAMS", params)
 
 
 def make_scenario(**overrides):

@@ -24,6 +24,13 @@ def until(condition: Callable[[], bool], within: float = 1.0) -> bool:
     return condition()
 
 
+def emulated_watchdog_s() -> float:
+    """The watchdog an emulated node boots with (the starved_host fixture lengthens it), in seconds."""
+    from firmware_bridge.emulator import firmware
+
+    return next(p.default for p in firmware.PARAMS if p.name == "WATCHDOG_MS") / 1000.0
+
+
 def bus_name(tag: str) -> str:
     return f"fwtest-{tag}-{next(_ids)}-{time.monotonic_ns()}"
 

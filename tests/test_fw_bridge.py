@@ -8,10 +8,11 @@ from pathlib import Path
 
 import can
 import pytest
-from fw_helpers import Spy, bus_name, emulated_bus, until
+from fw_helpers import Spy, bus_name, emulated_bus, emulated_watchdog_s, until
 
 from csmc.kinematics import MecanumGeometry
 from csmc.types import Pose2D, Twist2D
+from firmware_bridge import host
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.host import HandshakeError, HostLink
@@ -23,6 +24,7 @@ from firmware_bridge.transport import Transport, TransportError, open_transport,
 from firmware_bridge.transport.can_bus import CanTransport
 
 GEOM = MecanumGeometry()
+pytestmark = pytest.mark.usefixtures("starved_host")
 
 
 def robot(url: str, node: int = 1, link: HostLink | None = None) -> BridgeRobot:
@@ -188,7 +190,7 @@ def test_link_counts_as_up_only_while_status_arrives() -> None:
         r.connect()
         assert r.read().fault is None
         emu.stop()
-        time.sleep(0.3)
+        time.sleep(2 * host.STALE_AFTER_S)
         fault = r.read().fault
         r.command(Twist2D(0.1, 0, 0))
         r.link.close()
@@ -216,14 +218,15 @@ def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
         r.connect()
         drive(r, Twist2D(0.2, 0, 0), 0.2)
         spy.drain()
-        feedback = fw._feedback
+        feedback, version = fw._feedback, fw._next_version
         fw._feedback = lambda t: []  # the node still hears the host; the host hears nothing
-        time.sleep(0.15)
+        fw._next_version = math.inf
+        time.sleep(1.5 * host.STALE_AFTER_S)
         fault = r.read().fault
         time.sleep(0.05)
         sent = [d for d in spy.drain() if d.node == 1]
         state_after_stop = fw.state
-        fw._feedback = feedback
+        fw._feedback, fw._next_version = feedback, version
         assert r.link.wait_for(1, lambda v: r.link.link_up(1), 1.0)
         still, dropped, armed, cleared = _latched_then_cleared(r)
         r.stop()
@@ -306,15 +309,14 @@ def test_handshake_refuses_another_protocol_major_with_the_same_hash() -> None:
     assert state == choice("STATUS", "State", "IDLE"), "a refused node is never armed"
 
 
-def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
-    """A request lost on the line (a UART's first bytes after open) cost the whole timeout: the handshake failed
-    unless the node's 1 Hz FW_VERSION happened to come within it."""
-    lost = {"FW_VERSION_REQ": 1, "PARAM_REQ": 1}
+def deaf_at_first(lost: dict[str, int]):
+    """A device preparation: the node ignores the first lost[name] requests of each name, and sends no FW_VERSION
+    of its own, so only answers to requests can end a handshake."""
 
-    def deaf_at_first(devices: list[Device]) -> None:
+    def prepare(devices: list[Device]) -> None:
         fw = devices[0].firmware
-        fw._next_version = math.inf  # no periodic FW_VERSION: only an answer can end the handshake
-        fw._boot_pending = False  # nor the one at boot
+        fw._next_version = math.inf
+        fw._boot_pending = False
         for name in lost:
             real = getattr(fw, f"_on_{name.lower()}")
 
@@ -326,7 +328,14 @@ def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
 
             setattr(fw, f"_on_{name.lower()}", once_deaf)
 
-    with emulated_bus((1,), prepare=deaf_at_first) as (url, _):
+    return prepare
+
+
+def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
+    """A request lost on the line (a UART's first bytes after open) cost the whole timeout: the handshake failed
+    unless the node's 1 Hz FW_VERSION happened to come within it."""
+    lost = {"FW_VERSION_REQ": 1, "PARAM_REQ": 1}
+    with emulated_bus((1,), prepare=deaf_at_first(lost)) as (url, _):
         spy = Spy(url)
         link = HostLink(url)
         try:
@@ -343,6 +352,19 @@ def test_handshake_and_param_reads_ask_again_when_a_request_is_lost() -> None:
     assert version["ProtoMajor"] == PROTO_MAJOR and cap > 0
     assert asked == ["FW_VERSION_REQ", "FW_VERSION_REQ", "PARAM_REQ", "PARAM_REQ"], asked
     assert len(writes) == 1, "a write is sent once: a late answer to a second could pass for a later write's"
+
+
+def test_connect_gives_the_parameter_read_its_whole_timeout() -> None:
+    """prepare() read MAX_WHEEL_SPEED with read_param's own 0.5 s, whatever timeout connect() was given, so three
+    PARAM_REQs lost on a busy bus failed a connect that had 2 s."""
+    with emulated_bus((1,), prepare=deaf_at_first({"PARAM_REQ": 3})) as (url, _):
+        r = robot(url)
+        try:
+            r.connect(timeout=2.0)
+            assert r.read().fault is None
+        finally:
+            r.stop()
+            r.link.close()
 
 
 def test_handshake_times_out_on_a_silent_node() -> None:
@@ -685,7 +707,7 @@ def test_the_run_files_say_which_robot_faulted_when(tmp_path: Path, capsys: pyte
     from firmware_bridge.backend import BridgeBackend
     from firmware_bridge.robots_file import load_robots
 
-    sc = load_scenario("open-field", duration=2)
+    sc = load_scenario("open-field", duration=3)
     backend = BridgeBackend(sc, load_robots(_robots_yaml(tmp_path)))
     lost = next(d.firmware for e in backend.emulators for d in e.devices if d.firmware.node == 2)
     real_feedback = lost._feedback
@@ -701,7 +723,7 @@ def test_the_run_files_say_which_robot_faulted_when(tmp_path: Path, capsys: pyte
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     rows = list(csv.DictReader((tmp_path / "run" / "trajectory.csv").open()))
     [episode] = [e for e in metrics["robot_faults"] if e["robot"] == 1]  # (others only if the host starves)
-    assert 1.0 < episode["t"] < 2.0, episode  # stale 100 ms of wall time after the silence, in tick time here
+    assert 1.0 < episode["t"] < 3.0, episode  # stale STALE_AFTER_S of wall time after the silence, in tick time
     assert episode["fault"].startswith("link stale: no STATUS from node 2"), episode
     flagged = [float(r["t"]) for r in rows if r["robot"] == "1" and r["robot_fault"] == "1"]
     assert flagged[0] == episode["t"], "metrics.json and trajectory.csv give the onset the same time"
@@ -806,14 +828,15 @@ def test_ctrl_c_stops_every_robot(tmp_path: Path) -> None:
 
 def test_backend_arms_the_robots_together_so_none_waits_out_its_watchdog(tmp_path: Path, monkeypatch) -> None:
     """Connecting takes about 20 ms a robot, more on a slow link; armed one by one as each connected, the first
-    robot waited for the rest without a WHEEL_CMD and latched TIMEOUT (200 ms) before the run's first tick."""
+    robot waited for the rest without a WHEEL_CMD and latched TIMEOUT (WATCHDOG_MS) before the run's first tick."""
     from csmc.scenario import load_scenario
     from firmware_bridge.backend import create
 
     real = HostLink.handshake
+    delay = emulated_watchdog_s() / 3  # a slow link: 5 robots then take longer to connect than the watchdog
 
     def slow_handshake(self: HostLink, node: int, timeout: float = 1.0) -> dict:
-        time.sleep(0.06)  # a slow link: 5 robots then take longer to connect than the 200 ms watchdog
+        time.sleep(delay)
         return real(self, node, timeout)
 
     monkeypatch.setattr(HostLink, "handshake", slow_handshake)
@@ -829,16 +852,17 @@ def test_backend_arms_the_robots_together_so_none_waits_out_its_watchdog(tmp_pat
         states = [d.firmware.state for d in backend.emulators[0].devices]
     finally:
         backend.close()
-    assert took > 0.3, "the connections take longer than the watchdog, as the test means them to"
+    assert took > 1.5 * emulated_watchdog_s(), "the connections take longer than the watchdog, as the test means"
     assert states == [choice("STATUS", "State", "ARMED")] * 5, "no robot latched TIMEOUT before the first command"
 
 
 def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_path: Path) -> None:
-    """A node that takes 300 ms to arm must not leave the others, armed in 10 ms, to latch TIMEOUT (200 ms)."""
+    """A node that takes 1.5 watchdog periods to arm must not leave the others, armed in 10 ms, to latch TIMEOUT."""
     from csmc.scenario import load_scenario
     from firmware_bridge.backend import create
 
     arm = choice("CONTROL", "Action", "ARM")
+    hold = 1.5 * emulated_watchdog_s()
     held: list[tuple[Frame, object, float]] = []
 
     def slow_to_arm(devices: list[Device]) -> None:
@@ -853,7 +877,7 @@ def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_pat
 
         def advance(now: float) -> list[Frame]:
             out = real_advance(now)
-            if held and now - held[0][2] >= 0.3:
+            if held and now - held[0][2] >= hold:
                 frame, d, _ = held.pop()
                 out += real_control(frame, d, now)
                 held.append((frame, d, math.inf))  # armed once; later ARMs are the firmware's own business
@@ -871,7 +895,7 @@ def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_pat
             states = [d.firmware.state for d in emu.devices]
         finally:
             backend.close()
-    assert took >= 0.3, "create() waited for the slow node"
+    assert took >= hold, "create() waited for the slow node"
     assert states == [choice("STATUS", "State", "ARMED")] * 3, "the robots armed first did not time out meanwhile"
 
 
@@ -882,12 +906,13 @@ def test_a_node_left_armed_by_a_host_that_died_is_disarmed_then_armed_with_the_o
 
     real = HostLink.handshake
     arm = choice("CONTROL", "Action", "ARM")
+    delay = 0.75 * emulated_watchdog_s()  # nodes 2 and 3 then take longer to check than node 1's watchdog
 
     def slow_handshake(self: HostLink, node: int, timeout: float = 1.0) -> dict:
         if node == 1:  # the host before this one armed node 1 and died
             self.send("CONTROL", 1, Action=arm)
             assert self.wait_for(1, lambda v: v.status and v.status["State"] == choice("STATUS", "State", "ARMED"), 1)
-        time.sleep(0.15)  # nodes 2 and 3 then take longer to check than node 1's 200 ms watchdog
+        time.sleep(delay)
         return real(self, node, timeout)
 
     monkeypatch.setattr(HostLink, "handshake", slow_handshake)

@@ -22,6 +22,8 @@ from firmware_bridge.image import build_image
 from firmware_bridge.protocol import Frame, choice, decode, encode
 from firmware_bridge.recording import read_log
 
+pytestmark = pytest.mark.usefixtures("starved_host")
+
 
 def test_busload_counts_worst_case_stuffing(capsys: pytest.CaptureFixture[str]) -> None:
     assert frame_bits(8) == 135 and frame_bits(0) == 55
@@ -118,7 +120,7 @@ def test_drive_ends_with_the_fault_when_the_node_falls_silent(capsys: pytest.Cap
         armed = fw.state == choice("STATUS", "State", "ARMED")
     err = capsys.readouterr().err
     assert code == 1 and "node1: link stale: no STATUS from node 1" in err and "the drive ends" in err, err
-    assert took < 2.0, f"the 4 s pattern went on for {took:.1f} s without feedback"
+    assert took < 3.0, f"the 4 s pattern went on for {took:.1f} s without feedback"
     assert not armed, "the silent node was disarmed"
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_bridge.emulator.firmware import Fault, Firmware, State
 from firmware_bridge.protocol import choice, decode, encode
@@ -258,3 +260,52 @@ def test_emulator_clock_does_not_count_a_frozen_process() -> None:
         assert t2 - t1 <= MAX_STALL_S + 1e-3 and link.lost >= (r2 - r1) - MAX_STALL_S - 1e-3
     finally:
         link.stop()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    speeds=st.lists(st.floats(-400.0, 400.0), min_size=4, max_size=4),
+    angle=st.floats(-1e6, 1e6),
+    uptime=st.floats(0.0, 1e7),
+    seq=st.integers(0, 255),
+)
+def test_feedback_values_are_in_range_so_the_unchecked_encoding_changes_nothing(speeds, angle, uptime, seq) -> None:
+    """The feedback skips cantools' range checks for speed; that is safe only if every value is saturated first."""
+    import firmware_bridge.emulator.firmware as firmware
+
+    fw = Firmware(1, 0.0)
+    fw.last_seq = seq
+    for w, s in zip(fw.plant.wheels, speeds, strict=True):
+        w.speed, w.angle = s, angle
+    fw.plant._twist = (speeds[0], speeds[1], speeds[2] / 10)
+    fw.plant._accel = (speeds[2] * 10, speeds[3] * 10)
+    checked = []
+
+    def both(name, node, *, strict=True, **signals):
+        checked.append(encode(name, node, **signals))  # a ProtocolError here: a value out of its DBC range
+        return encode(name, node, strict=strict, **signals)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(firmware, "encode", both)
+        frames = fw._feedback(uptime)
+    assert [decode(f).name for f in frames] == ["STATUS", "WHEEL_TICKS", "WHEEL_VEL", "IMU"]
+    assert frames == checked
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    pose=st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-math.pi, math.pi)),
+    steps=st.integers(1, 50),
+    nudge=st.sampled_from([0.0, 1e-300, -1e-12]),
+)
+def test_a_plant_at_rest_skips_its_step_exactly_as_the_full_step_would_leave_it(pose, steps, nudge) -> None:
+    """Idle emulated robots skip their physics; the skip must be the full step's own result, and only at rest."""
+    from firmware_bridge.emulator.motor import Plant
+
+    fast, full = Plant(pose=pose), Plant(pose=pose)
+    fast.wheels[1].speed = full.wheels[1].speed = nudge
+    full._at_rest = lambda: False
+    for _ in range(steps):
+        fast.step((0.0,) * 4, 0.002, (0.5, 2.0, 0.0))
+        full.step((0.0,) * 4, 0.002, (0.5, 2.0, 0.0))
+    assert (fast.pose, fast.twist, fast._accel, fast.wheels) == (full.pose, full.twist, full._accel, full.wheels)

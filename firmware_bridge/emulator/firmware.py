@@ -246,10 +246,12 @@ class Firmware:
     # ---- outputs ------------------------------------------------------------------------------
 
     def _feedback(self, t: float) -> list[Frame]:
+        """STATUS, WHEEL_TICKS, WHEEL_VEL and IMU, each value saturated or wrapped into its DBC range first."""
         n, wheels = self.node, self.plant.wheels
         status = encode(
             "STATUS",
             n,
+            strict=False,
             State=int(self.state),
             HostSeen=int(t - self._last_heartbeat <= HOST_SEEN_S),
             Faults=int(self.faults),
@@ -258,15 +260,19 @@ class Firmware:
         )
         self.faults &= ~Fault.CLAMPED
         ticks = encode(
-            "WHEEL_TICKS", n, **{f"Ticks{w}": wrap_i16(x.ticks) for w, x in zip(WHEELS, wheels, strict=True)}
+            "WHEEL_TICKS",
+            n,
+            strict=False,
+            **{f"Ticks{w}": wrap_i16(x.ticks) for w, x in zip(WHEELS, wheels, strict=True)},
         )
         vel = encode(
             "WHEEL_VEL",
             n,
+            strict=False,
             **{f"Vel{w}": max(-327.68, min(327.67, x.speed)) for w, x in zip(WHEELS, wheels, strict=True)},
         )
         gz, ax, ay, az = (max(-32.768, min(32.767, v)) for v in self.plant.imu())
-        imu = encode("IMU", n, GyroZ=gz, AccelX=ax, AccelY=ay, AccelZ=az)
+        imu = encode("IMU", n, strict=False, GyroZ=gz, AccelX=ax, AccelY=ay, AccelZ=az)
         return [status, ticks, vel, imu]
 
     def _version(self) -> Frame:

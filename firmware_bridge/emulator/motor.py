@@ -65,13 +65,19 @@ class Plant:
         self._accel = (0.0, 0.0)
 
     def step(self, setpoints: tuple[float, float, float, float], dt: float, gains: tuple[float, float, float]) -> None:
-        """Advance wheels, body twist and ground-truth pose by dt."""
+        """Advance wheels, body twist and ground-truth pose by dt; a plant at rest under zero setpoints stays so."""
+        if not any(setpoints) and self._at_rest():
+            return  # exactly what the loop below would compute, at none of the cost of an idle robot
         for w, sp in zip(self.wheels, setpoints, strict=True):
             w.step(sp, dt, *gains)
         tw = self.geometry.forward(tuple(w.speed for w in self.wheels)).as_tuple()
         self._accel = ((tw[0] - self._twist[0]) / dt, (tw[1] - self._twist[1]) / dt)
         self.pose = integrate_twist(*self.pose, *tw, dt)
         self._twist = tw
+
+    def _at_rest(self) -> bool:
+        still = all(w.speed == 0.0 and w.integral == 0.0 and w.last_error == 0.0 for w in self.wheels)
+        return still and self._twist == (0.0, 0.0, 0.0) and self._accel == (0.0, 0.0)
 
     @property
     def twist(self) -> tuple[float, float, float]:

@@ -95,11 +95,14 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
     return arbitration_id >> NODE_BITS, arbitration_id & NODE_MASK
 
 
-def encode(name: str, node: int, **signals: Any) -> Frame:
-    """Encode one message for a node; values outside the DBC ranges are a ProtocolError naming the signal."""
+def encode(name: str, node: int, *, strict: bool = True, **signals: Any) -> Frame:
+    """Encode one message for a node; values outside the DBC ranges are a ProtocolError naming the signal.
+
+    strict=False skips the range checks (half the cost) for a sender whose values are in range by construction.
+    """
     msg = message(name)
     try:
-        data = msg.encode(signals, scaling=True, strict=True) if msg.signals else b""
+        data = msg.encode(signals, scaling=True, strict=strict) if msg.signals else b""
     except (cantools.database.EncodeError, KeyError, TypeError, ValueError, OverflowError) as exc:
         raise ProtocolError(f"{name}: cannot encode {signals}: {exc}") from None
     return Frame(frame_id(name, node), bytes(data))
