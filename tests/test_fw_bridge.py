@@ -544,17 +544,19 @@ def test_setpoints_are_never_retried_and_stop_goes_out_on_exit() -> None:
 
 
 class FlakyBus(can.BusABC):
-    """A virtual bus that reports BusState.ERROR or raises CanOperationError when told to."""
+    """A virtual bus that reports BusState.ERROR or raises CanOperationError from the time it is told to."""
 
     def __init__(self, channel: str, mode: str) -> None:
         self._inner = can.Bus(interface="virtual", channel=channel)
         self.mode = mode
-        self.fail_in = 0.15
-        self._t0 = time.monotonic()
+        self._fail_at = math.inf
         super().__init__(channel)
 
+    def fail_after(self, seconds: float) -> None:
+        self._fail_at = time.monotonic() + seconds
+
     def _failing(self) -> bool:
-        return self.mode != "" and time.monotonic() - self._t0 > self.fail_in
+        return self.mode != "" and time.monotonic() > self._fail_at
 
     @property
     def state(self) -> can.BusState:
@@ -588,6 +590,7 @@ def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
         link = HostLink(url, opener=opener)
         r = robot(url, link=link)
         r.connect()
+        opened[0].fail_after(0.15)  # while driving, however long a starved host took to connect
         drive(r, Twist2D(0.2, 0, 0), 0.5)
         until(lambda: link.reconnects > 0, within=2.0)
         time.sleep(0.3)
@@ -996,7 +999,7 @@ def test_uart_link_loss_is_reported_and_nothing_is_sent() -> None:
         r.connect()
         drive(r, Twist2D(0.1, 0, 0), 0.2)
         emu.stop()  # the adapter is unplugged: the pty goes away
-        time.sleep(0.5)
+        until(lambda: r.link.fault is not None, within=5.0)
         fault = r.read().fault
         sent = r.commands_sent
         r.command(Twist2D(0.1, 0, 0))

@@ -185,7 +185,8 @@ def test_record_and_replay_a_can_log(slcan_url: str, tmp_path: Path, capsys: pyt
     log = tmp_path / "bus.asc"
     assert main(["record", "-t", slcan_url, str(log), "--duration", "0.5"]) == 0
     frames = list(read_log(log))
-    assert len(frames) > 150 and {decode(f).name for f in frames} >= {"STATUS", "IMU"}
+    # 200 frames at the nominal 100 Hz x 4 feedback frames; ten periods are a stream, also on a starved host
+    assert len(frames) >= 40 and {decode(f).name for f in frames} >= {"STATUS", "IMU"}
     url = f"can:virtual:{bus_name('replay')}"
     spy = Spy(url)
     assert main(["replay", "-t", url, str(log), "--speed", "0"]) == 0

@@ -20,6 +20,8 @@ from firmware_bridge.image import build_image, load_image, read_descriptor
 from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, frame_id, label
 from firmware_bridge.protocol.params import BOOTLOADER_MAGIC, COUNTS_PER_TURN
 
+pytestmark = pytest.mark.xdist_group("robot")  # one test process drives the robot, in this file's order
+
 CLOSURE_M = 0.05
 CLOSURE_RAD = math.radians(3.0)
 STOP_WITHIN_S = 0.25
