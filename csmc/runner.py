@@ -247,8 +247,8 @@ def run(
                 result_metrics,
                 backend_name,
                 faults,
-                _stopped_by(interrupted, failed, reason),
                 robot_faults,
+                _stopped_by(interrupted, failed, reason),
             )
     except Exception as exc:
         if failed is None:
@@ -333,8 +333,8 @@ def write_run(
     m: metrics_mod.Metrics,
     backend: str,
     faults: int,
+    robot_faults: list[dict[str, Any]],
     stopped_by: str | None = None,
-    robot_faults: list[dict[str, Any]] | None = None,
 ) -> None:
     """trajectory.csv (one row per robot per tick), scenario.json and last metrics.json, as DESIGN.md
     specifies; each renamed into place whole, so a directory with metrics.json holds a finished set.
@@ -372,7 +372,7 @@ def write_run(
         "seed": scenario.seed,
         "duration": log.t[-1] if log.t else 0.0,
         "controller_faults": faults,
-        "robot_faults": log.fault_episodes() if robot_faults is None else robot_faults,
+        "robot_faults": robot_faults,
         "interrupted": stopped_by is not None,
         "stopped_by": stopped_by,
     }

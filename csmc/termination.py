@@ -39,9 +39,8 @@ def interrupt_on_termination() -> Iterator[None]:
             raised = True
             raise Terminated(signum)
 
-    ours = [s for s in SIGNALS if signal.getsignal(s) not in (signal.SIG_IGN, None)]
-    if threading.current_thread() is not threading.main_thread():
-        ours = []
+    main = threading.current_thread() is threading.main_thread()
+    ours = [s for s in SIGNALS if main and signal.getsignal(s) not in (signal.SIG_IGN, None)]
     previous = {s: signal.signal(s, handler) for s in ours}
     try:
         yield

@@ -109,7 +109,7 @@ class BridgeRobot:
 
     def confirm_armed(self, timeout: float = 2.0) -> None:
         """Wait for a STATUS saying ARMED; a node that does not arm is an error naming its state."""
-        if not self.link.wait_for(self.node, lambda v: v.status and v.status["State"] == STATE_ARMED, timeout):
+        if not self.link.wait_for(self.node, lambda _: self.reports_armed(), timeout):
             state = label("STATUS", "State", self._view.status["State"])
             raise RuntimeError(f"{self.name}: node {self.node} did not arm (state {state}); see `fwbridge monitor`")
         self._acknowledge()

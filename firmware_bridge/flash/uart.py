@@ -22,7 +22,7 @@ from firmware_bridge.flash import (
 )
 from firmware_bridge.protocol import Frame, ProtocolError, decode
 from firmware_bridge.transport import Transport, open_transport
-from firmware_bridge.transport.uart import check_lines
+from firmware_bridge.transport.uart import check_lines, drive_line
 
 log = logging.getLogger(__name__)
 HEAR_S = 0.2
@@ -60,14 +60,11 @@ class ModemLinePort(BootloaderPort):
         super().__init__(port)
         self.reset_line, self.boot0_line = reset, boot0
 
-    def _set(self, line: str, level: bool) -> None:
-        setattr(self.port, line, level)
-
     def enable_reset(self, enable: bool = True) -> None:
-        self._set(self.reset_line, enable)
+        drive_line(self.port, self.reset_line, "reset", enable)
 
     def enable_boot0(self, enable: bool = True) -> None:
-        self._set(self.boot0_line, not enable)
+        drive_line(self.port, self.boot0_line, "boot0", enable)
 
 
 def has_modem_lines(port: serial.SerialBase) -> bool:

@@ -15,6 +15,12 @@ DEFAULT_BAUDRATE = 115200
 LINES = ("dtr", "rts")
 
 
+def drive_line(port: serial.SerialBase, line: str, role: str, enable: bool) -> None:
+    """Enable NRST ("reset") or BOOT0 ("boot0") on DTR or RTS, as stm32loader's SerialConnection wires them:
+    reset enabled with its line asserted, BOOT0 enabled with its line released."""
+    setattr(port, line, enable if role == "reset" else not enable)
+
+
 def check_lines(reset: str | None, boot0: str | None, option: str = "--{}") -> None:
     """stm32loader drives NRST and BOOT0 as a pair: one line alone would silently drive neither.
 
@@ -58,8 +64,8 @@ class UartTransport(Transport):
         try:
             self.port = serial.serial_for_url(url.channel, timeout=0, do_not_open=True, **options)
             if reset is not None:  # pyserial asserts both lines at open, which holds such a board in reset
-                setattr(self.port, reset, False)  # NRST released
-                setattr(self.port, boot0, True)  # BOOT0 low: run from flash (both active low, as stm32loader)
+                drive_line(self.port, reset, "reset", False)
+                drive_line(self.port, boot0, "boot0", False)  # run from flash
             self.port.open()
         except (serial.SerialException, OSError) as exc:
             raise TransportError(f"{url.text}: cannot open serial port {url.channel!r}: {exc}") from exc
