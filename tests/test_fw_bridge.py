@@ -223,7 +223,7 @@ def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
         fw._next_version = math.inf
         time.sleep(1.5 * host.STALE_AFTER_S)
         fault = r.read().fault
-        time.sleep(0.05)
+        until(lambda: fw.state == choice("STATUS", "State", "IDLE"), within=1.0)  # the stop, not the watchdog
         sent = [d for d in spy.drain() if d.node == 1]
         state_after_stop = fw.state
         fw._feedback, fw._next_version = feedback, version
@@ -531,16 +531,15 @@ def test_setpoints_are_never_retried_and_stop_goes_out_on_exit() -> None:
             r.command(Twist2D(0.1, 0, 0))
             time.sleep(0.01)
         r.stop()
-        time.sleep(0.05)
+        disarmed = until(lambda: emu.devices[0].firmware.state == choice("STATUS", "State", "IDLE"), within=2.0)
         sent = [d for d in spy.drain() if d.node == 1]
-        state = emu.devices[0].firmware.state
         r.link.close()
         spy.close()
     cmds = [d for d in sent if d.name == "WHEEL_CMD"]
     assert len(cmds) == 26 and len({c.signals["Seq"] for c in cmds}) == 26
     assert cmds[-1].signals["WheelFL"] == 0 and cmds[-1].signals["WheelRR"] == 0
     assert any(d.name == "CONTROL" and d.signals["Action"] == choice("CONTROL", "Action", "DISARM") for d in sent)
-    assert state == choice("STATUS", "State", "IDLE")
+    assert disarmed
 
 
 class FlakyBus(can.BusABC):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 import pytest
 from hypothesis import given, settings
@@ -279,10 +280,11 @@ def test_feedback_values_are_in_range_so_the_unchecked_encoding_changes_nothing(
         w.speed, w.angle = s, angle
     fw.plant._twist = (speeds[0], speeds[1], speeds[2] / 10)
     fw.plant._accel = (speeds[2] * 10, speeds[3] * 10)
-    checked = []
+    checked, me = [], threading.get_ident()
 
     def both(name, node, *, strict=True, **signals):
-        checked.append(encode(name, node, **signals))  # a ProtocolError here: a value out of its DBC range
+        if threading.get_ident() == me:  # not an emulator thread another test left running in this process
+            checked.append(encode(name, node, **signals))  # a ProtocolError here: a value out of its DBC range
         return encode(name, node, strict=strict, **signals)
 
     with pytest.MonkeyPatch.context() as mp:
