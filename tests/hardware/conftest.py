@@ -43,7 +43,7 @@ def _emulator(kind: str, node: int) -> tuple[str, EmulatorLink]:
     raise pytest.UsageError(f"--bridge emulator:{kind}: expected emulator:virtual, emulator:slcan or emulator:uart")
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")  # torn down after the suite: its emulator would run beside every later test
 def target(pytestconfig: pytest.Config) -> Iterator[Target]:
     url, node = pytestconfig.getoption("--bridge"), pytestconfig.getoption("--node")
     if not 1 <= node <= 15:
