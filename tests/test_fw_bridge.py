@@ -792,7 +792,8 @@ def test_a_silent_node_gets_the_exit_estop_though_its_last_status_said_idle(tmp_
     assert silent.link.wait_for(silent.node, lambda v: v.status["State"] == choice("STATUS", "State", "IDLE"), 1.0)
     fw = next(d.firmware for e in backend.emulators for d in e.devices if d.firmware.node == silent.node)
     fw._feedback = lambda t: []  # the node falls silent: its last STATUS said IDLE
-    time.sleep(0.05)
+    view = silent.link.view(silent.node)
+    until(lambda: time.monotonic() - view.status_time > 0.1, within=2.0)  # no STATUS of before still queued
     spy.drain()
     backend.close()
     sent = [d for d in spy.drain() if d.name == "ESTOP"]
@@ -891,7 +892,7 @@ def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_pat
     with emulated_bus((1, 2, 3), prepare=slow_to_arm) as (url, emu):
         p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
         started = time.monotonic()
-        backend = create(load_scenario("open-field"), robots=p)
+        backend = create(load_scenario("open-field"), robots=p, connect_timeout=hold + 2.0)
         took = time.monotonic() - started
         try:
             states = [d.firmware.state for d in emu.devices]
@@ -999,6 +1000,7 @@ def test_uart_link_loss_is_reported_and_nothing_is_sent() -> None:
         drive(r, Twist2D(0.1, 0, 0), 0.2)
         emu.stop()  # the adapter is unplugged: the pty goes away
         until(lambda: r.link.fault is not None, within=5.0)
+        time.sleep(2.5 * host.RECONNECT_PERIOD_S)  # two reopen attempts, which must find no port
         fault = r.read().fault
         sent = r.commands_sent
         r.command(Twist2D(0.1, 0, 0))

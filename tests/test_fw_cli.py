@@ -147,7 +147,7 @@ def test_drive_stopped_by_kill_or_a_dropped_session_disarms_the_robot(signame, c
     with emulated_bus((1,), tag="term-drive") as (url, emu):
         fw = emu.devices[0].firmware
         code = main(["drive", "-t", url, "-n", "1", "--pattern", "wheels", "--speed", "0.2"])
-        time.sleep(0.05)
+        until(lambda: fw.state != choice("STATUS", "State", "ARMED"), within=2.0)  # the DISARM, handled
         state, faults = fw.state, int(fw.faults)
     assert code == 128 + sig and f"fwbridge drive: {signame}" in capsys.readouterr().err
     assert len(commands) == 15, "the pattern ended at the signal"

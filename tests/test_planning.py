@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
+from bench_core import PLANNING_MAP
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -31,17 +31,7 @@ def spec(**kw) -> MapSpec:
     return MapSpec.model_validate({"bounds": [[-2, -4], [22, 4]], **kw})
 
 
-# A 24 m x 8 m map: a corridor, an L-turn down into a room with a box and two posts.
-BIG = spec(
-    walls=[
-        {"from": [0, 1.0], "to": [14, 1.0]},
-        {"from": [0, -1.0], "to": [12, -1.0]},
-        {"from": [14, 1.0], "to": [14, -3.8]},
-        {"from": [12, -1.0], "to": [12, -3.8]},
-    ],
-    boxes=[{"center": [17.5, 0.0], "size": [1.0, 2.0], "yaw": 20.0}],
-    cylinders=[{"center": [19.0, -2.0], "radius": 0.3}, {"center": [16.0, 2.5], "radius": 0.4}],
-)
+BIG = MapSpec.model_validate(PLANNING_MAP)
 
 
 def test_path_joins_start_and_goal_and_stays_clear_of_the_inflated_map():
@@ -151,11 +141,11 @@ def test_a_scenario_without_a_goal_or_map_is_refused():
         plan_for_scenario(scenario(leader={"start": [0, 0, 0], "waypoints": [[1, 0]]}))
 
 
-def test_24_by_8_m_at_5_cm_plans_within_half_a_second():
-    plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION)
-    t0 = time.perf_counter()
-    plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION)
-    assert time.perf_counter() - t0 < 0.5
+def test_the_whole_24_by_8_m_map_is_crossed_clear_of_it():
+    """Its speed (<= 0.5 s) is `tools/bench.py core`'s plan_24_by_8_m, not timed here."""
+    path = plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION)
+    assert path[0] == (0.0, 0.0) and path[-1] == (20.5, 2.5)
+    assert path_clearance(BIG, path) >= INFLATION - RES
 
 
 @settings(max_examples=25, deadline=None)
