@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from bench_core import PLANNING_MAP
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -31,7 +30,17 @@ def spec(**kw) -> MapSpec:
     return MapSpec.model_validate({"bounds": [[-2, -4], [22, 4]], **kw})
 
 
-BIG = MapSpec.model_validate(PLANNING_MAP)
+# A 24 m x 8 m map: a corridor, an L-turn down into a room with a box and two posts.
+BIG = spec(
+    walls=[
+        {"from": [0, 1.0], "to": [14, 1.0]},
+        {"from": [0, -1.0], "to": [12, -1.0]},
+        {"from": [14, 1.0], "to": [14, -3.8]},
+        {"from": [12, -1.0], "to": [12, -3.8]},
+    ],
+    boxes=[{"center": [17.5, 0.0], "size": [1.0, 2.0], "yaw": 20.0}],
+    cylinders=[{"center": [19.0, -2.0], "radius": 0.3}, {"center": [16.0, 2.5], "radius": 0.4}],
+)
 
 
 def test_path_joins_start_and_goal_and_stays_clear_of_the_inflated_map():
@@ -142,7 +151,7 @@ def test_a_scenario_without_a_goal_or_map_is_refused():
 
 
 def test_the_whole_24_by_8_m_map_is_crossed_clear_of_it():
-    """Its speed (<= 0.5 s) is `tools/bench.py core`'s plan_24_by_8_m, not timed here."""
+    """Planning speed on this map (<= 0.5 s) is `tools/bench.py perception`'s planning_24x8m_5cm_s, not timed here."""
     path = plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION)
     assert path[0] == (0.0, 0.0) and path[-1] == (20.5, 2.5)
     assert path_clearance(BIG, path) >= INFLATION - RES

@@ -9,8 +9,7 @@ from csmc.controllers import CommandLimits, make_controllers
 from csmc.formation import Formation
 from csmc.graph import build_topology
 from csmc.kinematic_backend import KinematicBackend
-from csmc.planning import plan_path
-from csmc.scenario import MapSpec, parse_scenario
+from csmc.scenario import parse_scenario
 from csmc.types import LeaderState, Pose2D, RobotState, Twist2D
 
 DT = 0.02
@@ -67,32 +66,6 @@ def kinematic_rtf(n: int = 3, seconds: float = 200.0) -> float:
     return seconds / (time.perf_counter() - start)
 
 
-PLANNING_MAP = {
-    "bounds": [[-2, -4], [22, 4]],
-    "walls": [
-        {"from": [0, 1.0], "to": [14, 1.0]},
-        {"from": [0, -1.0], "to": [12, -1.0]},
-        {"from": [14, 1.0], "to": [14, -3.8]},
-        {"from": [12, -1.0], "to": [12, -3.8]},
-    ],
-    "boxes": [{"center": [17.5, 0.0], "size": [1.0, 2.0], "yaw": 20.0}],
-    "cylinders": [{"center": [19.0, -2.0], "radius": 0.3}, {"center": [16.0, 2.5], "radius": 0.4}],
-}
-"""A 24 m x 8 m map: a corridor, an L-turn down into a room with a box and two posts (tests/test_planning.py)."""
-
-
-def plan_time(repeats: int = 3, inflation: float = 0.51) -> float:
-    """Best wall time (s) of planning across PLANNING_MAP at 5 cm, after one warm-up plan."""
-    spec = MapSpec.model_validate(PLANNING_MAP)
-    plan_path(spec, (0.0, 0.0), (20.5, 2.5), inflation)
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        plan_path(spec, (0.0, 0.0), (20.5, 2.5), inflation)
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def run() -> dict[str, dict]:
     out = {}
     for n, target in ((3, "<= 100"), (10, ""), (100, "<= 5000")):
@@ -105,8 +78,4 @@ def run() -> dict[str, dict]:
     for name in ("smc", "flocking"):
         out[f"{name}_tick_3_followers"] = {"value": tick_time(3, name) * 1e6, "unit": "us", "target": ""}
     out["kinematic_rtf_3_robots"] = {"value": kinematic_rtf(3), "unit": "x real time", "target": ">= 1000"}
-    out["plan_24_by_8_m"] = {
-        "value": plan_time() * 1000, "unit": "ms", "target": "<= 500",
-        "note": "plan_path across PLANNING_MAP (24 m x 8 m) at 5 cm; best of 3 after a warm-up",
-    }  # fmt: skip
     return out
