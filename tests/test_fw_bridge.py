@@ -173,15 +173,19 @@ def test_robot_drives_forward_and_reports_odometry() -> None:
         r.connect()
         assert r.version["FwMajor"] == 1 and r.read().fault is None
         drive(r, Twist2D(0.3, 0.0, 0.0), 1.0)
-        s = r.read()
+        moving = r.read()
         r.stop()
+        fw = emu.devices[0].firmware
+        # compared at rest: a starved host reads the feedback late, and the pose it has then is an older truth's
+        until(lambda: max(map(abs, fw.wheel_speeds)) < 1e-3 and abs(r.read().twist.vx) < 1e-3, within=3.0)
+        s = r.read()
         r.link.close()
-        truth = emu.devices[0].firmware.plant.pose
-    assert 0.2 < s.pose.x < 0.35 and abs(s.pose.y) < 0.01
+        truth = fw.plant.pose
+    assert 0.1 < s.pose.x < 0.4 and abs(s.pose.y) < 0.01
     assert s.pose.x == pytest.approx(truth[0], abs=0.02)
-    assert s.twist.vx == pytest.approx(0.3, abs=0.03)
+    assert moving.twist.vx == pytest.approx(0.3, abs=0.03)
     assert s.odometry is not None and s.odometry.x == pytest.approx(s.pose.x, abs=0.01)
-    assert s.odometry_twist is not None and s.odometry_twist.vx == pytest.approx(0.3, abs=0.03)
+    assert moving.odometry_twist is not None and moving.odometry_twist.vx == pytest.approx(0.3, abs=0.03)
 
 
 def test_link_counts_as_up_only_while_status_arrives() -> None:

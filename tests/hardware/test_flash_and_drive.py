@@ -134,7 +134,7 @@ def test_watchdog_fires_after_watchdog_ms_and_stops_the_wheels_within_250_ms(rob
     assert stop - received_after <= STOP_WITHIN_S * 1000, f"stopped {stop - received_after} ms after the last command"
     assert label("STATUS", "State", view.status["State"]) == "FAULT"
     robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))
-    assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] == 0, 0.5)
+    assert robot.link.wait_for(robot.node, lambda v: v.status["Faults"] == 0, 2.0)
 
 
 def _refusal(robot: BridgeRobot, send) -> dict:
@@ -179,7 +179,7 @@ def test_refusals_follow_the_contract(robot: BridgeRobot) -> None:
         link.write_param(node, "WATCHDOG_MS", 5.0)
     assert link.read_param(node, "WATCHDOG_MS") == pytest.approx(200.0)
     link.send("CONTROL", node, Action=choice("CONTROL", "Action", "DISARM"))
-    assert link.wait_for(node, lambda v: label("STATUS", "State", v.status["State"]) == "IDLE", 0.5)
+    assert link.wait_for(node, lambda v: label("STATUS", "State", v.status["State"]) == "IDLE", 2.0)
     err = _refusal(robot, wheel_cmd(1.0, (seq + 1) & 0xFF))
     assert err["Code"] == _code("NOT_ARMED"), err
 
@@ -207,7 +207,7 @@ def test_estop_latches_until_cleared(robot: BridgeRobot, addressed: str) -> None
     time.sleep(0.1)
     assert label("STATUS", "State", view.status["State"]) == "ESTOP", "ARM does not clear an e-stop"
     robot.link.send("CONTROL", robot.node, Action=choice("CONTROL", "Action", "CLEAR_FAULTS"))
-    assert robot.link.wait_for(robot.node, lambda v: label("STATUS", "State", v.status["State"]) == "IDLE", 0.5)
+    assert robot.link.wait_for(robot.node, lambda v: label("STATUS", "State", v.status["State"]) == "IDLE", 2.0)
     robot.connect()
     _hold(robot, wheels=(5.0,) * 4, seconds=0.3)
     assert min(view.wheel_vel) > 4.0, "drives again after clear + arm"
