@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import bench_bridge
 import pytest
 
@@ -10,7 +12,7 @@ from firmware_bridge.emulator.links import CanEmulator
 
 def test_the_framing_rate_counts_only_frames_that_decode(monkeypatch: pytest.MonkeyPatch) -> None:
     real = bench_bridge.encode_frame
-    sent = iter(range(10**9))
+    sent = itertools.count()
     monkeypatch.setattr(bench_bridge, "encode_frame", lambda f: real(f)[:-2] + b"\x00" if next(sent) % 3 else real(f))
     with pytest.raises(RuntimeError, match=r"decoded 34 of 100 frames"):
         bench_bridge.uart_frames_per_second(100)

@@ -76,8 +76,10 @@ class Plant:
         self._twist = tw
 
     def _at_rest(self) -> bool:
-        still = all(w.speed == 0.0 and w.integral == 0.0 and w.last_error == 0.0 for w in self.wheels)
-        return still and self._twist == (0.0, 0.0, 0.0) and self._accel == (0.0, 0.0)
+        """The body's twist first: it is the cheap test that fails at once while a stopping robot still rolls."""
+        if self._twist != (0.0, 0.0, 0.0) or self._accel != (0.0, 0.0):
+            return False
+        return all(w.speed == 0.0 and w.integral == 0.0 and w.last_error == 0.0 for w in self.wheels)
 
     @property
     def twist(self) -> tuple[float, float, float]:
