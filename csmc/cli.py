@@ -9,8 +9,6 @@ import sys
 from pathlib import Path
 
 from csmc.argtypes import bounded
-from csmc.controllers import CONTROLLERS
-from csmc.robot import UnknownBackendError, available_backends
 
 DEFAULT_BACKEND = "pybullet"
 
@@ -21,6 +19,8 @@ _time = bounded(float, 0.0, math.inf, "a time >= 0 in s")
 
 
 def _parser() -> argparse.ArgumentParser:
+    from csmc.controllers import CONTROLLERS
+
     p = argparse.ArgumentParser(prog="csmc", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run a scenario and write trajectory.csv and metrics.json")
@@ -179,41 +179,39 @@ def _scenarios(_: argparse.Namespace) -> int:
 
 
 def _backends(_: argparse.Namespace) -> int:
+    from csmc.robot import available_backends
+
     print("\n".join(available_backends()))
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    from csmc.scenario import ScenarioError
-    from csmc.termination import exit_code, interrupt_on_termination
+HANDLERS = {"run": _run, "metrics": _metrics, "inspect-scan": _inspect, "scenarios": _scenarios, "backends": _backends}
 
-    args = _parser().parse_args(argv)
-    handlers = {
-        "run": _run,
-        "metrics": _metrics,
-        "inspect-scan": _inspect,
-        "scenarios": _scenarios,
-        "backends": _backends,
-    }
+
+def main(argv: list[str] | None = None) -> int:
+    from csmc.termination import exit_code, interrupt_on_termination  # the rest within: a Ctrl-C there is handled
+
+    args = None
     try:
         with interrupt_on_termination():
-            return handlers[args.cmd](args)
-    except (ScenarioError, UnknownBackendError, ValueError, OSError, RuntimeError) as exc:
+            args = _parser().parse_args(argv)  # imports the controllers, and open3d with them: seconds
+            return HANDLERS[args.cmd](args)
+    except KeyboardInterrupt as stop:
+        runner = sys.modules.get("csmc.runner")  # a run's own interrupt comes only once the runner is imported
+        run_stop = stop if runner is not None and isinstance(stop, runner.RunInterrupted) else None
+        reason = run_stop.reason if run_stop is not None else str(stop)  # Ctrl-C says nothing
+        said = f"csmc{f' {args.cmd}' if args else ''}: {reason or 'interrupted'}"
+        if run_stop is not None:
+            said += f" at t = {run_stop.t:.2f} s; the robots were stopped"
+            if run_stop.out_dir is not None:
+                said += f"; the run so far is in {run_stop.out_dir} (metrics.json: interrupted true)"
+        print(said, file=sys.stderr)
+        if run_stop is not None:
+            _warn_robot_faults(run_stop.robot_faults)
+        return exit_code(stop)
+    except (ValueError, OSError, RuntimeError) as exc:  # ScenarioError, UnknownBackendError among them
         print(f"csmc {args.cmd}: error: {exc}", *getattr(exc, "__notes__", ()), sep="\n  ", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as stop:
-        from csmc.runner import RunInterrupted
-
-        reason = stop.reason if isinstance(stop, RunInterrupted) else str(stop)  # Ctrl-C says nothing
-        said = f"csmc {args.cmd}: {reason or 'interrupted'}"
-        if isinstance(stop, RunInterrupted):
-            said += f" at t = {stop.t:.2f} s; the robots were stopped"
-            if stop.out_dir is not None:
-                said += f"; the run so far is in {stop.out_dir} (metrics.json: interrupted true)"
-        print(said, file=sys.stderr)
-        if isinstance(stop, RunInterrupted):
-            _warn_robot_faults(stop.robot_faults)
-        return exit_code(stop)
 
 
 if __name__ == "__main__":

@@ -52,8 +52,8 @@ BackendFactory = Callable[..., Backend]
 """Called as factory(scenario, seed=..., **options) and returns a ready Backend."""
 
 
-class UnknownBackendError(LookupError):
-    """Raised when no installed package registers the backend name asked for."""
+class UnknownBackendError(LookupError, ValueError):
+    """Raised when no installed package registers the backend name asked for: a bad value, as the CLI reports it."""
 
 
 _registered: dict[str, BackendFactory] = {}

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from csmc.kinematics import WHEELS, MecanumGeometry
+from csmc.termination import import_held
 from csmc.types import Pose2D
 
 URDF_NAME = "mecanum.urdf"
@@ -164,7 +165,7 @@ def _hulls(robot) -> dict[str, WheelHull]:
 @functools.lru_cache(maxsize=8)
 def _load(path: str, _mtime_ns: int):
     """The yourdfpy model, parsed once per file version (yourdfpy takes most of a second)."""
-    import yourdfpy
+    yourdfpy = import_held("yourdfpy")  # trimesh's imports swallowed a Ctrl-C, and the robot drove on
 
     expected = "expected a URDF robot description (XML with a <robot> of links and joints)"
     try:

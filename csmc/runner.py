@@ -8,7 +8,7 @@ import json
 import math
 import os
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from csmc.robot import Backend, create_backend
 from csmc.scanlog import FILE as SCANS_FILE
 from csmc.scanlog import ScanFrame, ScanRecorder
 from csmc.scenario import Scenario
+from csmc.termination import interrupts_held
 from csmc.types import Pose2D, RobotState
 from csmc.worldmap import WorldMap
 
@@ -138,6 +139,20 @@ def run(
     backend_options: dict[str, Any] | None = None,
 ) -> RunResult:
     """Run one scenario to its goal or its duration; write the run files when out_dir is given."""
+    with ExitStack() as ending:  # holds interrupts from the loop's end until the run is written
+        return _run(ending, scenario, backend, out_dir, on_tick, backend_options)
+
+
+def _run(
+    ending: ExitStack,
+    scenario: Scenario,
+    backend: str | Backend,
+    out_dir: str | Path | None,
+    on_tick: Callable[[float, float], None] | None,
+    backend_options: dict[str, Any] | None,
+) -> RunResult:
+    """run(); once the loop ends, `ending` holds interrupts (a second Ctrl-C must not cut short the stopping of
+    the robots, nor the writing of the run so far)."""
     seed = scenario.seed
     formation = scenario.build_formation()
     topology = scenario.build_topology(formation.n)
@@ -214,6 +229,7 @@ def run(
             leader.advance(dt)
             world.step(dt)
     except (KeyboardInterrupt, Exception) as stop:  # Ctrl-C, or a failure mid-run (a bug, a backend's error)
+        ending.enter_context(interrupts_held())
         log.trim()  # the ticks logged whole; the robots stop below
         if not log.t or not isinstance(stop, KeyboardInterrupt) and out is None:  # nothing to keep, or nowhere
             raise
@@ -224,6 +240,7 @@ def run(
         else:
             failed = stop
     finally:
+        ending.enter_context(interrupts_held())  # nested in the one above, if that ran
         try:
             for r in robots:
                 r.stop()

@@ -6,12 +6,15 @@ ended the process at once, and an armed robot drove on its last setpoint until i
 
 from __future__ import annotations
 
+import importlib
 import signal
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from types import ModuleType
 
 SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+HELD = (signal.SIGINT, *SIGNALS)
 
 
 class Terminated(KeyboardInterrupt):
@@ -47,6 +50,47 @@ def interrupt_on_termination() -> Iterator[None]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+@contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Within the block, SIGINT, SIGTERM and SIGHUP wait; the first is acted on as the block ends, as its handler
+    before would have (Ctrl-C raises KeyboardInterrupt), unless the block ends in an interrupt already.
+
+    For code that must not be cut short by one: trimesh's imports (under yourdfpy) catch BaseException, so a Ctrl-C
+    there was swallowed and `fwbridge drive` went on to drive its pattern; open3d's turned it into an ImportError.
+    Blocks nest; a signal ignored before stays ignored, and outside the main thread nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = {s: signal.getsignal(s) for s in HELD}
+    previous = {s: h for s, h in previous.items() if h not in (signal.SIG_IGN, None)}
+    for s in previous:
+        signal.signal(s, lambda signum, _frame: held.append(signum))
+    interrupted = False
+    try:
+        yield
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if held and not interrupted:
+            first = held[0]
+            handler = previous[first]
+            if callable(handler):
+                handler(first, None)
+            else:  # SIG_DFL: the default action, which ends the process
+                signal.raise_signal(first)
+
+
+def import_held(name: str) -> ModuleType:
+    """`import name` with interrupts held (interrupts_held): for libraries whose imports swallow or mangle them."""
+    with interrupts_held():
+        return importlib.import_module(name)
 
 
 def exit_code(stop: BaseException) -> int:

@@ -392,9 +392,7 @@ HANDLERS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from csmc.termination import Terminated, exit_code, interrupt_on_termination
-    from firmware_bridge.flash import FlashError
-    from firmware_bridge.host import HandshakeError
+    from csmc.termination import Terminated, exit_code, interrupt_on_termination  # the rest when asked: seconds
 
     args = _parser().parse_args(argv)
     try:
@@ -409,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:  # bad input: the command line, or a file or URL it names
         print(f"fwbridge {args.cmd}: {e}", file=sys.stderr)
         return 2
-    except (OSError, HandshakeError, FlashError, TimeoutError, RuntimeError) as e:  # the link, robot or flash failed
+    except (OSError, RuntimeError) as e:  # the link, robot or flash failed (HandshakeError, FlashError, timeouts)
         print(f"fwbridge {args.cmd}: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as stop:

@@ -329,3 +329,15 @@ def test_a_run_that_fails_mid_way_says_where_the_ticks_before_it_are(tmp_path, c
     assert f"error: transport lost (injected)\n  the 26 ticks before it (to t = 0.50 s) are in {out}" in err, err
     assert json.loads((out / "metrics.json").read_text())["stopped_by"] == "RuntimeError: transport lost (injected)"
     assert (out / "trajectory.csv").is_file()
+
+
+def test_an_interrupt_while_the_controllers_are_imported_ends_as_ctrl_c(monkeypatch, capsys):
+    """The parser imports the controllers, open3d among them (seconds): a Ctrl-C then is no traceback."""
+    from csmc import cli
+
+    def importing():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_parser", importing)
+    assert main(["run", "corridor"]) == 130
+    assert capsys.readouterr().err.strip() == "csmc: interrupted"

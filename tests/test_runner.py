@@ -288,6 +288,41 @@ def test_ctrl_c_stops_the_robots_and_keeps_the_run_so_far(tmp_path):
     assert not list(tmp_path.glob("*.part"))
 
 
+def test_a_second_ctrl_c_while_the_robots_stop_cuts_neither_the_stopping_nor_the_writing_short(tmp_path):
+    """Pressed twice, Ctrl-C raised again in the first robot's stop: the others drove on, and nothing was written."""
+    import json
+    import os
+    import signal
+
+    from csmc.kinematic_backend import KinematicBackend
+    from csmc.runner import RunInterrupted
+
+    scenario = make_scenario(duration=10)
+    world = KinematicBackend(scenario)
+    stopped = []
+    for robot in world.robots:
+
+        def stop(real=robot.stop, name=robot.name) -> None:
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler runs between two bytecodes, soon after the kill
+                pass
+            real()
+            stopped.append(name)
+
+        robot.stop = stop
+
+    def tick(t, _):
+        if t >= 1.0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted) as caught:
+        run(scenario, world, tmp_path, on_tick=tick)
+    assert caught.value.t == pytest.approx(1.0)
+    assert set(stopped) == {r.name for r in world.robots} and all(r.cmd == Twist2D() for r in world.robots)
+    assert json.loads((tmp_path / "metrics.json").read_text())["interrupted"] is True
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 @pytest.mark.parametrize("stage", ["read", "leader", "mid-tick"])
 def test_ctrl_c_before_a_whole_tick_is_a_plain_interrupt_and_mid_tick_keeps_the_whole_ticks(tmp_path, stage):
     """Before any tick is logged there is no run to keep; mid-tick, the half-logged tick is dropped."""

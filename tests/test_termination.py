@@ -2,11 +2,12 @@
 
 import os
 import signal
+import sys
 import threading
 
 import pytest
 
-from csmc.termination import Terminated, exit_code, interrupt_on_termination
+from csmc.termination import Terminated, exit_code, import_held, interrupt_on_termination, interrupts_held
 
 
 def test_the_first_signal_raises_and_a_second_during_the_cleanup_does_not():
@@ -47,3 +48,80 @@ def test_outside_the_main_thread_nothing_is_installed():
     t.start()
     t.join()
     assert failures == []
+
+
+# a module whose import catches BaseException around a Ctrl-C, as trimesh's does
+EATS_CTRL_C = """import os, signal
+try:
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(1000):
+        pass
+except BaseException:
+    pass
+"""
+
+
+def _swallowed(signum: int) -> bool:
+    """Send signum to this process inside a block that catches BaseException, as trimesh's imports do."""
+    try:
+        os.kill(os.getpid(), signum)
+        for _ in range(1000):  # the handler runs between two bytecodes, soon after the kill
+            pass
+    except BaseException:
+        return True
+    return False
+
+
+def test_a_held_interrupt_survives_a_block_that_catches_base_exception():
+    assert _swallowed(signal.SIGINT), "without holding, the library eats the Ctrl-C"
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), interrupts_held():
+        assert not _swallowed(signal.SIGINT)
+        reached = True
+    assert reached, "the block ran to its end before the interrupt"
+    assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_held_termination_raises_as_its_handler_would_and_an_ignored_signal_stays_ignored(monkeypatch):
+    with pytest.raises(Terminated) as caught, interrupt_on_termination(), interrupts_held():
+        assert not _swallowed(signal.SIGTERM)
+    assert exit_code(caught.value) == 143
+    real_getsignal = signal.getsignal
+    monkeypatch.setattr(signal, "getsignal", lambda s: signal.SIG_IGN if s == signal.SIGHUP else real_getsignal(s))
+    installed = []
+    real_signal = signal.signal
+    monkeypatch.setattr(signal, "signal", lambda s, h: installed.append(s) or real_signal(s, h))
+    with interrupts_held():
+        pass
+    assert signal.SIGHUP not in installed and signal.SIGINT in installed
+
+
+def test_a_block_already_interrupted_raises_once():
+    with pytest.raises(KeyboardInterrupt) as caught, interrupts_held():
+        os.kill(os.getpid(), signal.SIGINT)  # held
+        raise KeyboardInterrupt("the first")
+    assert str(caught.value) == "the first" and caught.value.__context__ is None
+
+
+def test_a_module_whose_import_swallows_interrupts_is_imported_whole_then_interrupted(tmp_path, monkeypatch):
+    (tmp_path / "eats_ctrl_c.py").write_text(EATS_CTRL_C + "WHOLE = True\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "eats_ctrl_c", raising=False)
+    with pytest.raises(KeyboardInterrupt):
+        import_held("eats_ctrl_c")
+    assert sys.modules["eats_ctrl_c"].WHOLE
+
+
+def test_the_robot_description_imports_yourdfpy_with_interrupts_held(tmp_path, monkeypatch):
+    """trimesh, under yourdfpy, caught a Ctrl-C during its import, and `fwbridge drive` then drove its pattern."""
+    from csmc import robot_description
+
+    fake = tmp_path / "yourdfpy.py"
+    fake.write_text(EATS_CTRL_C)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "yourdfpy", raising=False)  # restored after the test, if it was there
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            robot_description._load.__wrapped__(str(robot_description.default_urdf_path()), 0)
+    finally:
+        sys.modules.pop("yourdfpy", None)  # the fake

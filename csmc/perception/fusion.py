@@ -8,9 +8,11 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-import open3d as o3d
 
+from csmc.termination import import_held
 from csmc.types import LaserScan, Pose2D
+
+o3d = import_held("open3d")  # its import turned a Ctrl-C into an ImportError
 
 FUSED_FRAME = "leader"
 IDENTITY = Pose2D()

@@ -9,10 +9,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from csmc.perception.fusion import project_scans, scan_points
 from csmc.scanlog import ScanFrame, load_frames
+from csmc.termination import import_held
+
+o3d = import_held("open3d")  # its import turned a Ctrl-C into an ImportError
 
 # Fig. 2: robot 1 blue, robot 2 green, robot 3 red; more robots continue the palette.
 ROBOT_COLOURS = (
