@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from csmc.types import Pose2D
 from csmc.yamlfile import load_yaml
-from firmware_bridge.transport import parse_url
+from firmware_bridge.transport import TransportUrl, parse_url
 
 EXAMPLE = """\
 emulate: false          # true: run emulated robots in this process (can:virtual:* or uart:pty)
@@ -39,6 +40,14 @@ class RobotsFile:
     emulate: bool = False
 
 
+def opens(url: TransportUrl) -> tuple[str, str]:
+    """What a transport URL opens, however spelled: a device file (resolved: a /dev/serial/by-id link is its tty),
+    whichever interface reads it, or else an interface's own channel (socketcan's can0, a virtual bus)."""
+    if url.channel.startswith("/"):
+        return "device", os.path.realpath(url.channel)
+    return f"{url.scheme}:{url.interface}", url.channel
+
+
 def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
     """Validate a robots mapping; every problem names the source, the entry and what was expected."""
 
@@ -57,7 +66,7 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
     if not isinstance(entries, list) or not entries:
         raise fail("robots", "expected a non-empty list of robots")
     robots, seen, names = [], set(), set()
-    uarts: dict[str, str] = {}  # a UART port, without its options, and the robot that has it
+    ports: dict[tuple[str, str], tuple[str, str]] = {}  # what a transport opens: the first robot on it, its URL
     for i, e in enumerate(entries):
         where = f"robots[{i}]"
         if not isinstance(e, dict):
@@ -73,25 +82,32 @@ def parse_robots(data: Any, source: str = "<robots>") -> RobotsFile:
         names.add(name)
         if not isinstance(transport, str):
             raise fail(f"{where}.transport", f"expected a transport URL string, got {transport!r}")
+        url = None
         if transport != "uart:pty":
             try:
-                parse_url(transport)
+                url = parse_url(transport)
             except ValueError as exc:
                 raise fail(f"{where}.transport", str(exc)) from None
         if not isinstance(node, int) or isinstance(node, bool) or not 1 <= node <= 15:
             raise fail(f"{where}.node", f"expected an integer 1-15, got {node!r}")
-        key = (transport, node)
-        if key in seen and transport != "uart:pty":
-            raise fail(where, f"node {node} on {transport} appears twice")
-        port = transport.partition("?")[0]
-        if port.startswith("uart:") and port != "uart:pty" and port in uarts:
-            raise fail(
-                f"{where}.transport",
-                f"{port} is {uarts[port]}'s too; a UART reaches one robot (and one robot's feedback is 49 % of "
-                "115200 baud), so expected a port of its own",
-            )
-        uarts.setdefault(port, name)
-        seen.add(key)
+        if url is not None:
+            port = opens(url)
+            first, spelled = ports.setdefault(port, (name, transport))
+            if url.scheme == "uart" and first != name:
+                raise fail(
+                    f"{where}.transport",
+                    f"{transport.partition('?')[0]} is {first}'s too; a UART reaches one robot (and one robot's "
+                    "feedback is 49 % of 115200 baud), so expected a port of its own",
+                )
+            if spelled != transport:  # two links would open one adapter: each loses frames, and every robot e-stops
+                raise fail(
+                    f"{where}.transport",
+                    f"{transport} opens {first}'s adapter ({spelled}) again; expected the same transport text for "
+                    "robots on one bus, which then share one link",
+                )
+            if (port, node) in seen:
+                raise fail(where, f"node {node} on {transport} appears twice")
+            seen.add((port, node))
         start = e.get("start")
         pose = None
         if start is not None:

@@ -627,7 +627,7 @@ def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
 # ---- robots file ---------------------------------------------------------------------------------
 
 
-def test_robots_file_validation_names_entry_and_key() -> None:
+def test_robots_file_validation_names_entry_and_key(tmp_path: Path) -> None:
     ok = parse_robots({"robots": [{"name": "a", "transport": "can:virtual:x", "node": 1, "start": [1, 2, 90]}]})
     assert ok.robots[0].start == Pose2D(1.0, 2.0, math.pi / 2)
 
@@ -656,7 +656,37 @@ def test_robots_file_validation_names_entry_and_key() -> None:
             },  # fmt: skip
             r"robots\[1\].transport: uart:/dev/ttyUSB0 is a's too; a UART reaches one robot",
         ),
+        (
+            {
+                "robots": [
+                    {"name": "a", "transport": "can:slcan:/dev/ttyACM0", "node": 1},
+                    {"name": "b", "transport": "can:slcan:/dev/ttyACM0?sleep_after_open=0", "node": 2},
+                ]
+            },  # fmt: skip
+            r"robots\[1\].transport: can:slcan:/dev/ttyACM0\?sleep_after_open=0 opens a's adapter "
+            r"\(can:slcan:/dev/ttyACM0\) again; expected the same transport text",
+        ),
+        (
+            {
+                "robots": [
+                    {"name": "a", "transport": "can:slcan:/dev/ttyACM0", "node": 1},
+                    {"name": "b", "transport": "uart:/dev/ttyACM0", "node": 2},
+                ]
+            },  # fmt: skip
+            r"robots\[1\].transport: uart:/dev/ttyACM0 is a's too",  # a CAN adapter's device
+        ),
     ]
+    tty = tmp_path / "ttyACM0"
+    tty.touch()
+    (tmp_path / "usb-CANable").symlink_to(tty)
+    linked = [
+        {"name": n, "transport": f"can:slcan:{tmp_path / d}", "node": 1}
+        for n, d in (("a", "ttyACM0"), ("b", "usb-CANable"))
+    ]
+    with pytest.raises(RobotsFileError, match=r"robots\[1\].transport: .*usb-CANable opens a's adapter"):
+        parse_robots({"robots": linked})  # /dev/serial/by-id links name the same tty
+    shared = [{"name": n, "transport": "can:slcan:/dev/ttyACM0", "node": i} for i, n in enumerate("ab", 1)]
+    assert len(parse_robots({"robots": shared}).robots) == 2, "robots on one bus, spelled alike, share its link"
     pty = [{"name": n, "transport": "uart:pty", "node": 1} for n in "ab"]
     assert len(parse_robots({"emulate": True, "robots": pty}).robots) == 2, "each emulated robot gets its own pty"
     for data, match in cases:
