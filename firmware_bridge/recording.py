@@ -74,6 +74,10 @@ class CanLogWriter:
     """Any python-can log format chosen by suffix (.asc, .blf, .csv, .log, .trc, ...)."""
 
     def __init__(self, path: Path) -> None:
+        fmt = path.suffixes[-2] if path.suffix == ".gz" and len(path.suffixes) == 2 else path.suffix
+        if fmt.lower() not in can.io.MESSAGE_READERS:  # python-can writes .txt, and cannot read it back
+            what = "".join(path.suffixes) or "a file without a suffix"
+            raise ValueError(f"python-can writes {what} but cannot read it back, so it could not be replayed")
         self.logger = can.Logger(str(path))
 
     def __call__(self, frame: Frame) -> None:

@@ -468,8 +468,13 @@ def test_record_to_an_unwritable_path_names_it(tmp_path: Path, capsys: pytest.Ca
     for target in (tmp_path / "d.fwlog", tmp_path / "none" / "x.fwlog"):
         assert main(["record", "-t", "uart:loop://", str(target), "--duration", "0.1"]) == 2
         assert f"{target}: cannot write the recording (" in capsys.readouterr().err
-    assert main(["record", "-t", "can:virtual:unused", str(tmp_path / "x.xyz"), "--duration", "0.1"]) == 2
-    assert "x.xyz: No write support" in (err := capsys.readouterr().err) and "expected .asc, .blf" in err
+    for name in ("x.xyz", "x.txt", "x"):  # python-can writes .txt, but `replay` could not read it back
+        assert main(["record", "-t", "can:virtual:unused", str(tmp_path / name), "--duration", "0.1"]) == 2
+        err = capsys.readouterr().err
+        assert f"{name}: python-can writes" in err and "cannot read it back" in err and "expected .asc, .blf" in err
+        assert not (tmp_path / name).exists()
+    assert main(["record", "-t", "can:virtual:unused", str(tmp_path / "x.asc.gz"), "--duration", "0.1"]) == 0
+    assert (tmp_path / "x.asc.gz").read_bytes()[:2] == b"\x1f\x8b", "a gzipped ASC log, which replay reads"
 
 
 def test_keyboard_drive_without_a_terminal_is_refused_before_connecting(monkeypatch, capsys) -> None:
