@@ -290,6 +290,15 @@ def test_bad_input_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path
 
 
 @pytest.mark.parametrize(
+    "url", ["uart:loop://?baud=9600", "uart:loop://?timeout=1", "uart:loop://?baudrate=abc", "can:nosuchbus:0"]
+)
+def test_a_transport_url_the_interface_refuses_is_bad_input(url: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """Exit 2, as docs/bridge.md's exit codes say of a malformed transport URL; a link that fails is 1."""
+    assert main(["info", "-t", url]) == 2
+    assert capsys.readouterr().err.startswith(f"fwbridge info: {url}: ")
+
+
+@pytest.mark.parametrize(
     ("argv", "expected"),
     [
         (["replay", "-t", "can:virtual:x", "f.log", "--speed", "-1"], "expected a time scale >= 0"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import can
@@ -10,7 +11,7 @@ from fw_helpers import bus_name
 
 from firmware_bridge.framing import encode_frame
 from firmware_bridge.protocol import Frame, encode
-from firmware_bridge.transport import TransportError, open_transport, parse_url
+from firmware_bridge.transport import TransportError, TransportUrlError, open_transport, parse_url
 from firmware_bridge.transport.can_bus import CanTransport
 
 
@@ -26,11 +27,12 @@ def test_url_forms_and_typed_options() -> None:
             parse_url(bad)
 
 
-def test_unknown_interface_is_a_transport_error() -> None:
-    with pytest.raises(TransportError, match="cannot open CAN interface 'nosuchbus'"):
+def test_an_unknown_interface_is_bad_input_and_a_missing_port_a_failed_link() -> None:
+    with pytest.raises(TransportUrlError, match="cannot open CAN interface 'nosuchbus'"):
         open_transport("can:nosuchbus:0")
-    with pytest.raises(TransportError, match="cannot open serial port"):
+    with pytest.raises(TransportError, match="cannot open serial port") as missing:
         open_transport("uart:/dev/does-not-exist")
+    assert not isinstance(missing.value, ValueError), "a port that is not there is the link's failure (exit 1)"
 
 
 def test_uart_url_options_reach_the_port_and_unknown_ones_are_refused() -> None:
@@ -39,12 +41,29 @@ def test_uart_url_options_reach_the_port_and_unknown_ones_are_refused() -> None:
         assert (t.port.baudrate, t.port.parity, t.port.stopbits) == (230400, "E", 2)
     finally:
         t.close()
-    with pytest.raises(TransportError, match=r"unexpected keyword arguments: \{'baud': 230400\}; expected options"):
+    with pytest.raises(TransportUrlError, match=r"unexpected keyword arguments: \{'baud': 230400\}; expected options"):
         open_transport("uart:loop://?baud=230400")
-    with pytest.raises(TransportError, match=r"Not a valid parity: 'X'"):
+    with pytest.raises(TransportUrlError, match=r"Not a valid parity: 'X'"):
         open_transport("uart:loop://?parity=X")
-    with pytest.raises(TransportError, match="expected no timeout option"):
+    with pytest.raises(TransportUrlError, match="expected no timeout option"):
         open_transport("uart:loop://?timeout=1")
+
+
+@pytest.mark.skipif(os.name != "posix", reason="pyserial's exclusive open is POSIX only")
+def test_a_uart_already_open_is_refused_to_a_second_program_until_closed() -> None:
+    """Two programs on one port (a monitor beside a drive) each lost bytes, and the robot e-stopped (LINK_LOST)."""
+    master, slave = os.openpty()
+    try:
+        url = f"uart:{os.ttyname(slave)}"
+        first = open_transport(url)
+        with pytest.raises(TransportError, match="cannot open serial port .*exclusively lock.*another program has it"):
+            open_transport(url)
+        first.close()
+        open_transport(url).close()
+        open_transport(f"{url}?exclusive=false").close()  # asked for by the URL: shared
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 def test_uart_loopback_counts_bad_frames_and_keeps_good_ones() -> None:
@@ -195,14 +214,13 @@ def test_a_uart_wired_for_flashing_opens_with_its_board_running() -> None:
 
     master, slave = os.openpty()
     try:
-        plain = open_transport(f"uart:{os.ttyname(slave)}")
-        wired = open_transport(f"uart:{os.ttyname(slave)}?reset=dtr&boot0=rts")
-        swapped = open_transport(f"uart:{os.ttyname(slave)}?reset=rts&boot0=dtr")
-        assert (plain.port.dtr, plain.port.rts) == (True, True), "pyserial's default, without the options"
-        assert (wired.port.dtr, wired.port.rts) == (False, True), "NRST released, BOOT0 low"
-        assert (swapped.port.dtr, swapped.port.rts) == (True, False)
-        for t in (plain, wired, swapped):
-            t.close()
+        lines = []
+        for options in ("", "?reset=dtr&boot0=rts", "?reset=rts&boot0=dtr"):  # one at a time: each locks the port
+            with open_transport(f"uart:{os.ttyname(slave)}{options}") as t:
+                lines.append((t.port.dtr, t.port.rts))
+        assert lines[0] == (True, True), "pyserial's default, without the options"
+        assert lines[1] == (False, True), "NRST released, BOOT0 low"
+        assert lines[2] == (True, False)
         for bad, said in (("reset=dtr", "reset without boot0: expected both"), ("reset=dtr&boot0=dtr", "both 'dtr'"),
                           ("reset=cts&boot0=rts", "reset 'cts': expected one of dtr, rts")):  # fmt: skip
             with pytest.raises(TransportError, match=said):

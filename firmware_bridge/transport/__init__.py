@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from firmware_bridge.transport.base import Transport, TransportError, TransportUrl, parse_url
+from firmware_bridge.transport.base import Transport, TransportError, TransportUrl, TransportUrlError, parse_url
 
 
 def open_transport(url: str) -> Transport:
@@ -17,4 +17,4 @@ def open_transport(url: str) -> Transport:
     return UartTransport(parsed)
 
 
-__all__ = ["Transport", "TransportError", "TransportUrl", "open_transport", "parse_url"]
+__all__ = ["Transport", "TransportError", "TransportUrl", "TransportUrlError", "open_transport", "parse_url"]

@@ -18,6 +18,11 @@ class TransportError(OSError):
     """The link failed (bus error, unplugged adapter, closed port); the host stops and reconnects."""
 
 
+class TransportUrlError(TransportError, ValueError):
+    """The interface refuses the URL itself (an option or value it does not take, an interface not installed as
+    such): bad input, which the CLIs report as such (exit 2), not a link that failed."""
+
+
 @dataclass(frozen=True, slots=True)
 class TransportUrl:
     """A parsed transport URL: scheme (can/uart), python-can interface, channel or port, and options."""

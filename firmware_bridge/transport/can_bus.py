@@ -8,7 +8,7 @@ import time
 import can
 
 from firmware_bridge.protocol import Frame
-from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
+from firmware_bridge.transport.base import Transport, TransportError, TransportUrl, TransportUrlError
 
 DEFAULT_BITRATE = 1_000_000
 SEND_TIMEOUT_S = 0.2
@@ -41,7 +41,9 @@ class CanTransport(Transport):
             kwargs.setdefault("bitrate", DEFAULT_BITRATE)
         try:
             self.bus = can.Bus(interface=url.interface, channel=url.channel, **kwargs)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
+        except (ValueError, can.exceptions.CanInterfaceNotImplementedError) as exc:  # the URL's, not the link's
+            raise TransportUrlError(f"{url.text}: cannot open CAN interface {url.interface!r}: {exc}") from exc
+        except (can.CanError, OSError, ImportError) as exc:
             raise TransportError(f"{url.text}: cannot open CAN interface {url.interface!r}: {exc}") from exc
 
     def send(self, frame: Frame) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
 
@@ -9,7 +10,7 @@ import serial
 
 from firmware_bridge.framing import DELIMITER, FrameDecoder, encode_frame
 from firmware_bridge.protocol import Frame
-from firmware_bridge.transport.base import Transport, TransportError, TransportUrl
+from firmware_bridge.transport.base import Transport, TransportError, TransportUrl, TransportUrlError
 
 DEFAULT_BAUDRATE = 115200
 LINES = ("dtr", "rts")
@@ -52,15 +53,17 @@ class UartTransport(Transport):
             self.port = port
             return
         if "timeout" in url.options:
-            raise TransportError(
+            raise TransportUrlError(
                 f"{url.text}: the transport sets the port's timeout itself; expected no timeout option"
             )
-        options = {"baudrate": DEFAULT_BAUDRATE, **url.options}
+        # exclusive: a second program on the port (a monitor beside a drive) fails to open it, instead of both
+        # losing bytes until the robot e-stops (LINK_LOST); POSIX only, in pyserial
+        options = {"baudrate": DEFAULT_BAUDRATE, **({"exclusive": True} if os.name == "posix" else {}), **url.options}
         reset, boot0 = options.pop("reset", None), options.pop("boot0", None)
         try:
             check_lines(reset, boot0, "{}")
         except ValueError as exc:
-            raise TransportError(f"{url.text}: {exc}") from None
+            raise TransportUrlError(f"{url.text}: {exc}") from None
         try:
             self.port = serial.serial_for_url(url.channel, timeout=0, do_not_open=True, **options)
             if reset is not None:  # pyserial asserts both lines at open, which holds such a board in reset
@@ -68,9 +71,10 @@ class UartTransport(Transport):
                 drive_line(self.port, boot0, "boot0", False)  # run from flash
             self.port.open()
         except (serial.SerialException, OSError) as exc:
-            raise TransportError(f"{url.text}: cannot open serial port {url.channel!r}: {exc}") from exc
+            held = "; another program has it open (a monitor, a drive, a run)" if "exclusively lock" in str(exc) else ""
+            raise TransportError(f"{url.text}: cannot open serial port {url.channel!r}: {exc}{held}") from exc
         except ValueError as exc:  # pyserial's word for an option it does not know or a value it refuses
-            raise TransportError(
+            raise TransportUrlError(
                 f"{url.text}: {exc}; expected options among pyserial's (baudrate, bytesize, parity, stopbits, "
                 "xonxoff, rtscts, dsrdtr, exclusive, and reset and boot0 for the lines fwbridge flash drives) with "
                 "values it accepts"
