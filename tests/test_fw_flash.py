@@ -80,6 +80,36 @@ def test_can_flash_with_the_an3154_host() -> None:
         assert result.pages == (0, 1, 2)
 
 
+@pytest.mark.parametrize("link", ["can", "uart"])
+def test_an_image_beyond_the_devices_flash_is_refused_before_any_page_is_erased(link: str) -> None:
+    """Erased lowest first, a 70 KiB image wiped pages 0-63 of a 64 KiB device before page 64 was refused."""
+    from firmware_bridge.emulator.flash import FLASH_SIZE
+
+    image = build_image((2, 6, 1), FLASH_SIZE + 6 * 1024)
+    with ExitStack() as stack:
+        if link == "can":
+            url, emu = stack.enter_context(emulated_bus((1,)))
+        else:
+            emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+            emu.start()
+            stack.callback(emu.stop)
+        dev = emu.devices[0]
+        before, erased = bytes(dev.flash.data), set(dev.flash.erased_pages)  # the factory image's pages
+        with pytest.raises(FlashError, match=r"pages \d+-69, the last of the image's 70 .*beyond this device's "
+                           r"flash.*Nothing was erased: reset the robot.*runs the firmware it had"):  # fmt: skip
+            flash_can(url, FLASH_BASE, image, 1) if link == "can" else flash_uart(emu.path, FLASH_BASE, image, 1)
+        assert dev.flash.erased_pages == erased and bytes(dev.flash.data) == before
+
+
+def test_erase_commands_run_from_the_images_last_pages_and_cover_each_page_once() -> None:
+    from firmware_bridge.flash import erase_chunks
+
+    for n, chunk in ((1, 8), (8, 8), (9, 8), (70, 16), (256, 8)):
+        commands = erase_chunks(tuple(range(n)), chunk)
+        assert commands[0][-1] == n - 1 and all(0 < len(c) <= chunk for c in commands)
+        assert sorted(p for c in commands for p in c) == list(range(n))
+
+
 @contextmanager
 def bystander(url: str, node: int) -> Iterator[Device]:
     """Another robot on the same virtual bus, on its own link so that it hears everything the bus carries."""

@@ -66,6 +66,28 @@ def pages_for(address: int, size: int, base: int = FLASH_BASE) -> tuple[int, ...
     return tuple(range(first, last + 1))
 
 
+def erase_chunks(pages: tuple[int, ...], chunk: int) -> list[tuple[int, ...]]:
+    """The erase commands, `chunk` pages each, the image's last pages first: a device whose flash ends before the
+    image does refuses the first command, before any page is erased, and keeps the firmware it runs."""
+    return [pages[max(0, i - chunk) : i] for i in range(len(pages), 0, -chunk)]
+
+
+def erase_refused(pages: tuple[int, ...], of: int, first: bool, why: str) -> FlashError:
+    """What an erase the bootloader refused means: with the first command (the image's last pages), the image
+    reaches beyond the device's flash and nothing was erased; later, the device keeps only part of its firmware."""
+    if first:
+        return FlashError(
+            f"the bootloader refused to erase pages {pages[0]}-{pages[-1]}, the last of the image's {of} ({why}):"
+            " the image reaches beyond this device's flash, so expected firmware built for this board. Nothing was"
+            " erased: reset the robot (or power it off and on) and it runs the firmware it had"
+        )
+    return FlashError(
+        f"the bootloader refused to erase pages {pages[0]}-{pages[-1]} ({why}), after the image's later pages were"
+        " erased: the robot has no whole firmware now and stays in its ROM bootloader; flash a good image with"
+        " --in-bootloader"
+    )
+
+
 def first_mismatch(read: bytes, expected: bytes) -> int | None:
     if len(read) != len(expected):
         return min(len(read), len(expected))

@@ -10,6 +10,8 @@ from firmware_bridge.flash import (
     FlashError,
     FlashResult,
     check_image,
+    erase_chunks,
+    erase_refused,
     first_heard,
     first_mismatch,
     pages_for,
@@ -132,10 +134,13 @@ class An3154Host:
         return version, commands
 
     def erase(self, pages: tuple[int, ...]) -> None:
-        for i in range(0, len(pages), 8):
-            chunk = bytes(pages[i : i + 8])
-            self.t.send(Frame(ERASE, chunk))
-            self._ack(ERASE, f"Erase pages {list(chunk)}")
+        """Eight pages a command (AN3154), the image's last first (erase_chunks)."""
+        for k, chunk in enumerate(erase_chunks(pages, 8)):
+            self.t.send(Frame(ERASE, bytes(chunk)))
+            try:
+                self._ack(ERASE, f"Erase pages {list(chunk)}")
+            except FlashError as exc:
+                raise erase_refused(chunk, len(pages), k == 0, str(exc)) from None
             self._ack(ERASE, f"Erase pages {list(chunk)} done")
 
     def write(self, address: int, block: bytes) -> None:

@@ -13,6 +13,8 @@ from firmware_bridge.flash import (
     FlashError,
     FlashResult,
     check_image,
+    erase_chunks,
+    erase_refused,
     first_heard,
     first_mismatch,
     pages_for,
@@ -146,8 +148,11 @@ def flash_uart(
         bl = Stm32Bootloader(bootloader_port(ser, reset, boot0), device_family="F1", verbosity=0)
         bl.reset_from_system_memory()
         bl.get()
-        for i in range(0, len(pages), ERASE_CHUNK):
-            bl.erase_memory(list(pages[i : i + ERASE_CHUNK]))
+        for k, chunk in enumerate(erase_chunks(pages, ERASE_CHUNK)):
+            try:
+                bl.erase_memory(list(chunk))
+            except CommandError as exc:
+                raise erase_refused(chunk, len(pages), k == 0, str(exc)) from None
         bl.write_memory_data(address, data)
         read = bytes(bl.read_memory_data(address, len(data)))
         bad = first_mismatch(read, data)
