@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--gui", action="store_true", help="open the simulator's window (backends that have one)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     m = sub.add_parser("metrics", help="print the metrics of a trajectory.csv as JSON")
-    m.add_argument("trajectory", type=Path)
+    m.add_argument("trajectory", type=Path, help="a trajectory.csv, or the run directory that holds one")
     m.add_argument(
         "--scenario",
         type=Path,
@@ -140,6 +140,8 @@ def _metrics(args: argparse.Namespace) -> int:
     from csmc.runner import footprint_clearance, read_trajectory
     from csmc.scenario import RobotSpec, load_scenario
 
+    if args.trajectory.is_dir():  # a run directory, as inspect-scan takes
+        args.trajectory = args.trajectory / "trajectory.csv"
     data = read_trajectory(args.trajectory)
     source = args.scenario or args.trajectory.with_name("scenario.json")
     scenario = load_scenario(source) if args.scenario or source.is_file() else None

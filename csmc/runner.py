@@ -387,7 +387,7 @@ def write_run(
         "controller": scenario.controller,
         "backend": backend,
         "seed": scenario.seed,
-        "duration": log.t[-1] if log.t else 0.0,
+        "duration": round(log.t[-1], 6) if log.t else 0.0,  # as trajectory.csv writes t
         "controller_faults": faults,
         "robot_faults": robot_faults,
         "interrupted": stopped_by is not None,

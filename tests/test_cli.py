@@ -57,6 +57,9 @@ def test_metrics_command_reproduces_the_run_metrics(run_dir, capsys):
     ran = json.loads((run_dir / "metrics.json").read_text())
     for key in ("rmse_dist", "rmse_sigma_scale", "j_overall", "min_robot_distance", "chattering"):
         assert got[key] == pytest.approx(ran[key], rel=1e-4, abs=1e-6), key
+    assert main(["metrics", str(run_dir)]) == 0, "the run directory, as inspect-scan takes it"
+    assert json.loads(capsys.readouterr().out) == got
+    assert ran["duration"] == round(ran["duration"], 6), "the last tick's t, as trajectory.csv writes it"
 
 
 WALL_ACROSS = """name: wall-across
