@@ -95,6 +95,8 @@ class ScanRecorder:
 
 def load_frames(run_dir: str | Path) -> tuple[list[ScanFrame], Pose2D]:
     """Read a run's scans.npz back, with the sensor offset; a clear error when the run recorded none."""
+    if not Path(run_dir).is_dir():
+        raise FileNotFoundError(f"{run_dir}: no such run directory; expected a directory written by `csmc run`")
     path = Path(run_dir) / FILE
     if not path.is_file():
         raise FileNotFoundError(

@@ -141,6 +141,12 @@ def test_default_frame_is_the_tightest_and_errors_are_clear(run_dir, tmp_path, c
     assert "expected at least one of --png" in capsys.readouterr().err
     assert main(["inspect-scan", str(tmp_path), "--png", str(tmp_path / "x.png")]) == 2
     assert "no recorded scans" in capsys.readouterr().err
+    assert main(["inspect-scan", str(tmp_path / "nodir"), "--png", str(tmp_path / "x.png")]) == 2
+    assert "nodir: no such run directory; expected a directory written by `csmc run`" in capsys.readouterr().err
+    last = max(f.stamp for f in frames)
+    assert main(["inspect-scan", str(run_dir), "--ply", str(tmp_path / "x.ply"), "--time", "1000"]) == 2
+    assert f"--time 1000: the run's scans span 0.00-{last:.2f} s" in capsys.readouterr().err
+    assert insp.pick_frame(frames, last + 0.05).stamp == last, "beside the last scan is the last scan"
     monkeypatch_env = {"DISPLAY": "", "WAYLAND_DISPLAY": ""}
     import os
 

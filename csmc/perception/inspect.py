@@ -49,6 +49,10 @@ def pick_frame(frames: list[ScanFrame], time: float | None) -> ScanFrame:
     """The frame nearest `time`, or without one the tightest moment of the run (smallest s)."""
     if time is None:
         return min(frames, key=lambda f: f.scale)
+    first, last = min(f.stamp for f in frames), max(f.stamp for f in frames)
+    step = (last - first) / (len(frames) - 1) if len(frames) > 1 else 0.0  # a scan period: nearest is beside it
+    if not first - step <= time <= last + step:
+        raise ValueError(f"--time {time:g}: the run's scans span {first:.2f}-{last:.2f} s; expected a time within them")
     return min(frames, key=lambda f: abs(f.stamp - time))
 
 
