@@ -11,6 +11,7 @@ from pathlib import Path
 from csmc.argtypes import bounded
 
 DEFAULT_BACKEND = "pybullet"
+FLAG_BACKENDS = "expected --gui only with --backend pybullet (its window), --robots only with --backend bridge"
 
 
 _positive = bounded(float, 0.0, math.inf, "a positive number", above=True)
@@ -92,6 +93,7 @@ def _warn_robot_faults(episodes: list[dict]) -> None:
 def _run(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
+    from csmc.robot import BackendOptionError
     from csmc.runner import run
     from csmc.scenario import load_scenario
 
@@ -110,8 +112,11 @@ def _run(args: argparse.Namespace) -> int:
                 task = progress.add_task(label, total=scenario.duration)
                 tick = lambda t, _: progress.update(task, completed=t)  # noqa: E731
                 result = run(scenario, args.backend, out, on_tick=tick, backend_options=options)
-    except BaseException:
+    except BaseException as exc:
         _remove_made(chain, before)  # a run that failed before writing leaves no empty directory it made
+        if isinstance(exc, BackendOptionError):  # in the command line's words, not the backend's options
+            flags = ", ".join(f"--{k}" for k in exc.unknown)
+            raise ValueError(f"{flags}: not for --backend {args.backend}; {FLAG_BACKENDS}") from None
         raise
     _summary(result)
     return 0

@@ -84,7 +84,11 @@ def backend_factory(name: str) -> BackendFactory:
 
 
 class BackendOptionError(ValueError):
-    """An option the named backend does not take (say --robots for a simulator)."""
+    """An option the named backend does not take (say --robots for a simulator); `unknown` names them."""
+
+    def __init__(self, message: str, unknown: list[str]) -> None:
+        super().__init__(message)
+        self.unknown = unknown
 
 
 def _check_options(name: str, factory: BackendFactory, options: dict[str, Any]) -> None:
@@ -100,7 +104,8 @@ def _check_options(name: str, factory: BackendFactory, options: dict[str, Any]) 
     if unknown:
         raise BackendOptionError(
             f"backend {name!r} does not take option(s) {', '.join(unknown)}; "
-            f"expected only: {', '.join(takes) or 'none'} (for example, --robots is for --backend bridge)"
+            f"expected only: {', '.join(takes) or 'none'} (for example, --robots is for --backend bridge)",
+            unknown,
         )
 
 

@@ -205,7 +205,10 @@ def test_default_backend_is_pybullet_and_a_wrong_option_is_an_error(tmp_path, ca
     robots = tmp_path / "robots.yaml"
     robots.write_text("robots: []\n")
     assert main(["run", "open-field", "--backend", "kinematic", "--robots", str(robots), "--out", str(tmp_path)]) == 2
-    assert "does not take option(s) robots" in capsys.readouterr().err
+    assert "--robots: not for --backend kinematic; expected --gui only with" in capsys.readouterr().err
+    assert main(["run", "open-field", "--backend", "kinematic", "--gui", "--out", str(tmp_path / "gui")]) == 2
+    assert "--gui: not for --backend kinematic; expected --gui only" in capsys.readouterr().err
+    assert not (tmp_path / "gui").exists()
 
 
 def test_an_out_path_that_cannot_be_a_directory_is_refused_before_the_run(tmp_path, capsys, monkeypatch):
