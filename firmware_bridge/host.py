@@ -95,6 +95,7 @@ class HostLink:
         """stale_after (s) None takes STALE_AFTER_S."""
         self.url = url
         self._opener = opener
+        self._reconnect_failure: str | None = None  # the last reopen's failure, said once until it changes
         self.stale_after = STALE_AFTER_S if stale_after is None else stale_after
         self.nodes: dict[int, NodeView] = {}
         self.fault: str | None = None
@@ -265,7 +266,10 @@ class HostLink:
         try:
             transport = self._opener(self.url)
         except TransportError as exc:
-            log.warning("reconnect to %s failed: %s", self.url, exc)
+            said = f"reconnect to {self.url} failed: {exc}"
+            if said != self._reconnect_failure:  # once per reason, not every period: 35 lines in 7 s hid the fault
+                log.warning("%s; trying again every %g s", said, RECONNECT_PERIOD_S)
+            self._reconnect_failure = said
             return
         with self._lock:
             if self._halt.is_set():  # close() ran while the port was opening
@@ -273,6 +277,9 @@ class HostLink:
                 return
             self._transport = transport
             self.reconnects += 1
+        if self._reconnect_failure is not None:
+            log.warning("reconnected to %s", self.url)
+            self._reconnect_failure = None
         for node in list(self.nodes):
             self.send("CONTROL", node, Action=choice("CONTROL", "Action", "DISARM"))
         with self._lock:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 from pathlib import Path
 
@@ -472,6 +473,39 @@ def test_a_link_fault_stays_latched_though_the_link_is_back_before_the_robot_is_
     assert fault is not None and "adapter unplugged" in fault
     assert dropped == 1, "no setpoint until the operator clears the fault"
     assert armed and cleared is None
+
+
+def test_a_port_that_cannot_be_reopened_is_reported_once_per_reason_and_the_reconnect_once(caplog) -> None:
+    """Logged every reopen period, a dead link printed 35 lines in 7 s, and the fault scrolled away."""
+    import logging
+
+    from firmware_bridge.host import RECONNECT_PERIOD_S
+
+    with emulated_bus((1,)) as (url, emu):
+        opened: list = []
+        unplugged = threading.Event()
+        reasons = iter(["no such device", "no such device", "no such device", "permission denied"])
+
+        def opener(u: str):
+            if unplugged.is_set():
+                reason = next(reasons, None)
+                if reason is not None:
+                    raise TransportError(reason)
+            return FailsOnDemand(u, opened)
+
+        link = HostLink(url, opener=opener)
+        with caplog.at_level(logging.WARNING, logger="firmware_bridge.host"):
+            unplugged.set()
+            FailsOnDemand.fail = True
+            link.send("HEARTBEAT", 0, Counter=0, ProtoMajor=PROTO_MAJOR)
+            assert link.wait_for(1, lambda v: link.reconnects > 0, 6 * RECONNECT_PERIOD_S + 2.0)
+        link.close()
+    said = [r.getMessage() for r in caplog.records if "reconnect" in r.getMessage()]
+    assert [m.split(": ", 1)[1] for m in said[:-1]] == [
+        "no such device; trying again every 0.2 s",
+        "permission denied; trying again every 0.2 s",
+    ], said
+    assert said[-1] == f"reconnected to {url}"
 
 
 def test_a_late_error_from_a_replaced_port_does_not_close_the_new_one() -> None:
