@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shlex
 import threading
 import time
 
@@ -91,7 +92,7 @@ class BridgeRobot:
         if faults & 2:
             raise RuntimeError(
                 f"{self.name}: node {self.node} has its e-stop latched; check the robot, then clear it with"
-                f" `fwbridge drive --transport {self.link.url} --node {self.node} --clear-faults`"
+                f" `fwbridge drive --transport {shlex.quote(self.link.url)} --node {self.node} --clear-faults`"
             )
         if faults & 1:
             self.link.send("CONTROL", self.node, Action=ACTION["CLEAR_FAULTS"])

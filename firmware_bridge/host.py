@@ -31,6 +31,7 @@ REQUEST_RETRY_S = 0.25
 """How long the host waits for FW_VERSION or PARAM_RESP before asking again, within the request's timeout."""
 STALE_AFTER_S = 0.1
 RECONNECT_PERIOD_S = 0.2
+FLOAT32_MAX = 3.4028234663852886e38  # PARAM_REQ's Value
 
 FeedbackListener = Callable[["NodeView"], None]
 
@@ -193,6 +194,10 @@ class HostLink:
 
     def _param(self, node: int, name: str, value: float | None, timeout: float) -> float:
         spec = param(name)
+        if value is not None and not abs(value) <= FLOAT32_MAX:  # NaN too: PARAM_REQ carries a float32
+            raise ValueError(
+                f"{name}={value}: expected a finite number, {spec.minimum:g}..{spec.maximum:g} {spec.unit} on this node"
+            )
         v = self.view(node)
         with v.changed:
             v.params.pop(spec.id, None)

@@ -508,6 +508,24 @@ def test_a_port_that_cannot_be_reopened_is_reported_once_per_reason_and_the_reco
     assert said[-1] == f"reconnected to {url}"
 
 
+def test_a_latched_e_stop_refuses_the_connect_with_a_command_that_pastes_into_a_shell() -> None:
+    """The URL's `?` is a shell glob: unquoted, the suggested clear-faults command failed when pasted."""
+    import shlex
+
+    with emulated_bus((1,)) as (url, emu):
+        spelled = f"{url}?receive_own_messages=false"
+        r = robot(spelled)
+        r.link.send("ESTOP", 1, Reason=choice("ESTOP", "Reason", "HOST_FAULT"))
+        until(lambda: int(emu.devices[0].firmware.faults) & 2, within=2.0)
+        try:
+            with pytest.raises(RuntimeError, match="e-stop latched") as refused:
+                r.connect()
+        finally:
+            r.link.close()
+    command = str(refused.value).split("`")[1]
+    assert shlex.split(command) == ["fwbridge", "drive", "--transport", spelled, "--node", "1", "--clear-faults"]
+
+
 def test_a_late_error_from_a_replaced_port_does_not_close_the_new_one() -> None:
     with emulated_bus((1,)) as (url, emu):
         opened: list = []

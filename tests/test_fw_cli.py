@@ -385,6 +385,9 @@ def test_info_writes_parameters_and_refuses_bad_ones(slcan_url: str, capsys: pyt
     assert "unknown parameter 'NOPE'" in capsys.readouterr().err
     assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS"]) == 2
     assert "expected NAME=NUMBER" in capsys.readouterr().err
+    for value in ("inf", "nan", "1e39"):  # PARAM_REQ carries a float32: cantools' own error said nothing of the range
+        assert main(["info", "-t", slcan_url, "-n", "2", "--set", f"MAX_WHEEL_SPEED={value}"]) == 2
+        assert "expected a finite number, 1..80 rad/s on this node" in capsys.readouterr().err
     assert main(["info", "-t", slcan_url, "-n", "2", "--set", "WATCHDOG_MS=200"]) == 0
 
 
