@@ -524,6 +524,7 @@ def test_a_latched_e_stop_refuses_the_connect_with_a_command_that_pastes_into_a_
             r.link.close()
     command = str(refused.value).split("`")[1]
     assert shlex.split(command) == ["fwbridge", "drive", "--transport", spelled, "--node", "1", "--clear-faults"]
+    assert f"--transport '{spelled}' " in command, "quoted: zsh refuses an unmatched glob, bash may match a file"
 
 
 def test_a_late_error_from_a_replaced_port_does_not_close_the_new_one() -> None:
