@@ -517,6 +517,7 @@ def test_a_latched_e_stop_refuses_the_connect_with_a_command_that_pastes_into_a_
         r = robot(spelled)
         r.link.send("ESTOP", 1, Reason=choice("ESTOP", "Reason", "HOST_FAULT"))
         until(lambda: int(emu.devices[0].firmware.faults) & 2, within=2.0)
+        assert r.link.wait_for(1, lambda v: v.status is not None and int(v.status["Faults"]) & 2, 2.0), "reported"
         try:
             with pytest.raises(RuntimeError, match="e-stop latched") as refused:
                 r.connect()
