@@ -482,7 +482,12 @@ def load_scenario(name_or_path: str | Path, **overrides: Any) -> Scenario:
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     given = {k: v for k, v in overrides.items() if v is not None}
-    if isinstance(data, dict):
-        data = {**data, **given}
-    source = f"{path} with {', '.join(f'{k}: {v}' for k, v in given.items())} overridden" if given else str(path)
-    return parse_scenario(data, source)
+    merged = {**data, **given} if isinstance(data, dict) else data
+    if given:
+        try:
+            parse_scenario(data, str(path))
+        except ScenarioError:
+            pass  # the file's own problems: named as the file's, below (an override may also mend them)
+        else:  # only the overrides can be at fault
+            return parse_scenario(merged, f"{path} with {', '.join(f'{k}: {v}' for k, v in given.items())} overridden")
+    return parse_scenario(merged, str(path))

@@ -129,10 +129,17 @@ class StartBlockedError(ValueError):
 
 
 def check_starts(
-    world: WorldMap, starts: Sequence[Pose2D], footprint: float, source: str, names: Sequence[str] | None = None
+    world: WorldMap,
+    starts: Sequence[Pose2D],
+    footprint: float,
+    source: str,
+    names: Sequence[str] | None = None,
+    noise: float = 0.0,
 ) -> None:
-    """Refuse start poses whose footprint disc touches an obstacle or another robot's, naming both."""
+    """Refuse start poses whose footprint disc touches an obstacle or another robot's, naming both; `noise` is the
+    scenario's start.position_noise where it moved the starts (m), named among the remedies."""
     names = list(names) if names is not None else [f"follower{i}" for i in range(len(starts))]
+    moved = f", or lower start.position_noise ({noise:g} m moved the slots) or try another seed" if noise else ""
     for name, p in zip(names, starts, strict=True):
         if not p.is_finite():
             raise StartBlockedError(f"{source}: {name} starts at {p}; expected a finite pose (x, y, theta)")
@@ -141,7 +148,7 @@ def check_starts(
             raise StartBlockedError(
                 f"{source}: {name} starts at ({p.x:.2f}, {p.y:.2f}) with {d - footprint:+.3f} m clearance "
                 f"to {label}; expected its {footprint} m footprint clear of every obstacle: move leader.start, "
-                "shrink the formation or move the obstacle"
+                f"shrink the formation or move the obstacle{moved}"
             )
     for i, k in itertools.combinations(range(len(starts)), 2):
         gap = math.dist(starts[i].as_tuple()[:2], starts[k].as_tuple()[:2])

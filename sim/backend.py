@@ -172,6 +172,7 @@ class PyBulletBackend:
         solver_iterations: int = SOLVER_ITERATIONS,
         realtime: bool | None = None,
     ) -> None:
+        noise = 0.0 if starts is not None else scenario.start.position_noise  # it moved the slots
         starts = list(starts) if starts is not None else scenario.follower_starts()
         _check_options(gui, realtime, starts, lidar, solver_iterations)
         spec = scenario.robot
@@ -190,7 +191,7 @@ class PyBulletBackend:
         self.world = WorldMap(scenario.map)
         self._map_margin = mesh_overshoot(scenario.map) + CONTACT_MARGIN
         self.footprint = spec.footprint_radius
-        check_starts(self.world, starts, spec.footprint_radius, scenario.name, names)
+        check_starts(self.world, starts, spec.footprint_radius, scenario.name, names, noise)
         lidar = lidar or spec.lidar()
         _check_reach(scenario, starts, lidar)
         self.solver_iterations = solver_iterations

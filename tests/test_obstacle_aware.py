@@ -70,8 +70,13 @@ def test_blocked_start_is_refused_naming_robot_and_obstacle(tmp_path):
             "leader": {"start": [0, 0, 0], "waypoints": [[5, 0]]},
         }
     )
-    with pytest.raises(StartBlockedError, match=r"follower0 starts at \(0.60, 0.00\).*map.cylinders\[0\]"):
+    with pytest.raises(StartBlockedError, match=r"follower0 starts at \(0.60, 0.00\).*map.cylinders\[0\]") as plain:
         run(sc, "kinematic", tmp_path)
+    assert "position_noise" not in str(plain.value), "no noise moved these slots"
+    noisy = parse_scenario({**sc.model_dump(by_alias=True), "start": {"position_noise": 0.02}})
+    for backend in ("kinematic", "pybullet"):
+        with pytest.raises(StartBlockedError, match=r"or lower start.position_noise \(0.02 m moved the slots\)"):
+            run(noisy, backend, tmp_path)
 
 
 def test_scaling_keys_reach_the_scaler_and_sector_mode_runs(tmp_path):

@@ -306,9 +306,15 @@ def test_a_scenario_file_with_a_key_given_twice_or_not_utf8_is_refused_naming_it
         load_scenario(binary)
 
 
-def test_an_override_that_breaks_a_scenario_is_named_as_the_override():
+def test_an_override_that_breaks_a_scenario_is_named_as_the_override_and_a_files_own_problem_as_the_files(tmp_path):
     with pytest.raises(ScenarioError, match=r"(?s)open-field.yaml with duration: 0.001 overridden: .*got 0.001 s"):
         load_scenario("open-field", duration=0.001)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: bad\nleader: {goal: [5, 0]}\nduration: -1\n")
+    with pytest.raises(ScenarioError) as own:
+        load_scenario(bad, seed=3, controller="smc")
+    assert str(own.value).startswith(f"{bad}: 1 problem(s)") and "duration" in str(own.value)
+    assert load_scenario(bad, duration=5).duration == 5, "an override may mend the file's own problem"
 
 
 @settings(max_examples=200, deadline=None)
