@@ -178,8 +178,11 @@ class HostLink:
         with v.changed:
             v.version = None
         if not self._ask(node, "FW_VERSION_REQ", lambda n: n.version is not None, timeout, True):
+            with self._lock:
+                others = sorted(n for n, w in self.nodes.items() if n != node and w.frames)
+            heard = f"; node {', '.join(map(str, others))} answers on it: is that the robot?" if others else ""
             raise HandshakeError(
-                f"{self.url} node {node}: no FW_VERSION within {timeout:.1f} s; check the transport, the node"
+                f"{self.url} node {node}: no FW_VERSION within {timeout:.1f} s{heard}; check the transport, the node"
                 " number and power (or flash firmware with `fwbridge flash`)"
             )
         ver = dict(v.version or {})

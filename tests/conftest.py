@@ -7,14 +7,11 @@ import math
 
 import numpy as np
 import pytest
+from fw_helpers import STARVED_STALE_AFTER_S, STARVED_STOP_CONFIRM_S, STARVED_WATCHDOG_MS
 
 from csmc.kinematics import integrate_twist
 from csmc.scenario import parse_scenario
 from csmc.types import Twist2D
-
-STARVED_STALE_AFTER_S = 0.5
-STARVED_STOP_CONFIRM_S = 0.6
-STARVED_WATCHDOG_MS = 1000.0
 
 
 def pytest_addoption(parser) -> None:

@@ -13,6 +13,12 @@ from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.links import CanEmulator
 from firmware_bridge.protocol import Frame, decode
 
+# real-time limits a starved CI host can keep (tests/conftest.py's starved_host): the product's are 0.1 s, 0.15 s
+# and 200 ms
+STARVED_STALE_AFTER_S = 0.5
+STARVED_STOP_CONFIRM_S = 0.6
+STARVED_WATCHDOG_MS = 1000.0
+
 _ids = itertools.count()
 
 

@@ -372,10 +372,11 @@ def test_connect_gives_the_parameter_read_its_whole_timeout() -> None:
             r.link.close()
 
 
-def test_handshake_times_out_on_a_silent_node() -> None:
+def test_handshake_times_out_on_a_silent_node_and_names_the_node_that_answers() -> None:
     with emulated_bus((1,)) as (url, _):
         link = HostLink(url)
-        with pytest.raises(HandshakeError, match="node 7: no FW_VERSION"):
+        assert link.wait_for(1, lambda v: v.frames > 0, 2.0)
+        with pytest.raises(HandshakeError, match="node 7: no FW_VERSION within 0.2 s; node 1 answers on it: is that"):
             link.handshake(7, timeout=0.2)
         link.close()
 

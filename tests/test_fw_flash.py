@@ -126,12 +126,21 @@ def test_can_flash_refuses_while_another_node_is_on_the_bus(other: int) -> None:
     with emulated_bus((2,)) as (url, emu), bystander(url, other) as by:
         with pytest.raises(
             FlashError, match=rf"refusing to flash node 2.*node {other} \([^)]*STATUS.*--bootloader-bus"
-        ):
+        ) as refused:
             flash_can(url, FLASH_BASE, IMAGE, 2)
         target = emu.devices[0]
         assert target.mode == "app" and target.firmware.fw_version == (1, 0, 0), "refused before ENTER_BOOTLOADER"
         assert by.firmware.state.name == "IDLE" and int(by.firmware.faults) == 0, "the bystander heard no AN3154"
         assert by.firmware.fw_version == (1, 0, 0)
+        assert "was not heard" not in str(refused.value), "node 2 was: the bystander is the problem"
+
+
+def test_a_flash_of_a_node_not_on_the_bus_suggests_the_node_that_is() -> None:
+    """Told only to power the other robots off, the engineer would have powered off the one robot to flash."""
+    with emulated_bus((1,)) as (url, emu):
+        with pytest.raises(FlashError, match=r"Node 3 itself was not heard: if node 1 is the robot to flash, give its"):
+            flash_can(url, FLASH_BASE, IMAGE, 3)
+        assert emu.devices[0].mode == "app" and emu.devices[0].firmware.fw_version == (1, 0, 0)
 
 
 def test_can_flash_refuses_a_node_on_the_bootloader_bus_before_enter_bootloader() -> None:

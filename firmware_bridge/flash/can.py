@@ -47,17 +47,28 @@ def sender(frame: Frame) -> tuple[str, str]:
     return f"node {d.node}", d.name
 
 
-def cross_talk(seen: list[tuple[str, str]], node: int, when: str, in_bootloader: bool = True) -> FlashError:
-    """The refusal when other traffic shares the bootloader bus: AN3154's ids are the application's too."""
+def cross_talk(
+    seen: list[tuple[str, str]], node: int, when: str, in_bootloader: bool = True, target_heard: bool = True
+) -> FlashError:
+    """The refusal when other traffic shares the bootloader bus: AN3154's ids are the application's too. With the
+    target unheard, another node's traffic most likely means a wrong --node, which the refusal says first."""
     by_sender: dict[str, list[str]] = {}
     for who, what in seen:
         if what not in by_sender.setdefault(who, []):
             by_sender[who].append(what)
     who = ", ".join(f"{w} ({', '.join(m)})" for w, m in by_sender.items())
+    nodes = [w for w in by_sender if w.startswith("node ")]
+    wrong = (
+        f" Node {node} itself was not heard: if {' or '.join(nodes)} is the robot to flash, give its number with"
+        " --node; nothing was sent."
+        if not target_heard and nodes
+        else ""
+    )
     return FlashError(
-        f"refusing to flash node {node} over CAN: {when} the bus carried traffic from {who}. The ROM bootloader's"
-        " identifiers overlap the application's (its Get reply on id 0x000 is a broadcast ESTOP, id 0x043 is both"
-        " node 3's STATUS and the Erase command), so other nodes would corrupt the flash and latch their e-stop."
+        f"refusing to flash node {node} over CAN: {when} the bus carried traffic from {who}.{wrong}"
+        " The ROM bootloader's identifiers overlap the application's (its Get reply on id 0x000 is a broadcast"
+        " ESTOP, id 0x043 is both node 3's STATUS and the Erase command), so other nodes would corrupt the flash"
+        " and latch their e-stop."
         " Power the other robots off (or unplug them from the bus) and close other host programs, or give a bus"
         " with only this robot on it via --bootloader-bus; then flash again"
         + (f" (power-cycle node {node} first to leave its bootloader)." if in_bootloader else ".")
@@ -72,12 +83,14 @@ def expect_quiet(bus: Transport, node: int, listen: float, target_ok: float, whe
     in_bootloader = math.isfinite(target_ok)
     start = time.monotonic()
     seen: list[tuple[str, str]] = []
+    heard = False
     while (left := start + listen - time.monotonic()) > 0:
         f = bus.recv(left)
         if f is None:
             continue
         who, what = sender(f)
         if who == f"node {node}":
+            heard = True
             if time.monotonic() - start < target_ok:
                 continue
             if in_bootloader:
@@ -88,7 +101,7 @@ def expect_quiet(bus: Transport, node: int, listen: float, target_ok: float, whe
                 )
         seen.append((who, what))
     if seen:
-        raise cross_talk(seen, node, when, in_bootloader)
+        raise cross_talk(seen, node, when, in_bootloader, heard or in_bootloader)
 
 
 class An3154Host:
