@@ -5,7 +5,7 @@ from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from csmc.comm import Comm
@@ -427,6 +427,7 @@ def test_a_wall_stays_one_beta_agent_with_a_beam_dropping_out_or_range_noise():
 
 
 @given(st.floats(0.0, 1e3), st.floats(1e-300, 1e3))
+@example(z=429.93437220068245, eps=897.4805713755904)  # a float's ** 0.5 and numpy's sqrt differed in the last bit
 def test_the_sigma_norm_keeps_its_digits_for_any_epsilon(z, eps):
     """(sqrt(1 + eps z^2) - 1) / eps, Olfati-Saber's Eq. 8, without its cancellation at small eps."""
     from fractions import Fraction

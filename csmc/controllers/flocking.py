@@ -59,7 +59,7 @@ def sigma_norm(z, eps: float):
     Computed as z^2 / (sqrt(1 + eps z^2) + 1), the same value without the cancellation: the form above
     lost every digit for a small eps (1e-300 gave 0, and a lattice range of 0 divided by zero).
     """
-    return z * z / ((1.0 + eps * z * z) ** 0.5 + 1.0)
+    return z * z / (_sqrt(1.0 + eps * z * z) + 1.0)
 
 
 def bump(z: float, h: float) -> float:
@@ -73,7 +73,13 @@ def bump(z: float, h: float) -> float:
 
 def _sigma1(z):
     """z / sqrt(1 + z^2); floats or arrays."""
-    return z / (1.0 + z * z) ** 0.5
+    return z / _sqrt(1.0 + z * z)
+
+
+def _sqrt(x):
+    """A correctly rounded square root of a float or an array, so both give the same bits: a float's ** 0.5 is
+    pow(), which can differ from numpy's sqrt in the last digit."""
+    return np.sqrt(x) if isinstance(x, np.ndarray) else math.sqrt(x)
 
 
 def phi_alpha(z: float, r_a: float, d_a: float, g: FlockingGains) -> float:
