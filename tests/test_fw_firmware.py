@@ -311,3 +311,35 @@ def test_a_plant_at_rest_skips_its_step_exactly_as_the_full_step_would_leave_it(
         fast.step((0.0,) * 4, 0.002, (0.5, 2.0, 0.0))
         full.step((0.0,) * 4, 0.002, (0.5, 2.0, 0.0))
     assert (fast.pose, fast.twist, fast._accel, fast.wheels) == (full.pose, full.twist, full._accel, full.wheels)
+
+
+def test_several_nodes_on_one_emulated_adapter_go_out_in_one_write_a_tick() -> None:
+    """One pty write a frame, each waiting out a slow reader, let three nodes' STATUS fall 650-790 ms apart where
+    one node's fell 29 ms apart; a tick's frames now go out together, and a full pty drops them together."""
+    import os
+    import time
+
+    from firmware_bridge.emulator.device import Device
+    from firmware_bridge.emulator.links import SlcanPtyEmulator
+
+    emu = SlcanPtyEmulator([Device(n, "can", time.monotonic()) for n in (1, 2, 3)])
+    writes: list[bytes] = []
+    real_write = emu.pty.write
+    emu.pty.write = lambda data, patience=0.05: (writes.append(bytes(data)), real_write(data, patience))[1]
+    host = os.open(emu.path, os.O_RDWR | os.O_NONBLOCK)
+    emu.start()
+    try:
+        os.write(host, b"S8\rO\r")  # open the adapter at 1 Mbit/s, as python-can's slcan does
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            try:
+                os.read(host, 65536)
+            except BlockingIOError:
+                time.sleep(0.002)
+    finally:
+        emu.stop()
+        os.close(host)
+    frame_writes = [w for w in writes if w.startswith(b"t")]
+    frames = sum(w.count(b"\rt") + 1 for w in frame_writes)
+    assert frames >= 100, f"{frames} frames in 0.5 s from three nodes"
+    assert 2 * len(frame_writes) < frames, f"{len(frame_writes)} writes for {frames} frames"

@@ -54,30 +54,32 @@ class EmulatorLink(ABC, threading.Thread):
                 now = self.clock()
                 if now >= next_tick:
                     next_tick = max(next_tick + PHYSICS_DT, now - 0.05)
-                    for d in self.devices:
-                        self._emit(d, d.poll(now))
+                    self._send([f for d in self.devices for f in self._heard(d, d.poll(now))])
         except BaseException as exc:  # noqa: BLE001 - reported to whoever owns the thread
             self.error = exc
         finally:
             self._close()
 
-    def _emit(self, source: Device, frames: list[Frame]) -> None:
-        """Put a device's frames on the wire; a link with several devices is one CAN bus, so they hear them too.
+    def _heard(self, source: Device, frames: list[Frame]) -> list[Frame]:
+        """A device's frames as the wire carries them, each followed by what the link's other devices answer: a
+        link with several devices is one CAN bus, so they hear them too. The caller sends them in one write: one
+        write a frame, each waiting out a slow reader, let three nodes' STATUS fall 650-790 ms apart.
 
         No cycle is possible: the application answers only HOST ids and the ROM bootloader only its command
         ids, and the bootloader's replies to application frames land on ids the application does not take.
         """
         if len(self.devices) == 1:
-            self._send(frames)
-            return
+            return frames
+        wire: list[Frame] = []
         pending = [(source, f) for f in frames]
         while pending:
             src, f = pending.pop(0)
-            self._send([f])
+            wire.append(f)
             now = self.clock()
             for d in self.devices:
                 if d is not src:
                     pending.extend((d, reply) for reply in d.on_frame(f, now))
+        return wire
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the thread and release the wire (also when the thread never started)."""
@@ -113,8 +115,7 @@ class CanEmulator(EmulatorLink):
             return
         while frame is not None:
             now = self.clock()
-            for d in self.devices:
-                self._emit(d, d.on_frame(frame, now))
+            self._send([f for d in self.devices for f in self._heard(d, d.on_frame(frame, now))])
             frame = self.transport.recv(0)
 
     def _send(self, frames: list[Frame]) -> None:
@@ -204,9 +205,7 @@ class SlcanPtyEmulator(EmulatorLink):
         if reply:
             self.pty.write(reply)
         now = self.clock()
-        for f in frames:
-            for d in self.devices:
-                self._emit(d, d.on_frame(f, now))
+        self._send([out for f in frames for d in self.devices for out in self._heard(d, d.on_frame(f, now))])
 
     def _send(self, frames: list[Frame]) -> None:
         if frames and self.adapter.open:
