@@ -74,8 +74,7 @@ class KinematicBackend:
         self.max_wheel_speed = spec.max_wheel_speed
         self.actuator_noise = spec.actuator_noise
         self.odometry_noise = spec.odometry_noise
-        noise = 0.0 if starts is not None else scenario.start.position_noise  # it moved the slots
-        starts = list(starts) if starts is not None else scenario.follower_starts()
+        starts, noise = scenario.starts_used(starts)
         self.world = WorldMap(scenario.map)
         check_starts(self.world, starts, spec.footprint_radius, scenario.name, noise=noise)
         self.robots = [KinematicRobot(f"follower{i}", p) for i, p in enumerate(starts)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import fields
 from importlib import resources
 from pathlib import Path
@@ -409,6 +410,13 @@ class Scenario(_Strict):
         start = (self.leader.start[0], self.leader.start[1])
         rest = list(self.leader.waypoints) if self.leader.waypoints else [self.leader.goal]
         return [start, *[tuple(p) for p in rest]]
+
+    def starts_used(self, starts: Sequence[Pose2D] | None) -> tuple[list[Pose2D], float]:
+        """The start poses a backend uses (those it was given, else follower_starts()), and the start.position_noise
+        that moved them (0 for starts given), which a refusal of a blocked start names."""
+        if starts is not None:
+            return list(starts), 0.0
+        return self.follower_starts(), self.start.position_noise
 
     def follower_starts(self) -> list[Pose2D]:
         """Each follower's slot around the leader's start at scale s_max, where the scaling starts, plus seeded

@@ -65,8 +65,7 @@ def interrupts_held() -> Iterator[None]:
         yield
         return
     held: list[int] = []
-    previous = {s: signal.getsignal(s) for s in HELD}
-    previous = {s: h for s, h in previous.items() if h not in (signal.SIG_IGN, None)}
+    previous = {s: h for s in HELD if (h := signal.getsignal(s)) not in (signal.SIG_IGN, None)}
     for s in previous:
         signal.signal(s, lambda signum, _frame: held.append(signum))
     interrupted = False

@@ -172,8 +172,7 @@ class PyBulletBackend:
         solver_iterations: int = SOLVER_ITERATIONS,
         realtime: bool | None = None,
     ) -> None:
-        noise = 0.0 if starts is not None else scenario.start.position_noise  # it moved the slots
-        starts = list(starts) if starts is not None else scenario.follower_starts()
+        starts, noise = scenario.starts_used(starts)
         _check_options(gui, realtime, starts, lidar, solver_iterations)
         spec = scenario.robot
         rates = scenario.rates

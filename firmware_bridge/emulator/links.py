@@ -8,7 +8,7 @@ import threading
 import time
 import tty
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.firmware import PHYSICS_DT
@@ -54,16 +54,20 @@ class EmulatorLink(ABC, threading.Thread):
                 now = self.clock()
                 if now >= next_tick:
                     next_tick = max(next_tick + PHYSICS_DT, now - 0.05)
-                    self._send([f for d in self.devices for f in self._heard(d, d.poll(now))])
+                    self._send(self._on_wire((d, d.poll(now)) for d in self.devices))
         except BaseException as exc:  # noqa: BLE001 - reported to whoever owns the thread
             self.error = exc
         finally:
             self._close()
 
+    def _on_wire(self, outputs: Iterable[tuple[Device, list[Frame]]]) -> list[Frame]:
+        """Devices' frames, with what the others answer (_heard), for one write: one write a frame, each waiting
+        out a slow reader, let three nodes' STATUS on one link fall 650-790 ms apart."""
+        return [f for source, frames in outputs for f in self._heard(source, frames)]
+
     def _heard(self, source: Device, frames: list[Frame]) -> list[Frame]:
         """A device's frames as the wire carries them, each followed by what the link's other devices answer: a
-        link with several devices is one CAN bus, so they hear them too. The caller sends them in one write: one
-        write a frame, each waiting out a slow reader, let three nodes' STATUS fall 650-790 ms apart.
+        link with several devices is one CAN bus, so they hear them too.
 
         No cycle is possible: the application answers only HOST ids and the ROM bootloader only its command
         ids, and the bootloader's replies to application frames land on ids the application does not take.
@@ -115,7 +119,7 @@ class CanEmulator(EmulatorLink):
             return
         while frame is not None:
             now = self.clock()
-            self._send([f for d in self.devices for f in self._heard(d, d.on_frame(frame, now))])
+            self._send(self._on_wire((d, d.on_frame(frame, now)) for d in self.devices))
             frame = self.transport.recv(0)
 
     def _send(self, frames: list[Frame]) -> None:
@@ -205,7 +209,7 @@ class SlcanPtyEmulator(EmulatorLink):
         if reply:
             self.pty.write(reply)
         now = self.clock()
-        self._send([out for f in frames for d in self.devices for out in self._heard(d, d.on_frame(f, now))])
+        self._send(self._on_wire((d, d.on_frame(f, now)) for f in frames for d in self.devices))
 
     def _send(self, frames: list[Frame]) -> None:
         if frames and self.adapter.open:
