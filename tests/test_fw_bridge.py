@@ -1077,16 +1077,19 @@ def test_sequence_wraps_end_to_end_without_stale_errors() -> None:
     assert last == sent % 256
 
 
-def test_uart_link_loss_is_reported_and_nothing_is_sent() -> None:
+def test_uart_link_loss_is_reported_and_nothing_is_sent(tmp_path: Path) -> None:
     from firmware_bridge.emulator.device import Device
     from firmware_bridge.emulator.links import UartPtyEmulator
 
     emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
     emu.start()
-    r = robot(f"uart:{emu.path}")
+    port = tmp_path / "ttyUSB0"  # a device name that goes with the adapter, as udev's does: the pty's own
+    port.symlink_to(emu.path)  # number is soon another test process's pty, which the reopen would steal
+    r = robot(f"uart:{port}")
     try:
         r.connect()
         drive(r, Twist2D(0.1, 0, 0), 0.2)
+        port.unlink()
         emu.stop()  # the adapter is unplugged: the pty goes away
         until(lambda: r.link.fault is not None, within=5.0)
         time.sleep(2.5 * host.RECONNECT_PERIOD_S)  # two reopen attempts, which must find no port
