@@ -78,7 +78,7 @@ def _private_cache() -> Path:
     if uid is not None and (not stat.S_ISDIR(st.st_mode) or st.st_uid != uid or st.st_mode & 0o022):
         raise PermissionError(
             f"{d}: expected a directory of uid {uid} that only it can write, for the fused URDF copies; "
-            "remove it, or pass cache_dir"
+            "remove it, or set TMPDIR to a directory of your own"
         )
     return d
 

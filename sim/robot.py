@@ -20,8 +20,8 @@ HUB_JOINTS = tuple(f"wheel_{w}_joint" for w in WHEELS)
 # so 0.8 is the tyre-floor friction of a PU roller on sealed concrete.
 ROLLER_FRICTION = 0.8
 # rad/s: Bullet caps every joint of a multibody at 100 rad/s by default, which the free rollers reach strafing
-# at 0.83 m/s (sqrt(2) v / 0.012 m) and so lost strafing speed at the faster wheel speeds the motors allow; the
-# hubs' no-load 34.5 rad/s spins them to about 165 rad/s, and the cap stays as Bullet's guard against a solve
+# at 0.85 m/s (sqrt(2) v / 0.012 m) and so lost strafing speed at the faster wheel speeds the motors allow; the
+# hubs' no-load 34.5 rad/s spins them to about 163 rad/s, and the cap stays as Bullet's guard against a solve
 # that diverges
 JOINT_SPEED_CAP = 1000.0
 
@@ -130,7 +130,7 @@ class PyBulletRobot:
         )
         for j in range(-1, len(info)):
             # pybullet's default damping (0.04 (1 + |v|), quadratic) would brake the free rollers,
-            # which spin at up to 60 rad/s, and cost 2 % of strafing speed
+            # which spin at about 60 rad/s strafing at 0.5 m/s, and cost 2 % of strafing speed
             p.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
             if j in self.rollers:
                 p.setCollisionFilterGroupMask(body, j, ROLLER, MASKS[ROLLER], physicsClientId=cid)

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmc.scenario import ScenarioError, builtin_scenarios, load_scenario, parse_scenario
+from csmc.worldmap import WorldMap
 
 BASE = {"name": "t", "leader": {"start": [0, 0, 0], "goal": [5, 0]}}
 ROOM = {"bounds": [[-2, -2], [6, 2]]}
@@ -396,3 +397,18 @@ def test_an_empty_scenario_file_is_named_as_empty(tmp_path):
     (tmp_path / "empty.yaml").write_text("")
     with pytest.raises(ScenarioError, match=r"empty.yaml: expected a mapping of scenario keys .*, got an empty file$"):
         load_scenario(tmp_path / "empty.yaml")
+
+
+def test_sparse_dense_grows_denser_and_closer_along_its_path():
+    """The issue's sparse-dense world: each third of the leader's path has more obstacles, nearer to it."""
+    sc = load_scenario("sparse-dense")
+    world = WorldMap(sc.map)
+    start, goal = np.array(sc.leader.start[:2]), np.array(sc.leader.goal)
+    along = np.linspace(0.0, 1.0, 3001)
+    path = start + along[:, None] * (goal - start)
+    centres = np.array([o.center for o in [*sc.map.cylinders, *sc.map.boxes]])
+    share = (centres - start) @ (goal - start) / np.dot(goal - start, goal - start)
+    counts = [int(np.sum((k / 3 <= share) & (share < (k + 1) / 3))) for k in range(3)]
+    nearest = [float(world.distance(path[(k / 3 <= along) & (along <= (k + 1) / 3)]).min()) for k in range(3)]
+    assert counts[0] < counts[1] < counts[2] and sum(counts) == len(centres)
+    assert nearest[0] > nearest[1] > nearest[2]

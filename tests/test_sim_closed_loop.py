@@ -18,14 +18,16 @@ from sim.collisions import ContactCounter
 
 @pytest.fixture(scope="module")
 def open_field():
-    return load_scenario("open-field").model_copy(update={"duration": 30.0})
+    return load_scenario("open-field")
 
 
 def test_csmc_on_open_field_tracks_within_2x_of_the_kinematic_backend(open_field):
+    """The issue's check on the shipped scenario as it runs, to its goal, not a cut of it."""
     pb = run(open_field, "pybullet")
     kin = run(open_field, "kinematic")
     assert pb.backend == "pybullet"
-    assert len(pb.log.t) == len(kin.log.t) == 1500
+    assert pb.metrics.success and kin.metrics.success
+    assert pb.log.t[-1] < open_field.duration and kin.log.t[-1] < open_field.duration  # ended at the goal
     assert pb.metrics.j_overall <= 2.0 * kin.metrics.j_overall, (pb.metrics.j_overall, kin.metrics.j_overall)
     assert pb.metrics.collisions == 0
     assert pb.metrics.min_robot_distance > 0.5

@@ -12,6 +12,7 @@ import stat
 import subprocess
 import sys
 import sysconfig
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -249,8 +250,15 @@ def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
     shared = tmp_path / f"csmc-sim-{os.getuid()}"
     shared.mkdir(mode=0o777)
     shared.chmod(0o777)
-    with pytest.raises(PermissionError, match="expected a directory of uid .* that only it can write"):
+    with pytest.raises(PermissionError, match="expected a directory of uid .* that only it can write.*set TMPDIR"):
         pybullet_urdf(URDF)
+    monkeypatch.undo()  # the advice: a temp directory of one's own
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    monkeypatch.setenv("TMPDIR", str(mine))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # gettempdir() reads TMPDIR again
+    copy, _ = pybullet_urdf(URDF)
+    assert Path(copy).parent == mine / f"csmc-sim-{os.getuid()}"
 
 
 @pytest.mark.parametrize(

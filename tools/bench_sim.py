@@ -365,7 +365,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: {after} physics steps")
         return 0
     if args.sweep:
-        for row in sweep():
+        with one_core():  # its physics cost is per core, as the benchmark's
+            rows = sweep()
+        for row in rows:
             print(
                 f"{row['iterations']:3d} iterations: worst twist error {100 * row['worst_twist_error']:.2f} %, "
                 f"physics {row['ms_per_step_3_robots']:.3f} ms/step for 3 robots"
