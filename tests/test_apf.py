@@ -176,3 +176,57 @@ def test_d_floor_must_lie_below_d_safe():
     """At d_floor = d_safe the weight 1/d^2 - 1/d_safe^2 is 0 for every return and the direction 0/0."""
     with pytest.raises(ValueError, match=r"expected d_floor < d_safe, got 0.3 >= 0.3"):
         RepulsionConfig(d_safe=0.3, gain=0.003, body_radius=0.15, d_floor=0.3, max_force=0.6)
+
+
+def test_a_return_exactly_at_d_safe_exerts_no_force():
+    """The field 1/d^2 - 1/d_safe^2 reaches 0 at d_safe: a return there pushes nothing (and is no 0/0)."""
+    cfg = RepulsionConfig(d_safe=0.5, gain=0.003, body_radius=0.25)
+    assert repulsion(single(0.0, 0.75), cfg) == (0.0, 0.0)
+
+
+def test_a_return_at_the_body_centre_has_no_direction_and_pushes_nothing():
+    """A LiDAR 0.1 m behind the centre reading 0.1 m ahead hits the centre: no away direction, no NaN command."""
+    cfg = RepulsionConfig(sensor_offset=Pose2D(-0.1, 0.0, 0.0))
+    centre = LaserScan(0.0, "lidar", 0.0, INC, 0.05, 8.0, np.array([0.1]))
+    assert repulsion(centre, cfg) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("r", [0.15, 0.06])
+def test_a_return_on_or_inside_the_body_pushes_at_the_cap(r):
+    """Clearance 0 (contact) or below (0.09 m inside the body) is floored at d_floor: the strongest push, away."""
+    fx, fy = repulsion(single(0.0, r), CFG)
+    assert fx == pytest.approx(-CFG.max_force) and fy == pytest.approx(0.0, abs=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, N - 1), st.floats(0.16, 0.44), st.floats(0.0, 2.0))
+def test_the_push_is_away_from_the_return_and_scales_with_s_in_every_direction(k, r, s):
+    """IV-C.3: f_r points away from the obstacle, and the follower's push and the leader's Delta v are s f_r."""
+    ranges = np.full(N, np.inf)
+    ranges[k] = r
+    scan = scan_of(ranges)
+    u = Twist2D(0.05, -0.02, 0.1)  # far inside the limit: no clamping
+    full = adjust_follower(u, scan, 1.0, 10.0, CFG)
+    fx, fy = full.vx - u.vx, full.vy - u.vy
+    a = -math.pi + INC * k  # the return's bearing
+    assert fx * math.cos(a) + fy * math.sin(a) < 0  # away from it
+    assert fx * math.sin(a) - fy * math.cos(a) == pytest.approx(0.0, abs=1e-12)  # along the line to it
+    scaled = adjust_follower(u, scan, s, 10.0, CFG)
+    assert (scaled.vx, scaled.vy, scaled.omega) == pytest.approx((u.vx + s * fx, u.vy + s * fy, u.omega), abs=1e-12)
+    leader = scan_of(ranges, "leader")
+    one, dv = leader_correction(leader, 1.0), leader_correction(leader, s)
+    assert (dv.vx, dv.vy, dv.omega) == pytest.approx((s * one.vx, s * one.vy, 0.0), abs=1e-12)
+
+
+def test_the_leader_correction_adds_to_navigation_along_both_axes():
+    """Below the speed limit v_nav + Delta v is the plain sum: a correction from ahead slows the leader too."""
+    v = corrected_navigation(Twist2D(0.25, 0.0, 0.1), Twist2D(-0.125, 0.0625, 0.0), 0.3)
+    assert v == Twist2D(0.125, 0.0625, 0.1)
+
+
+def test_the_virtual_leader_is_a_point_so_its_clearance_is_the_range():
+    """LEADER_APF acts on the fused ranges themselves: the virtual leader has no body, the scale keeps the robots'."""
+    d = 0.8
+    dv = leader_correction(scan_of(single(0.0, d).ranges, "leader"), 1.0)
+    push = min(LEADER_APF.gain * (1 / d**2 - 1 / LEADER_APF.d_safe**2), LEADER_APF.max_force)
+    assert dv.vx == pytest.approx(-push) and dv.vy == pytest.approx(0.0, abs=1e-12)

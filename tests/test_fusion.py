@@ -15,6 +15,7 @@ from csmc.perception.fusion import (
     filter_cloud,
     fuse_scans,
     project_scans,
+    remove_robots,
     synthesize_scan,
 )
 from csmc.scenario import MapSpec
@@ -179,6 +180,12 @@ def test_outlier_removal_drops_a_stray_return_but_keeps_a_thin_pole():
     assert np.hypot(*(kept_without.points - stray).T).min() < 0.05
 
 
+def test_by_default_outlier_removal_keeps_nearly_all_of_a_clean_scene(corridor_fused):
+    """The corridor's scans hold no stray return: the default filter may thin the walls' sparse far ends, by < 5%."""
+    raw = fuse_scans(formation_scans(CORRIDOR, TRIANGLE), TRIANGLE, LEADER, 0.0, FusionConfig(outlier_neighbors=0))
+    assert len(corridor_fused.points) >= 0.95 * len(raw.points)
+
+
 def test_voxel_down_sampling_thins_the_cloud_but_keeps_the_nearest_range(corridor_fused):
     scans = formation_scans(CORRIDOR, TRIANGLE)
     thin = fuse_scans(scans, TRIANGLE, LEADER, 0.0, FusionConfig(voxel_size=0.2))
@@ -292,3 +299,48 @@ def test_a_synthetic_scan_reads_minus_inf_where_a_surface_is_nearer_than_range_m
     assert ahead.sum() > 10 and np.all(scan.ranges[ahead] == -np.inf)
     beyond = np.abs(scan.angles) > np.arccos(0.25 / 0.3) + 0.02
     assert np.all((scan.ranges[beyond] >= 0.3) | np.isposinf(scan.ranges[beyond]))
+
+
+def test_a_point_on_a_robots_margin_circle_is_that_robot():
+    """Points within footprint_radius + self_margin of a robot are the robot, points on the circle included."""
+    pts = np.array([[1.5, 0.0], [1.0, -0.5], [1.5 + 1e-9, 0.0]])  # 0.5 m from the robot, twice; just beyond
+    assert np.array_equal(remove_robots(pts, np.array([[1.0, 0.0]]), 0.5), pts[2:])
+
+
+def test_a_return_exactly_at_max_range_is_kept_as_laserscan_counts_range_max():
+    """The crop keeps d <= max_range, as LaserScan.returns() and synthesize_scan take range_max as a return."""
+    pts = np.array([[5.0, 0.0], [0.0, -5.0], [3.0, 4.0]])
+    cfg = FusionConfig(max_range=5.0, outlier_neighbors=0)
+    kept = filter_cloud([pts], cfg)
+    assert len(kept) == 3
+    keep, r = synthesize_scan(kept, 0.0, 8, cfg.max_range).returns()
+    assert keep.sum() == 3 and np.all(r[keep] == 5.0)
+
+
+def test_the_default_crop_keeps_the_farthest_return_the_default_lidar_gives():
+    """FusionConfig() must not discard what a LidarSpec() sensor at the leader reports, out to its range_max."""
+    far = LidarSpec().range_max
+    scan = LaserScan(0.0, "lidar", 0.0, math.pi, 0.05, far, np.array([far, 0.5 * far]))  # ahead and behind
+    fused = fuse_scans([scan], [Pose2D()], Pose2D(), 0.0)
+    assert len(fused.points) == 2 and fused.scan.ranges[np.isfinite(fused.scan.ranges)].max() == far
+
+
+def test_the_outlier_std_ratio_sets_how_far_out_a_return_must_lie_to_be_dropped():
+    """A lone return z standard deviations above the mean neighbour distance goes when z > ratio, stays otherwise."""
+    wall = np.column_stack((np.linspace(-1.0, 1.0, 41), np.full(41, 0.75)))
+    lone = np.array([0.0, -0.5])  # 1.25 m off the wall
+    cloud = np.vstack((wall, lone))
+    k = FusionConfig().outlier_neighbors
+    nearest = np.sort(np.hypot(*(cloud[:, None] - cloud[None]).transpose(2, 0, 1)), axis=1)[:, :k]  # itself first
+    mean = nearest.mean(axis=1)
+    z = (mean[-1] - mean.mean()) / mean.std(ddof=1)
+    assert z > 3
+    for ratio, kept in ((0.9 * z, False), (1.1 * z, True)):
+        out = filter_cloud([cloud], FusionConfig(outlier_std_ratio=ratio))
+        assert bool(np.all(out == lone, axis=1).any()) is kept
+
+
+def test_one_outlier_neighbour_is_refused_as_open3d_would_drop_every_point():
+    """With k = 1 a point's only neighbour is itself, mean distance 0, which open3d drops: the cloud would vanish."""
+    with pytest.raises(ValueError, match=r"outlier_neighbors: expected 0 .* or at least 2 .* got 1"):
+        FusionConfig(outlier_neighbors=1)

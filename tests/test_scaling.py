@@ -196,3 +196,60 @@ def test_all_directions_keep_every_follower_d_safety_clear_unless_clamped_at_s_m
     if s > cfg.s_min:
         gaps = np.hypot(*(pts[:, None, :] - s * offsets[None]).transpose(2, 0, 1)) - cfg.footprint_radius
         assert gaps.min() >= cfg.d_safety - 1e-9
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.1, 2.0), st.floats(0.0, 1.5), st.floats(0.3, 3.0))
+def test_raw_scale_is_eq28_clamped_to_whatever_bounds_are_configured(s_min, span, nearest):
+    """s_min <= s <= s_max for any bounds, s_max above 1 (a formation allowed to grow) or below it."""
+    cfg = ScalingConfig(s_min=s_min, s_max=s_min + span, d_safety=0.25, footprint_radius=0.15)
+    r = np.full(N, np.inf)
+    r[7] = nearest
+    assert raw_scale(fused(r), R, cfg) == pytest.approx(min(max((nearest - 0.4) / R, cfg.s_min), cfg.s_max))
+
+
+def test_a_scan_without_beams_limits_s_no_more_than_one_without_returns():
+    """The minimum over no directions is +inf: s_max in both modes, as for a scan of +inf only."""
+    cfg = ScalingConfig(s_max=0.9)
+    expected = {"all": 0.9, "sector": 0.9}
+    assert compare_modes(fused(np.array([])), R, TRIANGLE, cfg) == expected == compare_modes(OPEN, R, TRIANGLE, cfg)
+
+
+def test_a_zero_width_sector_still_holds_the_followers_own_direction():
+    """With no margin and point robots each sector is the direction phi_i itself, not nothing."""
+    cfg = ScalingConfig(footprint_radius=0.0, sector_margin=0.0, mode="sector")
+    ahead = LaserScan(0.0, "leader", 0.0, math.pi / 2, 0.0, 8.0, np.array([0.7, np.inf, np.inf, np.inf]))
+    assert raw_scale(ahead, R, cfg, np.array([[R, 0.0]])) == pytest.approx((0.7 - cfg.d_safety) / R)
+
+
+@pytest.mark.parametrize(("initial", "start"), [(None, 1.0), (0.8, 0.8), (1.5, 1.0), (0.2, 0.6)])
+def test_before_the_first_scan_s_holds_its_initial_value_within_the_bounds(initial, start):
+    """No scan yet says nothing about the space around the formation: s stays put, s_dot = 0."""
+    scaling = AdaptiveScaling(ScalingConfig(s_min=0.6, s_max=1.0, time_constant=0.0, max_rate=10.0), R, initial)
+    for _ in range(3):
+        assert scaling.update(None, 0.1) == (start, 0.0)
+
+
+def test_a_nan_target_is_refused_rather_than_making_s_nan_for_good():
+    """A NaN s_raw would make the filter state, s and every desired pose NaN from then on."""
+    f = ScaleFilter(ScalingConfig())
+    with pytest.raises(ValueError, match="NaN"):
+        f.update(math.nan, 0.02)
+    assert (f.s, f.s_dot) == (1.0, 0.0)
+
+
+def test_the_scenarios_sector_margin_is_in_degrees():
+    """sector_margin_deg: 10 widens each follower's sector (about 25 deg for its body) by 10 deg, not 10 rad."""
+    scenario = parse_scenario(
+        {
+            "name": "t",
+            "leader": {"goal": [1, 0]},
+            "scaling": {"mode": "sector", "sector_margin_deg": 10},
+            "robot": {"footprint_radius": 0.15},
+        }
+    )
+    cfg = ScalingConfig.from_scenario(scenario)
+    for pole_deg, s in ((60, 1.0), (90, 0.6)):  # followers at 0 and +-120 deg: 60 deg off both, 30 deg off one
+        r = np.full(N, np.inf)
+        r[np.abs(ANGLES - math.radians(pole_deg)) < math.radians(2)] = 0.6
+        assert raw_scale(fused(r), R, cfg, TRIANGLE) == s

@@ -23,9 +23,9 @@ class FusionConfig:
     """Filter and re-scan parameters; lengths in m, the sensor offset in the robot's base frame.
 
     `max_range` crops the fused cloud around the leader. Statistical outlier removal drops a point whose mean
-    distance to its `outlier_neighbors` nearest points exceeds the cloud's mean by
-    `outlier_std_ratio` standard deviations (0 neighbours turns it off). Points within
-    `footprint_radius + self_margin` of any formation robot are that robot, not an obstacle.
+    distance to its `outlier_neighbors` nearest points (itself one of them, as open3d counts) exceeds the cloud's
+    mean by `outlier_std_ratio` standard deviations (0 neighbours turns it off; 1, the point alone, is refused).
+    Points within `footprint_radius + self_margin` of any formation robot are that robot, not an obstacle.
     """
 
     n_bins: int = 360
@@ -44,8 +44,11 @@ class FusionConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"FusionConfig.{key}: expected a finite number >= 0, got {v!r}")
-        if self.outlier_neighbors < 0:
-            raise ValueError(f"FusionConfig.outlier_neighbors: expected >= 0, got {self.outlier_neighbors}")
+        if self.outlier_neighbors < 0 or self.outlier_neighbors == 1:
+            raise ValueError(
+                "FusionConfig.outlier_neighbors: expected 0 (no outlier removal) or at least 2 (open3d counts the "
+                f"point itself, so 1 would drop every point), got {self.outlier_neighbors}"
+            )
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise ValueError(f"FusionConfig.voxel_size: expected None or a positive length, got {self.voxel_size!r}")
 
