@@ -112,10 +112,14 @@ def outlier_removal_figures(cloud: np.ndarray, cfg: FusionConfig, repeat: int) -
     tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))
 
     def kdtree() -> np.ndarray:
-        d, _ = cKDTree(cloud).query(cloud, k + 1)
-        mean = d[:, 1:].mean(axis=1)
-        return mean <= mean.mean() + ratio * mean.std()
+        """open3d's rule: k neighbours counting the point itself, sample std, kept strictly inside, never at 0."""
+        d, _ = cKDTree(cloud).query(cloud, k)
+        mean = d.mean(axis=1)
+        return np.flatnonzero((mean > 0) & (mean < mean.mean() + ratio * mean.std(ddof=1)))
 
+    _, kept = legacy.remove_statistical_outlier(k, ratio)
+    if not np.array_equal(kdtree(), kept):
+        raise RuntimeError("the cKDTree filter keeps other points than open3d's: its timing would compare unlike work")
     return {
         "points": len(cloud),
         "legacy": _ms(lambda: legacy.remove_statistical_outlier(k, ratio), repeat)[0],
