@@ -92,6 +92,11 @@ def occupancy_grid(spec: MapSpec, inflation: float, resolution: float = 0.05) ->
 
 def _graph(grid: OccupancyGrid, soft: float, weight: float) -> sparse.csr_matrix:
     """8-connected free cells, no corner cutting; edge cost = length x (1 + weight x closeness to walls)."""
+    if not (math.isfinite(soft) and math.isfinite(weight) and weight >= 0):  # a cost below 0 hung Dijkstra
+        raise PlanningError(
+            f"planning: expected a wall weight >= 0 and a finite soft margin, got weight {weight!r} and soft distance "
+            f"(inflation + soft margin) {soft!r} m"
+        )
     ny, nx = grid.shape
     free = ~grid.occupied
     closeness = np.clip((soft - grid.clearance) / max(soft - grid.inflation, 1e-9), 0.0, 1.0)

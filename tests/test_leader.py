@@ -172,3 +172,62 @@ def test_a_run_whose_leader_is_pushed_past_its_goal_ends():
     )
     result = run(sc, "kinematic")
     assert result.metrics.success and result.metrics.collisions == 0
+
+
+def test_progress_finds_the_leader_on_the_last_segment_too():
+    """Two 0.5 m segments: a leader moved 0.7 m in one update is on the last one, within 2 lookaheads (0.8 m)."""
+    nav = PathLeader([(0.0, 0.0), (0.5, 0.0), (1.0, 0.0)], Pose2D(0.0, 0.0, 0.0), 0.3, 0.785, 0.4, 0.1)
+    nav.advance(1.0, Twist2D(0.7, 0.0, 0.0))
+    assert nav.progress == pytest.approx(0.7) and not nav.reached
+
+
+@pytest.mark.parametrize("heading_deg", [60.0, -60.0])
+def test_the_turn_rate_is_clamped_either_way(heading_deg):
+    """alpha = -+60 deg asks for 2 v sin(alpha) / L = -+0.78 rad/s; a 0.1 rad/s leader turns at -+0.1."""
+    nav = PathLeader([(0.0, 0.0), (4.0, 0.0)], Pose2D(0.0, 0.0, math.radians(heading_deg)), 0.3, 0.1, 0.4, 0.1)
+    assert nav.velocity.omega == pytest.approx(-math.copysign(0.1, heading_deg))
+
+
+def test_the_heading_stays_wrapped_as_the_leader_turns_through_pi():
+    """DESIGN's convention, angles in (-pi, pi]: 3.1 rad turned by 0.1 rad is 3.2 - 2 pi."""
+    nav = PathLeader([(0.0, 0.0), (-4.0, 0.0)], Pose2D(0.0, 0.0, 3.1), 0.3, 0.785, 0.4, 0.1)
+    nav.advance(1.0, Twist2D(0.0, 0.0, 0.1))
+    assert nav.pose.theta == pytest.approx(3.2 - 2 * math.pi)
+
+
+def test_a_leader_that_is_not_obstacle_aware_keeps_s_max_and_ignores_walls():
+    """obstacle_aware: false is the ablation without scaling or APF: s = s_max, s_dot = 0, v = v_nav."""
+    sc = parse_scenario(
+        {
+            "name": "no-obstacles",
+            "obstacle_aware": False,
+            "scaling": {"s_min": 0.6, "s_max": 0.9},
+            "leader": {"start": [0, 0, 0], "waypoints": [[4, 0]]},
+        },
+        "<leader>",
+    )
+    leader = VirtualLeader(sc, sc.build_formation(), leader_path(sc))
+    lead = leader.update(0.0, _one_robot_at(leader.nav.pose, 0.0, _wall_on_the_left(0.0)), 0.02)
+    assert (lead.scale, lead.scale_rate) == (0.9, 0.0)
+    assert lead.velocity == leader.nav.velocity and lead.velocity.vy == 0.0
+
+
+def test_a_scan_already_fused_is_not_fresh_again():
+    """The same scan stamp on the next tick is no new scan: nothing is fused again."""
+    leader = _leader(start=[0, 0, 0], waypoints=[[4, 0]])
+    scan = _wall_on_the_left(0.0)
+    leader.update(0.0, _one_robot_at(leader.nav.pose, 0.0, scan), 0.02)
+    fused = leader.fused
+    assert leader.fresh and fused is not None
+    leader.update(0.02, _one_robot_at(leader.nav.pose, 0.02, scan), 0.02)
+    assert not leader.fresh and leader.fused is fused
+
+
+def test_the_leader_moves_with_the_corrected_velocity_it_broadcast():
+    """Fig. 5: the leader moves with v_nav + Delta v, so a wall on its left moves it right, as it told followers."""
+    leader = _leader(start=[0, 0, 0], waypoints=[[4, 0]])
+    lead = leader.update(0.0, _one_robot_at(leader.nav.pose, 0.0, _wall_on_the_left(0.0)), 0.02)
+    assert lead.velocity.vy < -0.05 and lead.velocity.omega == 0.0
+    leader.advance(0.02)
+    assert leader.nav.pose.x == pytest.approx(lead.velocity.vx * 0.02)
+    assert leader.nav.pose.y == pytest.approx(lead.velocity.vy * 0.02)

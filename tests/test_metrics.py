@@ -1,11 +1,13 @@
 """Eq. 30-36 on analytic trajectories, computed independently of csmc.metrics."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from csmc.metrics import collision_events, compute, series
 
@@ -125,8 +127,6 @@ def test_shape_mismatch_is_a_clear_error():
 
 def test_two_robots_with_one_target_give_no_consistency_and_no_warning():
     """t_ij = 0 (Eq. 32 divides by it): sigma_scale is NaN at those samples, as a metric the data cannot give."""
-    import warnings
-
     tg = _targets()
     tg[:, 1, :2] = tg[:, 0, :2]
     with warnings.catch_warnings():
@@ -145,3 +145,100 @@ def test_footprints_that_just_touch_are_no_collision():
     assert m.collisions == 0 and m.min_robot_distance == 0.3 and m.min_clearance == 0.0
     poses[1:3, 1, 0] = 0.2999
     assert compute(poses, poses, robot_radius=0.15).collisions == 1
+
+
+def test_sigma_scale_divides_by_the_target_distance_at_each_sample():
+    """t_ij is the targets' distance at that sample, scale included: at half scale, robot 0 is 0.1 m out in x."""
+    tg = np.zeros((2, 3, 3))
+    tg[0, :, :2], tg[1, :, :2] = TRI, 0.5 * TRI
+    poses = tg.copy()
+    poses[1, 0, 0] += 0.1
+    t01 = 0.5 * math.hypot(0.9, 0.5196152422706632)  # pair 0-2 mirrors 0-1; pair 1-2 is untouched
+    d01 = math.hypot(0.45 + 0.1, 0.5 * 0.5196152422706632)
+    ratios = [d01 / t01, d01 / t01, 1.0]
+    mean = sum(ratios) / 3
+    s = series(poses, tg)
+    assert s.sigma_scale[0] == pytest.approx(0.0, abs=1e-12)
+    assert s.sigma_scale[1] == pytest.approx(math.sqrt(sum((r - mean) ** 2 for r in ratios) / 3))
+
+
+def test_headings_that_cancel_give_a_finite_circular_spread():
+    """R = 0 (four headings in opposite pairs) is clipped into (0, 1]: sigma_circ is finite, without a log(0)."""
+    th = np.array([0.25, -0.25, math.pi - 0.25, 0.25 - math.pi])
+    assert np.cos(th).mean() == 0.0 and np.sin(th).mean() == 0.0  # R is exactly 0 in floating point
+    poses = np.zeros((1, 4, 3))
+    poses[0, :, 0], poses[0, :, 2] = np.arange(4), th
+    near = np.zeros((1, 2, 3))
+    near[0, :, 0], near[0, :, 2] = [0.0, 1.0], [0.0, math.pi]  # R = 6e-17, a rounding error above 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sigma_circ = series(poses, poses).sigma_circ[0]
+    assert math.isfinite(sigma_circ) and sigma_circ >= series(near, near).sigma_circ[0]
+
+
+def test_a_lone_robot_has_no_edge_to_be_inconsistent():
+    """One robot has no pair i < j: sigma_scale is 0, not NaN, so J_cons and J_overall stay numbers."""
+    tg = _targets()[:, :1]
+    poses = tg.copy()
+    poses[..., 0] += 0.1
+    m = compute(poses, tg)
+    assert m.rmse_sigma_scale == 0.0 and m.rmse_sigma_circ == pytest.approx(0.0, abs=1e-7)
+    assert m.j_overall == pytest.approx(0.3 * 0.8 * 0.1, abs=1e-7)
+    assert m.min_robot_distance is None and m.collisions == 0
+
+
+@st.composite
+def _runs(draw) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Poses, targets (targets at least 0.4 m apart), body commands and clearances of 2-5 robots over 1-4 ticks."""
+    t, n = draw(st.integers(1, 4)), draw(st.integers(2, 5))
+    coord = st.floats(-3.0, 3.0)
+    slots = np.stack((np.arange(n, dtype=float), np.zeros(n)), axis=-1)
+    targets_xy = slots + draw(hnp.arrays(float, (t, n, 2), elements=st.floats(-0.3, 0.3)))
+    poses_xy = targets_xy + draw(hnp.arrays(float, (t, n, 2), elements=coord))
+    headings = draw(hnp.arrays(float, (2, t, n, 1), elements=st.floats(-math.pi, math.pi)))
+    targets = np.concatenate((targets_xy, headings[0]), axis=-1)
+    poses = np.concatenate((poses_xy, headings[1]), axis=-1)
+    commands = draw(hnp.arrays(float, (t, n, 3), elements=coord))
+    clearance = draw(hnp.arrays(float, (t, n), elements=st.floats(-0.2, 2.0)))
+    return poses, targets, commands, clearance
+
+
+CONTACT = math.sqrt(0.02)  # a robot radius whose contact distance no rounded distance of nice floats straddles
+
+
+def _assert_same_metrics(a, b) -> None:
+    for key, value in a.to_dict().items():
+        other = b.to_dict()[key]
+        if isinstance(value, float):
+            assert other == pytest.approx(value, rel=1e-6, abs=1e-6), key
+        else:
+            assert other == value, key
+
+
+@given(_runs(), st.randoms(use_true_random=False))
+def test_relabelling_the_robots_leaves_every_metric_unchanged(run, rnd):
+    """Every metric is a mean, a std, a minimum or a count over robots or pairs: robot order cannot matter."""
+    poses, targets, commands, clearance = run
+    order = list(range(poses.shape[1]))
+    rnd.shuffle(order)
+    _assert_same_metrics(
+        compute(poses, targets, commands, robot_radius=CONTACT, clearance=clearance),
+        compute(
+            poses[:, order], targets[:, order], commands[:, order], robot_radius=CONTACT, clearance=clearance[:, order]
+        ),
+    )
+
+
+@given(_runs(), st.floats(-math.pi, math.pi), st.floats(-10.0, 10.0), st.floats(-10.0, 10.0))
+def test_a_rigid_motion_of_the_world_leaves_every_metric_unchanged(run, phi, tx, ty):
+    """Errors, distances and heading spread are frame-free; commands (body frame) and clearances do not move."""
+    poses, targets, commands, clearance = run
+    rot = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+
+    def moved(q: np.ndarray) -> np.ndarray:
+        return np.concatenate((q[..., :2] @ rot.T + [tx, ty], q[..., 2:] + phi), axis=-1)
+
+    _assert_same_metrics(
+        compute(poses, targets, commands, robot_radius=CONTACT, clearance=clearance),
+        compute(moved(poses), moved(targets), commands, robot_radius=CONTACT, clearance=clearance),
+    )

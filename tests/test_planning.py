@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from csmc.leader import PathLeader
 from csmc.planning import (
+    OccupancyGrid,
     PlanningError,
     footprint_radius,
     grid_path,
@@ -180,3 +181,66 @@ def test_a_plan_that_cannot_be_made_names_the_scenario():
     boxed = {"bounds": [[-2, -4], [22, 4]], "boxes": [{"center": [0.6, 0.0], "size": [0.4, 0.4]}]}
     with pytest.raises(PlanningError, match=r"^plan: planning: the start \[0.0, 0.0\] is blocked"):
         plan_for_scenario(scenario(map=boxed))
+
+
+def _grid(clearance: list[list[float]]) -> tuple[OccupancyGrid, tuple[tuple[float, float], tuple[float, float]]]:
+    """A 1 m grid of the given clearances (row = y, col = x) inflated by 0.5 m, and its bounds."""
+    c = np.array(clearance, dtype=float)
+    return OccupancyGrid((0.0, 0.0), 1.0, c, 0.5), ((0.0, 0.0), (c.shape[1] - 1.0, c.shape[0] - 1.0))
+
+
+def test_a_diagonal_step_never_cuts_the_corner_of_an_occupied_cell():
+    """Free (0, 0) and (1, 1): with both cells beside the diagonal occupied there is no path, with one it goes round."""
+    grid, bounds = _grid([[2.0, -1.0], [-1.0, 2.0]])
+    with pytest.raises(PlanningError, match="cannot be reached"):
+        grid_path(grid, (0.0, 0.0), (1.0, 1.0), bounds, soft=1.0, weight=0.0)
+    grid, bounds = _grid([[2.0, 2.0], [-1.0, 2.0]])
+    path = grid_path(grid, (0.0, 0.0), (1.0, 1.0), bounds, soft=1.0, weight=0.0)
+    assert path.tolist() == [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]
+
+
+@pytest.mark.parametrize(
+    ("goal", "length"), [((8.0, 0.0), 8.0), ((8.0, 2.0), 6.0 + 2 * math.sqrt(2)), ((3.0, 4.0), 1 + 3 * math.sqrt(2))]
+)
+def test_a_grid_path_in_the_open_is_a_shortest_one(goal, length):
+    """Diagonal steps cost sqrt(2) cells: the 8-connected path's length is the octile distance, with no zigzag."""
+    grid, bounds = _grid([[5.0] * 9] * 5)
+    path = grid_path(grid, (0.0, 0.0), goal, bounds, soft=1.0, weight=1.0)
+    assert np.hypot(*np.diff(path, axis=0).T).sum() == pytest.approx(length)
+
+
+@pytest.mark.parametrize(("weight", "lane"), [(0.6, False), (0.2, True)])
+def test_a_cell_at_the_inflation_edge_costs_one_plus_the_wall_weight(weight, lane):
+    """From (0, 1) to (4, 1): the y = 0 lane lies at the inflation (cost factor 1 + w), 6 steps costing 1 + 5 (1 + w)
+    (half a step on and half off it); the clear detour by y = 3 costs its 8 steps. The lane only while 6 + 5 w < 8."""
+    grid, bounds = _grid(
+        [
+            [0.5, 0.5, 0.5, 0.5, 0.5],
+            [2.0, -1.0, -1.0, -1.0, 2.0],
+            [2.0, -1.0, -1.0, -1.0, 2.0],
+            [2.0, 2.0, 2.0, 2.0, 2.0],
+        ]
+    )
+    path = grid_path(grid, (0.0, 1.0), (4.0, 1.0), bounds, soft=1.0, weight=weight)
+    assert {0.0, 3.0} & set(path[:, 1].tolist()) == ({0.0} if lane else {3.0})  # the lane's y, or the detour's
+
+
+def test_shortcuts_of_a_path_that_hugs_the_walls_stay_in_free_cells():
+    """With no wall cost the grid path runs along the inflation; a shortcut never crosses into inflated cells."""
+    path = np.array(plan_path(BIG, (0.0, 0.0), (20.5, 2.5), INFLATION, wall_weight=0.0))
+    grid = occupancy_grid(BIG, INFLATION, RES)
+    samples = [a + np.linspace(0.0, 1.0, 1000)[:, None] * (b - a) for a, b in zip(path[:-1], path[1:], strict=True)]
+    rows, cols = grid.cells(np.vstack(samples))
+    assert not grid.occupied[rows, cols].any()
+
+
+def test_a_goal_in_the_start_cell_is_still_the_last_waypoint():
+    """1 cm apart, start and goal share a cell (a one-cell grid path): the waypoints are still exactly both."""
+    assert plan_path(spec(), (1.0, 1.0), (1.01, 1.0), INFLATION) == [(1.0, 1.0), (1.01, 1.0)]
+
+
+@pytest.mark.parametrize("options", [{"wall_weight": -2.0}, {"wall_weight": math.nan}, {"soft_margin": math.inf}])
+def test_a_wall_cost_that_is_negative_or_not_a_number_is_refused(options):
+    """Below -1 the edge costs were negative and Dijkstra never returned; NaN said the goal could not be reached."""
+    with pytest.raises(PlanningError, match="expected a wall weight >= 0 and a finite soft margin"):
+        plan_path(BIG, (0.0, 0.0), (13.0, -3.0), INFLATION, **options)

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import subprocess
 import sys
 import threading
 
@@ -125,3 +126,66 @@ def test_the_robot_description_imports_yourdfpy_with_interrupts_held(tmp_path, m
             robot_description._load.__wrapped__(str(robot_description.default_urdf_path()), 0)
     finally:
         sys.modules.pop("yourdfpy", None)  # the fake
+
+
+def test_the_handlers_before_the_block_are_put_back_after_it():
+    """A handler the program had (not only SIG_DFL) is its handler again once the block has ended."""
+
+    def mine(_signum: int, _frame: object) -> None:
+        """A program's own handler, installed before the block."""
+
+    before = {s: signal.signal(s, mine) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        with interrupt_on_termination():
+            assert signal.getsignal(signal.SIGTERM) is not mine
+        assert all(signal.getsignal(s) is mine for s in before)
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+
+def test_of_two_held_signals_the_first_is_acted_on():
+    """A SIGTERM, then a SIGHUP while the block runs: the block ends in the SIGTERM, as its handler raises it."""
+    with pytest.raises(Terminated) as caught, interrupt_on_termination(), interrupts_held():
+        assert not _swallowed(signal.SIGTERM)
+        assert not _swallowed(signal.SIGHUP)
+    assert caught.value.signum == signal.SIGTERM
+
+
+def test_an_interrupt_caused_by_a_termination_exits_with_its_signal():
+    """The runner's interrupt is raised from the Terminated that stopped it: 128 + SIGHUP, not Ctrl-C's 130."""
+    stop = KeyboardInterrupt("run interrupted")
+    stop.__cause__ = Terminated(signal.SIGHUP)
+    assert exit_code(stop) == 128 + signal.SIGHUP
+    assert exit_code(KeyboardInterrupt()) == 130
+
+
+def test_a_held_signal_with_its_default_action_ends_the_process_after_the_block():
+    """SIG_DFL has no Python handler to call: the signal is raised again as the block ends, and ends the process."""
+    program = (
+        "import os, signal\n"
+        "from csmc.termination import interrupts_held\n"
+        "with interrupts_held():\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    print('whole', flush=True)\n"
+        "print('after the block')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=30)
+    assert done.stdout == "whole\n" and done.returncode == -signal.SIGTERM
+
+
+def test_outside_the_main_thread_holding_changes_nothing():
+    """interrupts_held in another thread runs its block and installs nothing (signal.signal() would refuse)."""
+    ran, failures = [], []
+
+    def other() -> None:
+        try:
+            with interrupts_held():
+                ran.append(True)
+        except ValueError as exc:
+            failures.append(exc)
+
+    t = threading.Thread(target=other)
+    t.start()
+    t.join()
+    assert ran == [True] and failures == []
