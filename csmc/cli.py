@@ -280,13 +280,17 @@ HANDLERS = {"run": _run, "metrics": _metrics, "inspect-scan": _inspect, "scenari
 
 
 def main(argv: list[str] | None = None) -> int:
-    from csmc.termination import exit_code, interrupt_on_termination  # the rest within: a Ctrl-C there is handled
+    from csmc.termination import exit_code, interrupt_on_termination, reader_gone  # the rest within: Ctrl-C handled
 
     args = None
     try:
         with interrupt_on_termination():
             args = _parser().parse_args(argv)  # imports the controllers, and open3d with them: seconds
-            return HANDLERS[args.cmd](args)
+            code = HANDLERS[args.cmd](args)
+            sys.stdout.flush()  # a reader that left shows here, not as Python's complaint at exit
+            return code
+    except BrokenPipeError:
+        return reader_gone()
     except KeyboardInterrupt as stop:
         runner = sys.modules.get("csmc.runner")  # a run's own interrupt comes only once the runner is imported
         run_stop = stop if runner is not None and isinstance(stop, runner.RunInterrupted) else None

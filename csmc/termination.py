@@ -7,7 +7,9 @@ ended the process at once, and an armed robot drove on its last setpoint until i
 from __future__ import annotations
 
 import importlib
+import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -96,3 +98,9 @@ def exit_code(stop: BaseException) -> int:
     """128 + the signal for a termination (the interrupt itself or the cause of the runner's), else 130 (Ctrl-C)."""
     cause = stop if isinstance(stop, Terminated) else stop.__cause__
     return 128 + cause.signum if isinstance(cause, Terminated) else 130
+
+
+def reader_gone() -> int:
+    """Exit status 1 once the reader of stdout left (`| head`): the rest to devnull, as Python's signal docs advise."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 1

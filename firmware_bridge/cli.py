@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
-import os
 import sys
 import time
 from collections import Counter
@@ -459,7 +458,7 @@ def _error(cmd: str, what: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from csmc.termination import exit_code, interrupt_on_termination  # the rest when asked: seconds
+    from csmc.termination import exit_code, interrupt_on_termination, reader_gone  # the rest when asked: seconds
 
     args = _parser().parse_args(argv)
     try:
@@ -468,9 +467,7 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.flush()
         return code
     except BrokenPipeError:
-        # the reader of our output left (`| head`): as Python's signal docs advise, send the rest to devnull
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        return reader_gone()
     except (ValueError, FileNotFoundError) as e:  # bad input: the command line, or a file or URL it names
         _error(args.cmd, e)
         return 2

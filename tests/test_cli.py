@@ -181,6 +181,16 @@ def test_console_script_is_installed():
     assert "open-field" in out.stdout
 
 
+def test_output_into_a_closed_pipe_ends_quietly():
+    """`csmc scenarios | head -0`: the reader left, which is no bad input (exit 2) and no error to print."""
+    cmd = [sys.executable, "-m", "csmc.cli", "scenarios"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert err == b"", err.decode()
+    assert proc.returncode == 1
+
+
 def test_backend_options_reach_the_backend(tmp_path):
     from csmc.kinematic_backend import KinematicBackend
     from csmc.robot import register_backend
