@@ -230,3 +230,23 @@ def test_the_virtual_leader_is_a_point_so_its_clearance_is_the_range():
     dv = leader_correction(scan_of(single(0.0, d).ranges, "leader"), 1.0)
     push = min(LEADER_APF.gain * (1 / d**2 - 1 / LEADER_APF.d_safe**2), LEADER_APF.max_force)
     assert dv.vx == pytest.approx(-push) and dv.vy == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize(("clearance", "documented"), [(0.1, 0.27), (0.2, 0.04)])
+def test_the_default_field_pushes_as_docs_perception_says(clearance, documented):
+    """docs/perception.md's figures for the defaults: 0.27 m/s at 0.1 m of clearance, 0.04 m/s at 0.2 m."""
+    c = RepulsionConfig()
+    fx, fy = repulsion(single(0.0, c.body_radius + clearance), c)
+    assert math.hypot(fx, fy) == pytest.approx(documented, abs=0.005)
+    assert fx < 0 and abs(fy) < 1e-12  # away from the return ahead
+
+
+def test_the_default_field_is_silent_between_triangle_neighbours_at_s_min():
+    """Followers of the default triangle (R 0.6 m) at s_min 0.6, seen as discs of their footprint, push nothing."""
+    c = RepulsionConfig()
+    side = 0.6 * 0.6 * math.sqrt(3)  # centre distance of two slots at s_min
+    ranges = np.full(N, np.inf)
+    for bearing in (math.radians(150), math.radians(-150)):  # the other two, from the front slot
+        ranges[int(round((bearing + math.pi) / INC)) % N] = side - c.body_radius  # their footprints' near edge
+    assert side - 2 * c.body_radius > c.d_safe
+    assert repulsion(scan_of(ranges), c) == (0.0, 0.0)

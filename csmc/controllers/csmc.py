@@ -12,7 +12,7 @@ from csmc.types import Pose2D
 
 @dataclass(frozen=True, slots=True)
 class SlidingModeGains:
-    """Gains of Eq. 12-20, shared by CSMC and the SMC baseline (docs/gains.md says how chosen).
+    """Gains of Eq. 12-20, shared by CSMC and the SMC baseline (docs/core.md, Gains, says how chosen).
 
     c: the sliding-surface weights C_i = diag(c_x, c_y, c_theta) (s); 1/c is the error rate.
     k: switching gain K of Eq. 17-18; delta: boundary layer of Eq. 17-18.
