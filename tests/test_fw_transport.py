@@ -51,6 +51,20 @@ def test_an_option_the_can_interface_refuses_is_bad_input_and_a_missing_port_a_f
     assert not isinstance(missing.value, ValueError), "a port that is not there is the link's failure (exit 1)"
 
 
+@pytest.mark.parametrize("bitrate", ["fast", "123", "2000000"])
+def test_an_slcan_bit_rate_it_cannot_set_is_bad_input_whether_or_not_the_port_opens(bitrate: str) -> None:
+    """docs/bridge.md's `bitrate=fast` example: python-can checks the rate after opening the port, so without the
+    adapter it was "could not open port", exit 1; the rates are python-can's own table."""
+    from can.interfaces.slcan import slcanBus
+
+    with pytest.raises(TransportUrlError, match=rf"no bit rate .*{bitrate}.* on slcan; expected bitrate= one of") as e:
+        open_transport(f"can:slcan:/dev/does-not-exist?bitrate={bitrate}&sleep_after_open=0")
+    assert all(str(rate) in str(e.value) for rate in slcanBus._BITRATES)
+    with pytest.raises(TransportError, match="could not open port") as missing:
+        open_transport("can:slcan:/dev/does-not-exist?bitrate=125000&sleep_after_open=0")
+    assert not isinstance(missing.value, ValueError), "a rate slcan sets, on a port that is not there: the link's"
+
+
 def test_uart_url_options_reach_the_port_and_unknown_ones_are_refused() -> None:
     t = open_transport("uart:loop://?baudrate=230400&parity=E&stopbits=2")
     try:

@@ -27,6 +27,18 @@ drivers raise."""
 _NEEDS_BITRATE = {"slcan", "pcan", "kvaser", "ixxat", "vector", "gs_usb", "canalystii", "nican"}
 
 
+def _check_slcan_bitrate(url: TransportUrl, bitrate: object) -> None:
+    """Refuse before the port opens a rate slcan cannot set: python-can checks after, so no adapter meant exit 1."""
+    from can.interfaces.slcan import slcanBus
+
+    if bitrate not in slcanBus._BITRATES:  # python-can's own table of the Lawicel S0-S9 rates
+        rates = ", ".join(map(str, sorted(slcanBus._BITRATES)))
+        raise TransportUrlError(
+            f"{url.text}: cannot open CAN interface 'slcan': no bit rate {bitrate!r} on slcan; expected bitrate= one"
+            f" of {rates}"
+        )
+
+
 class CanTransport(Transport):
     """Standard 11-bit data frames on a python-can Bus; error frames and BusState.ERROR raise TransportError."""
 
@@ -39,6 +51,8 @@ class CanTransport(Transport):
         kwargs = dict(url.options)
         if url.interface in _NEEDS_BITRATE:
             kwargs.setdefault("bitrate", DEFAULT_BITRATE)
+        if url.interface == "slcan":
+            _check_slcan_bitrate(url, kwargs["bitrate"])
         try:
             self.bus = can.Bus(interface=url.interface, channel=url.channel, **kwargs)
         except (ValueError, TypeError, can.exceptions.CanInterfaceNotImplementedError) as exc:  # the URL's
