@@ -323,12 +323,14 @@ def _keyboard(robot, v: float) -> int:
 
 
 def _record(a: argparse.Namespace) -> int:
-    from firmware_bridge.recording import is_fwlog, record
+    from firmware_bridge.recording import check_can_log_name, is_fwlog, record
     from firmware_bridge.transport import open_transport, parse_url
 
     uart = parse_url(a.transport).scheme == "uart"
     if uart and not is_fwlog(a.out):
         raise ValueError(f"{a.out}: a UART recording is a framed log; expected a .fwlog file name")
+    if not uart:
+        check_can_log_name(a.out)  # before the bus opens: a name refused is bad input whatever the adapter does
     with open_transport(a.transport) as t:
         n = record(t, a.out, a.duration, uart)
     print(f"recorded {n} frames to {a.out}")
@@ -362,7 +364,7 @@ def _emulate(a: argparse.Namespace) -> int:
     from firmware_bridge.emulator.links import CanEmulator, SlcanPtyEmulator, UartPtyEmulator
 
     if not a.can and not a.uart:
-        raise ValueError("emulate: expected --can virtual:NAME|slcan-pty and/or --uart pty")
+        raise ValueError("no link given; expected --can virtual:NAME|slcan-pty and/or --uart pty")
     nodes = a.node or [1]
     twice = sorted(n for n, c in Counter(nodes).items() if c > 1)
     if twice:

@@ -100,7 +100,7 @@ def load_image(path: Path) -> tuple[int, bytes]:
         return _load_hex(path)
     if path.suffix.lower() != ".bin":
         raise ImageError(f"{path}: expected a .bin or .hex firmware file, got {path.suffix or 'no suffix'}")
-    data = path.read_bytes()
+    data = _read(path)
     if not data:
         raise ImageError(
             f"{path}: the firmware file is empty (0 bytes); expected a .bin image starting at 0x{FLASH_BASE:08X}"
@@ -108,8 +108,18 @@ def load_image(path: Path) -> tuple[int, bytes]:
     return FLASH_BASE, data
 
 
+def _read(path: Path) -> bytes:
+    """The file's bytes; one the user may not read is bad input named as such, not the bare errno of a failed link."""
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise ImageError(
+            f"{path}: cannot read the firmware file ({exc.strerror or exc}); expected a readable .bin or .hex image"
+        ) from None
+
+
 def _load_hex(path: Path) -> tuple[int, bytes]:
-    raw = path.read_bytes()
+    raw = _read(path)
     try:
         text = raw.decode("ascii")
     except UnicodeDecodeError as exc:

@@ -70,14 +70,52 @@ def is_fwlog(path: Path) -> bool:
     return path.suffix == ".fwlog"
 
 
+def log_format(path: Path) -> str:
+    """The suffix python-can picks a log's format by: the last one, or the last two when it is gzipped."""
+    return "".join(path.suffixes).lower() if path.suffix.lower() == ".gz" else path.suffix.lower()
+
+
+def can_log_formats() -> list[str]:
+    """What python-can's own writer and reader tables both take here, so `record` makes no log `replay` refuses."""
+    # .mf4 needs asammdf; gzipped, only the text formats (python-can refuses to gzip .blf and .db)
+    writers, readers = can.io.MESSAGE_WRITERS, can.io.MESSAGE_READERS
+    both = [s for s in writers if s in readers and (s != ".mf4" or can.io.mf4.asammdf is not None)]
+    text = (can.io.generic.TextIOMessageWriter, can.io.generic.TextIOMessageReader)
+    return both + [f"{s}.gz" for s in both if issubclass(writers[s], text[0]) and issubclass(readers[s], text[1])]
+
+
+def check_can_log_name(path: Path) -> None:
+    """Refuse, before the bus opens, a name under which `record` cannot make a CAN log `replay` reads back."""
+    fmt = log_format(path)
+    if fmt not in can_log_formats():
+        raise ValueError(
+            f"{path}: {_unrecordable(fmt)}; expected a CAN recording named *{', *'.join(can_log_formats())}"
+        )
+
+
+def _unrecordable(fmt: str) -> str:
+    """Why python-can cannot write, or read back, a log of this format here."""
+    plain = fmt.removesuffix(".gz")
+    if fmt == ".fwlog":
+        return "a .fwlog is the framed log of a UART recording (-t uart:PORT); a CAN bus records to a python-can log"
+    if plain == ".mf4" and can.io.mf4.asammdf is None:
+        return "python-can reads and writes .mf4 only with asammdf, which is not installed here"
+    if plain in can.io.MESSAGE_WRITERS and plain not in can.io.MESSAGE_READERS:
+        return f"python-can writes {plain} but cannot read it back, so it could not be replayed"
+    if fmt.endswith(".gz") and fmt.count(".") > 2:
+        return "python-can takes a gzipped log only as NAME.FORMAT.gz, with no other dot in the name"
+    if fmt.endswith(".gz") and plain in can.io.MESSAGE_WRITERS:
+        return f"a gzipped {plain} is no log python-can writes and reads back: it gzips its text formats"
+    if not fmt:
+        return "a file without a suffix: python-can picks the log format by it"
+    return f"python-can has no log format {fmt}"
+
+
 class CanLogWriter:
-    """Any python-can log format chosen by suffix (.asc, .blf, .csv, .log, .trc, ...)."""
+    """Any python-can log format chosen by suffix that python-can reads back (can_log_formats)."""
 
     def __init__(self, path: Path) -> None:
-        fmt = path.suffixes[-2] if path.suffix == ".gz" and len(path.suffixes) == 2 else path.suffix
-        if fmt.lower() not in can.io.MESSAGE_READERS:  # python-can writes .txt, and cannot read it back
-            what = "".join(path.suffixes) or "a file without a suffix"
-            raise ValueError(f"python-can writes {what} but cannot read it back, so it could not be replayed")
+        check_can_log_name(path)
         self.logger = can.Logger(str(path))
 
     def __call__(self, frame: Frame) -> None:
@@ -96,8 +134,6 @@ def record(transport: Transport, path: Path, duration: float | None, uart: bool)
         raise ValueError(
             f"{path}: cannot write the recording ({exc.strerror or exc}); expected a file in a writable directory"
         ) from None
-    except ValueError as exc:  # python-can's word for a suffix it cannot write
-        raise ValueError(f"{path}: {exc}; expected .asc, .blf, .csv, .log or .trc for a CAN recording") from None
     n = 0
     end = None if duration is None else time.monotonic() + duration
     try:
@@ -117,20 +153,27 @@ def read_log(path: Path) -> list[Frame]:
     """Every frame of a framed UART log or of any python-can log, read and checked whole before any is sent."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such log file")
-    if is_fwlog(path):
-        return list(read_fwlog(path))
-    expected = f"expected a python-can {path.suffix or 'log'} file such as `fwbridge record` writes"
     try:
-        messages = list(can.LogReader(str(path)))
-    except Exception as exc:  # python-can's readers raise whatever parsing hits: struct.error, BLFParseError, ...
-        raise ValueError(f"{path}: not a readable CAN log ({exc}); {expected}") from None
-    if not messages and (size := path.stat().st_size):
+        path.open("rb").close()  # python-can's readers and read_fwlog would raise the bare errno
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the log ({exc.strerror or exc}); expected a readable log file") from None
+    if is_fwlog(path):
+        frames = list(read_fwlog(path))
+        expected = "expected a .fwlog such as `fwbridge record -t uart:PORT` writes"
+    else:
+        expected = f"expected a python-can {log_format(path) or 'log'} file such as `fwbridge record` writes"
+        try:
+            messages = list(can.LogReader(str(path)))
+        except Exception as exc:  # python-can's readers raise whatever parsing hits: struct.error, BLFParseError, ...
+            raise ValueError(f"{path}: not a readable CAN log ({exc}); {expected}") from None
+        frames = [Frame(m.arbitration_id, bytes(m.data), m.timestamp) for m in messages
+                  if not m.is_error_frame and not m.is_extended_id]  # fmt: skip
+    if not frames:
         raise ValueError(
-            f"{path}: no CAN frames in its {size} bytes, so nothing was sent; {expected} (or this is"
+            f"{path}: no frames in its {path.stat().st_size} bytes, so nothing was sent; {expected} (or this is"
             " the recording of a silent bus: nothing to replay)"
         )
-    return [Frame(m.arbitration_id, bytes(m.data), m.timestamp) for m in messages
-            if not m.is_error_frame and not m.is_extended_id]  # fmt: skip
+    return frames
 
 
 def replay(transport: Transport, path: Path, speed: float = 1.0, commands: bool = False) -> tuple[int, int]:

@@ -585,8 +585,9 @@ def test_replay_checks_the_whole_fwlog_before_sending_anything(tmp_path: Path) -
     assert sent == [], "a log that fails part-way sends nothing"
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".trc", ".csv", ".blf", ".log"])
+@pytest.mark.parametrize("suffix", [".asc", ".trc", ".csv", ".blf", ".log", ".asc.gz", ".trc.gz"])
 def test_replay_of_a_garbage_can_log_is_an_error_naming_it(tmp_path: Path, capsys, suffix) -> None:
+    """A gzipped log is named by both its suffixes: the error said "expected a python-can .gz file"."""
     log = tmp_path / f"junk{suffix}"
     log.write_bytes(b"this is not a CAN log\nnor is this line\n" + bytes(range(256)) * 2)
     url = f"can:virtual:{bus_name('junk')}"
@@ -595,7 +596,7 @@ def test_replay_of_a_garbage_can_log_is_an_error_naming_it(tmp_path: Path, capsy
     sent = spy.frames()
     spy.close()
     err = capsys.readouterr().err
-    assert re.search(rf"{re.escape(str(log))}: (not a readable CAN log|no CAN frames in its \d+ bytes)", err), err
+    assert re.search(rf"{re.escape(str(log))}: (not a readable CAN log|no frames in its \d+ bytes)", err), err
     assert f"expected a python-can {suffix} file" in err and sent == []
 
 
@@ -604,13 +605,115 @@ def test_record_to_an_unwritable_path_names_it(tmp_path: Path, capsys: pytest.Ca
     for target in (tmp_path / "d.fwlog", tmp_path / "none" / "x.fwlog"):
         assert main(["record", "-t", "uart:loop://", str(target), "--duration", "0.1"]) == 2
         assert f"{target}: cannot write the recording (" in capsys.readouterr().err
-    for name in ("x.xyz", "x.txt", "x"):  # python-can writes .txt, but `replay` could not read it back
-        assert main(["record", "-t", "can:virtual:unused", str(tmp_path / name), "--duration", "0.1"]) == 2
-        err = capsys.readouterr().err
-        assert f"{name}: python-can writes" in err and "cannot read it back" in err and "expected .asc, .blf" in err
-        assert not (tmp_path / name).exists()
     assert main(["record", "-t", "can:virtual:unused", str(tmp_path / "x.asc.gz"), "--duration", "0.1"]) == 0
     assert (tmp_path / "x.asc.gz").read_bytes()[:2] == b"\x1f\x8b", "a gzipped ASC log, which replay reads"
+
+
+@pytest.mark.parametrize(
+    ("name", "why"),
+    [
+        ("x.xyz", "python-can has no log format .xyz"),
+        ("x", "a file without a suffix: python-can picks the log format by it"),
+        ("x.fwlog", "a .fwlog is the framed log of a UART recording (-t uart:PORT)"),
+        ("x.txt", "python-can writes .txt but cannot read it back, so it could not be replayed"),
+        ("x.mf4", "python-can reads and writes .mf4 only with asammdf, which is not installed here"),
+        ("x.blf.gz", "a gzipped .blf is no log python-can writes and reads back"),
+        ("x.db.gz", "a gzipped .db is no log python-can writes and reads back"),
+        ("a.b.asc.gz", "python-can takes a gzipped log only as NAME.FORMAT.gz"),
+    ],
+)
+def test_record_refuses_a_name_it_cannot_write_and_read_back_before_the_bus_opens(tmp_path, capsys, name, why):
+    """Every suffix missing from python-can's reader table was said to be .txt's case ("python-can writes .xyz but
+    cannot read it back"), .mf4 passed and failed on the missing asammdf (exit 1), and the name was checked only once
+    the bus was open: an adapter not plugged in answered it with exit 1. The port here does not exist."""
+    import can
+
+    if name == "x.mf4" and can.io.mf4.asammdf is not None:
+        pytest.skip("asammdf is installed: python-can writes and reads .mf4")
+    out = tmp_path / name
+    assert main(["record", "-t", "can:slcan:/dev/does-not-exist", str(out), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"fwbridge record: {out}: {why}") and err.rstrip().endswith(
+        "; expected a CAN recording named *.asc, *.blf, *.csv, *.db, *.log, *.trc, *.asc.gz, *.csv.gz, *.log.gz,"
+        " *.trc.gz"
+    )
+    assert not out.exists()
+
+
+def test_the_formats_record_takes_each_replay_whole(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """python-can's writer and reader tables give them (recording.can_log_formats), each a real recording here."""
+    from firmware_bridge.recording import can_log_formats
+
+    assert can_log_formats() == [".asc", ".blf", ".csv", ".db", ".log", ".trc", ".asc.gz", ".csv.gz", ".log.gz",
+                                 ".trc.gz"]  # fmt: skip
+    with emulated_bus((1,), tag="formats") as (url, _):
+        for fmt in can_log_formats():
+            log = tmp_path / f"bus{fmt}"
+            assert main(["record", "-t", url, str(log), "--duration", "0.2"]) == 0
+            n = int(re.search(r"recorded (\d+) frames", capsys.readouterr().out)[1])
+            assert n > 0 and len(read_log(log)) == n, fmt
+
+
+SILENT_FORMATS = [".asc", ".blf", ".csv", ".db", ".log", ".trc", ".asc.gz", ".csv.gz", ".log.gz", ".trc.gz", ".fwlog"]
+
+
+@pytest.mark.parametrize("fmt", SILENT_FORMATS)
+def test_replaying_a_silent_bus_recording_is_refused_in_every_format(tmp_path: Path, capsys, fmt: str) -> None:
+    """docs/bridge.md: a log with no frames, a silent bus's recording among them, is an error and nothing is sent.
+    Only a non-empty file was refused: .log and .trc record a silent bus as 0 bytes, a .fwlog as its magic line, and
+    those replayed "0 frames", exit 0."""
+    log = tmp_path / f"silent{fmt}"
+    link = "uart:loop://" if fmt == ".fwlog" else f"can:virtual:{bus_name('silent')}"
+    assert main(["record", "-t", link, str(log), "--duration", "0.2"]) == 0
+    assert "recorded 0 frames" in capsys.readouterr().out
+    url = f"can:virtual:{bus_name('silentreplay')}"
+    spy = Spy(url)
+    assert main(["replay", "-t", url, str(log), "--speed", "0"]) == 2
+    sent = spy.frames()
+    spy.close()
+    err = capsys.readouterr().err
+    assert err.startswith(f"fwbridge replay: {log}: no frames in its {log.stat().st_size} bytes, so nothing was sent")
+    assert "the recording of a silent bus: nothing to replay" in err and sent == []
+
+
+@pytest.mark.parametrize("name", ["secret.bin", "secret.hex", "secret.fwlog", "secret.asc"])
+def test_an_unreadable_image_or_log_is_bad_input_named_as_such(tmp_path: Path, monkeypatch, capsys, name) -> None:
+    """docs/bridge.md, Exit codes: an unreadable firmware image or log is bad input, exit 2, in one line naming what
+    was expected; it was the bare errno, exit 1 ("[Errno 13] Permission denied"). Root reads a mode-000 file, so the
+    opening is refused here as the kernel refuses it to another user."""
+    import builtins
+    import io
+
+    from firmware_bridge.recording import FramedLogWriter
+
+    path = tmp_path / name
+    if name.endswith(".fwlog"):
+        writer = FramedLogWriter(path)
+        writer(Frame(0x41, bytes(8), 1.0))
+        writer.stop()
+    elif name.endswith(".asc"):
+        with emulated_bus((1,), tag="unreadable") as (url, _):
+            assert main(["record", "-t", url, str(path), "--duration", "0.1"]) == 0
+    else:
+        path.write_bytes(build_image((1, 0, 0)))  # a .hex too: it is never read
+    real = io.open
+
+    def refused(file, *args, **kwargs):
+        if Path(file).name == name:
+            raise PermissionError(13, "Permission denied", str(file))
+        return real(file, *args, **kwargs)
+
+    monkeypatch.setattr(io, "open", refused)
+    monkeypatch.setattr(builtins, "open", refused)
+    capsys.readouterr()
+    if name.endswith((".bin", ".hex")):
+        assert main(["flash", "--uart", "loop://", str(path)]) == 2
+        expected = f"fwbridge flash: {path}: cannot read the firmware file (Permission denied); expected a readable"
+    else:
+        assert main(["replay", "-t", f"can:virtual:{bus_name('unreadable')}", str(path)]) == 2
+        expected = f"fwbridge replay: {path}: cannot read the log (Permission denied); expected a readable log file"
+    err = capsys.readouterr().err
+    assert err.startswith(expected) and err.count("\n") == 1, err
 
 
 def test_keyboard_drive_without_a_terminal_is_refused_before_connecting(monkeypatch, capsys) -> None:
@@ -648,6 +751,14 @@ def test_record_with_a_bad_duration_keeps_the_existing_recording(tmp_path: Path)
     with pytest.raises(SystemExit):
         main(["record", "-t", "can:virtual:unused", str(log), "--duration", "nan"])
     assert log.read_text() == "an earlier recording\n"
+
+
+def test_emulate_without_a_link_names_the_options_once(capsys: pytest.CaptureFixture[str]) -> None:
+    """The command's name was doubled: "fwbridge emulate: emulate: expected ..."."""
+    assert main(["emulate", "--duration", "1"]) == 2
+    assert capsys.readouterr().err == (
+        "fwbridge emulate: no link given; expected --can virtual:NAME|slcan-pty and/or --uart pty\n"
+    )
 
 
 def test_emulate_refuses_one_node_number_twice(capsys: pytest.CaptureFixture[str]) -> None:
