@@ -522,6 +522,33 @@ def test_can_flash_in_bootloader_programs_the_node_waiting_there(blank: bool) ->
         assert emu.devices[0].firmware.fw_version == (2, 5, 7) and result.version["FwPatch"] == 7
 
 
+@pytest.mark.parametrize("link", ["can", "uart"])
+@pytest.mark.parametrize("refusal", ["part", "too big"])
+def test_a_refusal_before_any_erase_of_a_blank_node_does_not_promise_it_firmware(link: str, refusal: str) -> None:
+    """A blank node flashed where it waits (--in-bootloader on CAN, a silent port on UART) was told "reset the robot
+    ... and it runs the firmware it had": it has none."""
+    from firmware_bridge.emulator.flash import FLASH_SIZE
+
+    image = build_image((2, 6, 1), FLASH_SIZE + 6 * 1024) if refusal == "too big" else IMAGE
+    kw = {"product_id": 0x413} if refusal == "part" else {}
+    with ExitStack() as stack:
+        if link == "can":
+            url, emu = stack.enter_context(emulated_bus((1,), fw_version=None, **kw))
+        else:
+            emu = UartPtyEmulator(Device(1, "uart", time.monotonic(), fw_version=None, **kw))
+            emu.start()
+            stack.callback(emu.stop)
+        dev = emu.devices[0]
+        with pytest.raises(FlashError, match=r"Nothing was erased: the node's flash is as it was, but it was found"
+                           r" waiting in its ROM bootloader \(blank, or left there by a failed flash\), so it may have"
+                           r" no firmware to run") as refused:  # fmt: skip
+            if link == "can":
+                flash_can(url, FLASH_BASE, image, 1, in_bootloader=True)
+            else:
+                flash_uart(emu.path, FLASH_BASE, image, 1)
+        assert "runs the firmware it had" not in str(refused.value) and dev.flash.erased_pages == set()
+
+
 def test_can_flash_in_bootloader_refuses_when_the_node_runs_its_application() -> None:
     with emulated_bus((3,)) as (url, emu):
         with pytest.raises(FlashError, match=r"--in-bootloader: node 3 runs its application \(\w+ seen"):

@@ -71,14 +71,21 @@ def check_image(address: int, data: bytes) -> Descriptor:
     return desc
 
 
-UNTOUCHED = "Nothing was erased: reset the robot (or power it off and on) and it runs the firmware it had"
+def untouched(found_waiting: bool) -> str:
+    """What a refusal before any erase leaves: a node found in its bootloader (--in-bootloader) may have no firmware."""
+    if found_waiting:
+        return (
+            "Nothing was erased: the node's flash is as it was, but it was found waiting in its ROM bootloader (blank,"
+            " or left there by a failed flash), so it may have no firmware to run"
+        )
+    return "Nothing was erased: reset the robot (or power it off and on) and it runs the firmware it had"
 
 
-def check_part(product_id: int, size: int, interface: str) -> Part:
+def check_part(product_id: int, size: int, interface: str, found_waiting: bool = False) -> Part:
     """The part to erase by page number, or a refusal before the first erase: elsewhere those numbers erase other
     regions, an image its erase cannot name would be erased only in part, and a part whose ROM bootloader lacks the
     `interface` ("CAN", "USART") answering there is not the ROM bootloader SUPPORTED_PARTS describes."""
-    part = SUPPORTED_PARTS.get(product_id)
+    part, kept = SUPPORTED_PARTS.get(product_id), untouched(found_waiting)
     if part is None:
         known = CHIP_IDS.get(product_id)
         what = f"{known} in stm32loader's list" if known else "a part stm32loader does not list"
@@ -86,7 +93,7 @@ def check_part(product_id: int, size: int, interface: str) -> Part:
         raise FlashError(
             f"refusing to flash: the bootloader reports product ID 0x{product_id:03X} ({what}); expected one of"
             f" {supported}. The erase commands number flash pages, and on another part the same numbers name other"
-            f" regions (16-128 KiB sectors on an F4), so erasing could destroy flash beyond the image. {UNTOUCHED}."
+            f" regions (16-128 KiB sectors on an F4), so erasing could destroy flash beyond the image. {kept}."
             " Check that this is the robot you meant to flash; a board with another MCU needs a flasher that knows"
             " its flash layout (STM32CubeProgrammer)"
         )
@@ -95,13 +102,13 @@ def check_part(product_id: int, size: int, interface: str) -> Part:
         raise FlashError(
             f"refusing to flash: the bootloader reports product ID 0x{product_id:03X} ({part}), whose ROM bootloader"
             f" listens on {part.bootloader} (AN2606), not {interface}; expected a part whose ROM bootloader speaks"
-            f" {interface} ({speaks}). Whatever answered is not the bootloader this host knows. {UNTOUCHED}"
+            f" {interface} ({speaks}). Whatever answered is not the bootloader this host knows. {kept}"
         )
     if size > part.max_image:
         raise FlashError(
             f"refusing to flash: the image of {size} bytes is larger than the {part.max_image} bytes ({MAX_PAGES} pages"
             f" of {part.page_size}) the erase command can name on this part, 0x{product_id:03X} {part.name}; expected"
-            f" firmware built for this board. {UNTOUCHED}"
+            f" firmware built for this board. {kept}"
         )
     return part
 
@@ -118,14 +125,14 @@ def erase_chunks(pages: tuple[int, ...], chunk: int) -> list[tuple[int, ...]]:
     return [pages[max(0, i - chunk) : i] for i in range(len(pages), 0, -chunk)]
 
 
-def erase_refused(pages: tuple[int, ...], of: int, first: bool, why: str) -> FlashError:
+def erase_refused(pages: tuple[int, ...], of: int, first: bool, why: str, found_waiting: bool = False) -> FlashError:
     """What an erase the bootloader refused means: with the first command (the image's last pages), the image
     reaches beyond the device's flash and nothing was erased; later, the device keeps only part of its firmware."""
     if first:
         return FlashError(
             f"the bootloader refused to erase pages {pages[0]}-{pages[-1]}, the last of the image's {of} ({why}):"
-            " the image reaches beyond this device's flash, so expected firmware built for this board. Nothing was"
-            " erased: reset the robot (or power it off and on) and it runs the firmware it had"
+            f" the image reaches beyond this device's flash, so expected firmware built for this board."
+            f" {untouched(found_waiting)}"
         )
     return FlashError(
         f"the bootloader refused to erase pages {pages[0]}-{pages[-1]} ({why}), after the image's later pages were"

@@ -133,10 +133,13 @@ def expect_quiet(bus: Transport, node: int, listen: float, target_ok: float, whe
 class An3154Host:
     """The host side of AN3154 on one transport; a frame on any id but the awaited reply's is cross-talk."""
 
-    def __init__(self, transport: Transport, node: int, timeout: float = REPLY_TIMEOUT) -> None:
+    def __init__(
+        self, transport: Transport, node: int, timeout: float = REPLY_TIMEOUT, found_waiting: bool = False
+    ) -> None:
         self.t = transport
         self.node = node
         self.timeout = timeout
+        self.found_waiting = found_waiting  # in its bootloader before this flash (--in-bootloader): maybe no firmware
         self.erased: list[int] = []
         self.written = 0
         self.started = False  # Go acknowledged: set inside the held command, which an interrupt may end at its close
@@ -197,7 +200,7 @@ class An3154Host:
         try:
             self._ack(ERASE, f"Erase pages {list(chunk)}")
         except FlashError as exc:
-            raise erase_refused(chunk, of, first, str(exc)) from None
+            raise erase_refused(chunk, of, first, str(exc), self.found_waiting) from None
         self.erased += chunk  # its first ACK: the bootloader has begun erasing them
         self._ack(ERASE, f"Erase pages {list(chunk)} done")
 
@@ -386,11 +389,11 @@ def _program(bus: Transport, progress: Progress, address: int, data: bytes, sync
     layout refused), erase, write, verify every block by read-back, Go; the pages erased."""
     node = progress.node
     expect_quiet(bus, node, SETTLE_S + QUIET_S, SETTLE_S, f"with node {node} in its bootloader,")
-    host = progress.host = An3154Host(bus, node)
+    host = progress.host = An3154Host(bus, node, found_waiting=not sync)
     if sync:
         host.sync()
     host.get()
-    pages = pages_for(address, len(data), check_part(host.get_id(), len(data), "CAN").page_size)
+    pages = pages_for(address, len(data), check_part(host.get_id(), len(data), "CAN", not sync).page_size)
     host.erase(pages)
     blocks = [(address + i, data[i : i + BLOCK]) for i in range(0, len(data), BLOCK)]
     for a, block in blocks:
