@@ -343,3 +343,56 @@ def test_several_nodes_on_one_emulated_adapter_go_out_in_one_write_a_tick() -> N
     frames = sum(w.count(b"\rt") + 1 for w in frame_writes)
     assert frames >= 100, f"{frames} frames in 0.5 s from three nodes"
     assert 2 * len(frame_writes) < frames, f"{len(frame_writes)} writes for {frames} frames"
+
+
+# Raw frames and answers as docs/protocol.md lays them out (id = priority code << 4 | node; little-endian fields), so
+# these tests do not share the encoder, or the tables, the emulator answers with.
+CONTROL_1, ERROR_1, PARAM_REQ_1, PARAM_RESP_1 = 0x011, 0x031, 0x0B1, 0x0C1
+
+
+def booted() -> Firmware:
+    """Node 1 past its boot FW_VERSION, so what it sends next is an answer."""
+    fw = Firmware(1, 0.0)
+    fw.advance(0.0)
+    return fw
+
+
+def raw_answers(fw: Firmware, ident: int, data: bytes) -> list[tuple[int, bytes]]:
+    from firmware_bridge.protocol import Frame
+
+    return [(f.arbitration_id, bytes(f.data)) for f in fw.handle(Frame(ident, data), 0.0)]
+
+
+@pytest.mark.parametrize("action", [0, 5, 9, 255])
+def test_control_with_an_unknown_action_is_bad_value_naming_it(action: int) -> None:
+    """protocol.md, Error codes: 8 BAD_VALUE, CONTROL with an unknown Action, Detail the Action. ERROR (DLC 5):
+    OffendingId bits 0-10, Code byte 2, Seq byte 3 (0 for other messages than WHEEL_CMD), Detail byte 4."""
+    fw = booted()
+    assert raw_answers(fw, CONTROL_1, bytes([action])) == [(ERROR_1, bytes([0x11, 0x00, 8, 0, action]))]
+    assert fw.state is State.IDLE, "refused, not acted on"
+
+
+@pytest.mark.parametrize("op", [0, 1])
+@pytest.mark.parametrize("param_id", [0, 7, 200])
+def test_an_unknown_param_id_is_answered_unknown_param(op: int, param_id: int) -> None:
+    """protocol.md, Parameters: an unknown ParamId (the table has 1-6) is Result UNKNOWN_PARAM, 1. PARAM_RESP (DLC 6):
+    Result byte 0, ParamId byte 1, Value bytes 2-5."""
+    fw = booted()
+    before = dict(fw.params)
+    ((ident, data),) = raw_answers(fw, PARAM_REQ_1, bytes([op, param_id]) + bytes(4))
+    assert (ident, len(data), data[0], data[1]) == (PARAM_RESP_1, 6, 1, param_id)
+    assert fw.params == before
+
+
+@pytest.mark.parametrize("op", [2, 3, 255])
+def test_an_op_neither_read_nor_write_is_answered_bad_op_and_writes_nothing(op: int) -> None:
+    """protocol.md: Op 0 READ, 1 WRITE, and PARAM_RESP Result 3 BAD_OP; the answer carries the value after the
+    request, which is the one a READ then gives: the Value sent (500 ms, in range) was not written."""
+    import struct
+
+    fw = booted()
+    watchdog = 1  # ParamId 1 WATCHDOG_MS
+    ((ident, data),) = raw_answers(fw, PARAM_REQ_1, bytes([op, watchdog]) + struct.pack("<f", 500.0))
+    ((_, read),) = raw_answers(fw, PARAM_REQ_1, bytes([0, watchdog]) + bytes(4))
+    assert (ident, len(data), data[0], data[1]) == (PARAM_RESP_1, 6, 3, watchdog)
+    assert read[0] == 0 and data[2:] == read[2:] and struct.unpack("<f", read[2:])[0] != 500.0
