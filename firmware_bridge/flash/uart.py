@@ -57,7 +57,7 @@ class BootloaderPort:
 
 
 class ModemLinePort(BootloaderPort):
-    """Adds RESET and BOOT0 on DTR/RTS, as stm32loader's own SerialConnection wires them (both active low)."""
+    """Adds RESET and BOOT0 on DTR/RTS as stm32loader's SerialConnection wires them: reset active low, BOOT0 high."""
 
     def __init__(self, port: serial.SerialBase, reset: str, boot0: str) -> None:
         super().__init__(port)
