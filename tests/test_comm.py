@@ -65,3 +65,14 @@ def test_drops_hold_the_last_message_and_are_seeded():
 def test_bad_comm_parameters(kw, msg):
     with pytest.raises(ValueError, match=msg):
         Comm(build_topology("complete", 3), **kw)
+
+
+def test_a_drop_does_not_hold_up_a_delayed_message_already_on_its_way():
+    """Delay is per message: the one sent at tick k arrives at tick k + 2 whether or not tick k + 2's is dropped."""
+    comm = Comm(build_topology("complete", 3), delay_ticks=2, drop_prob=0.5, seed=1)
+    held = [comm.exchange(_msgs(k))[0].get(1) for k in range(200)]
+    delivered = {m.stamp for m in held if m is not None}  # each message that got through is held at its arrival
+    assert 60 < len(delivered) < 140
+    for k, m in enumerate(held):
+        due = [s for s in delivered if s <= k - 2]
+        assert (None if m is None else m.stamp) == (max(due) if due else None)

@@ -5,7 +5,7 @@ from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from csmc.comm import Comm
@@ -450,3 +450,121 @@ def test_the_sigma_norm_keeps_its_digits_for_any_epsilon(z, eps):
     exact = float((root - 1) / Fraction(eps)) if z else 0.0
     assert sigma_norm(z, eps) == pytest.approx(exact, rel=1e-12, abs=1e-300)
     assert sigma_norm(np.array([z]), eps)[0] == sigma_norm(z, eps)
+
+
+def _os_sigma_norm(z, eps):
+    """Olfati-Saber's sigma-norm as he writes it, (sqrt(1 + eps z^2) - 1) / eps (fine at eps = 0.1)."""
+    return (math.sqrt(1 + eps * z * z) - 1) / eps
+
+
+def _os_bump(z, h):
+    """Olfati-Saber's rho_h: 1 on [0, h), (1 + cos(pi (z - h) / (1 - h))) / 2 on [h, 1], 0 beyond."""
+    if z < h:
+        return 1.0
+    return 0.5 * (1 + math.cos(math.pi * (z - h) / (1 - h))) if z <= 1 else 0.0
+
+
+def _olfati_saber_u(g, q, p, alphas, betas, q_r, p_r):
+    """Algorithm 3's u_i = u_alpha + u_beta + u_gamma for an agent at q with velocity p (world frame).
+
+    alphas: (q_j, p_j, d_ij) of each neighbour; betas: return points, each the nearest point of a wall,
+    so p_hat = (I - a a^T) p with a the unit vector toward it.
+    """
+    eps = g.epsilon
+    c = abs(g.a - g.b) / math.sqrt(4 * g.a * g.b)
+    u = np.zeros(2)
+    for q_j, p_j, d in alphas:
+        r_alpha, d_alpha = _os_sigma_norm(g.kappa * d, eps), _os_sigma_norm(d, eps)
+        diff = q_j - q
+        z = _os_sigma_norm(math.hypot(*diff), eps)
+        a_ij = _os_bump(z / r_alpha, g.h_alpha)
+        phi = 0.5 * ((g.a + g.b) * _s1(z - d_alpha + c) + g.a - g.b)
+        u += g.c1_alpha * a_ij * phi * diff / math.sqrt(1 + eps * diff @ diff) + g.c2_alpha * a_ij * (p_j - p)
+    d_beta = _os_sigma_norm(g.d_beta, eps)
+    for y in betas:
+        diff = y - q
+        z = _os_sigma_norm(math.hypot(*diff), eps)
+        b_ik = _os_bump(z / d_beta, g.h_beta)
+        a_k = diff / math.hypot(*diff)
+        p_hat = p - (a_k @ p) * a_k
+        u += g.c1_beta * b_ik * (_s1(z - d_beta) - 1) * diff / math.sqrt(1 + eps * diff @ diff)
+        u += g.c2_beta * b_ik * (p_hat - p)
+    e = q - q_r
+    return u - g.c1_gamma * e / math.sqrt(1 + e @ e) - g.c2_gamma * (p - p_r)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_flocking_commands_match_olfati_saber_algorithm_3_computed_by_hand(seed):
+    """Two ticks of three followers around a turning, scaling leader, follower 0 with one LiDAR return within d_beta:
+    lattice at the slots' distances s |p_i - p_j|, gamma-agent at q_d with velocity dq_d/dt (Eq. 2-4), heading
+    omega_l + k_theta (theta_l - theta_i), p_i the integrated u, the command p_i in the body frame."""
+    from csmc.controllers import FlockingGains
+
+    rng = np.random.default_rng(seed)
+    slots = [(0.6, 0.0), (0.5, 2.2), (0.7, -2.0)]  # three different edge lengths
+    formation = Formation(make_shape("custom", followers=slots))
+    topo = build_topology("complete", 3)
+    lx, ly, lth = rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-3, 3)
+    lv = rng.uniform(-0.3, 0.3, 3)
+    s, s_dot = rng.uniform(0.7, 1.1), rng.uniform(-0.1, 0.1)
+    leader = LeaderState(0.0, Pose2D(lx, ly, lth), Twist2D(*lv), s, s_dot)
+    rot = np.array([[math.cos(lth), -math.sin(lth)], [math.sin(lth), math.cos(lth)]])
+    offsets = np.array([(r * math.cos(phi), r * math.sin(phi)) for r, phi in slots])
+    q_r = np.array([lx, ly]) + s * offsets @ rot.T  # Eq. 2 with scale
+    p_r = (lv[:2] + lv[2] * s * offsets @ np.array([[0.0, 1.0], [-1.0, 0.0]]) + s_dot * offsets) @ rot.T  # Eq. 4
+    q = q_r + rng.uniform(-0.15, 0.15, (3, 2))
+    th = lth + rng.uniform(-0.5, 0.5, 3)
+    twist = rng.uniform(-0.3, 0.3, (3, 3))
+    p_meas = np.array(
+        [
+            [math.cos(t) * vx - math.sin(t) * vy, math.sin(t) * vx + math.cos(t) * vy]
+            for t, (vx, vy, _) in zip(th, twist, strict=True)
+        ]
+    )
+    beam, reach = int(rng.integers(360)), rng.uniform(0.1, 0.45)
+    bearing = th[0] - math.pi + beam * 2 * math.pi / 360
+    post = q[0] + reach * np.array([math.cos(bearing), math.sin(bearing)])
+    assume(min(math.hypot(*(post - q[j])) for j in (1, 2)) > 0.2 + 1e-6)  # not on a neighbour (neighbour_radius)
+    ranges = np.full(360, np.inf)
+    ranges[beam] = reach
+    states = [
+        RobotState(f"r{i}", 0.0, Pose2D(*q[i], th[i]), Twist2D(*twist[i]), _scan(ranges) if i == 0 else None)
+        for i in range(3)
+    ]
+    g = FlockingGains()
+    ctrls = make_controllers("flocking", topo, WIDE, DT)
+    p = np.zeros((3, 2))
+    for k in range(2):
+        cmds, _ = _tick(ctrls, topo, states, leader, formation, k * DT)
+        for i in range(3):
+            alphas = [(q[j], p_meas[j], s * math.hypot(*(offsets[i] - offsets[j]))) for j in range(3) if j != i]
+            p[i] = p[i] + DT * _olfati_saber_u(g, q[i], p[i], alphas, [post] if i == 0 else [], q_r[i], p_r[i])
+            c, sn = math.cos(th[i]), math.sin(th[i])
+            expected = (c * p[i, 0] + sn * p[i, 1], -sn * p[i, 0] + c * p[i, 1], lv[2] + g.k_theta * (lth - th[i]))
+            np.testing.assert_allclose(cmds[i].as_tuple(), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_a_saturated_flocking_follower_brakes_as_soon_as_it_reaches_its_slot():
+    """p_i is the clamped command, no wind-up: at q_r with p_r = 0, Algorithm 3 gives p_i (1 - c2_gamma dt)."""
+    from csmc.controllers import FlockingGains
+
+    topo = build_topology([[0.0]], 1)
+    formation = Formation(make_shape("custom", followers=[(0.6, 0.0)]))
+    leader = LeaderState(0.0, Pose2D(), Twist2D())
+    ctrls = make_controllers("flocking", topo, LIMITS, DT)
+    for _ in range(100):  # 5.6 m behind its slot: the speed limit binds
+        cmds, _ = _tick(ctrls, topo, [_state(0, -5.0, 0.0, 0.0)], leader, formation)
+    assert cmds[0].vx == pytest.approx(LIMITS.max_speed)
+    at_slot = _tick(ctrls, topo, [_state(0, 0.6, 0.0, 0.0)], leader, formation)[0][0]
+    assert at_slot.as_tuple() == pytest.approx(
+        (LIMITS.max_speed * (1 - FlockingGains().c2_gamma * DT), 0.0, 0.0), abs=1e-12
+    )
+
+
+def test_flocking_takes_a_return_beyond_neighbour_radius_of_a_neighbour_for_an_obstacle():
+    """neighbour_radius (0.2 m) is a neighbour's body: a return 0.25 m from its centre is a beta-agent and pushes."""
+    post = _post(360, 0.25 * math.sqrt(3) - 0.25, 150)  # toward follower 1 (0.433 m away), 0.25 m short of it
+    free, pushed = _flocking_command(None, 0.25), _flocking_command(post, 0.25)
+    assert pushed.vx > free.vx + 1e-3 and pushed.vy < free.vy - 1e-3  # away from 150 degrees
+    assert _flocking_command(post, 0.25, gains={"neighbour_radius": 0.26}) == free

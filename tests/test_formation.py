@@ -151,3 +151,13 @@ def test_bad_shapes():
 def test_coincident_slots_are_refused(slots, pair):
     with pytest.raises(FormationError, match=f"the slots of followers {pair} are .* mm apart; expected every follower"):
         make_shape("custom", followers=slots)
+
+
+def test_a_switch_starts_at_the_shape_and_is_halfway_at_mid_time():
+    """The blend runs from switch_at, not from t = 0: p_i is continuous there, halfway at the middle, rate 15/8 / T."""
+    a, b = make_shape("triangle", 3, 0.6), make_shape("polygon", 3, 0.9)  # the same angles: the listed order stays
+    f = Formation(a, b, switch_at=4.0, switch_duration=2.0)
+    np.testing.assert_allclose(f.offsets(4.0 + 1e-9)[0], a.offsets, atol=1e-8)
+    np.testing.assert_allclose(f.offsets(5.0)[0], (a.offsets + b.offsets) / 2)
+    np.testing.assert_allclose(f.offsets(5.0)[1], 30 / 16 / 2.0 * (b.offsets - a.offsets))  # 30 u^2 (1 - u)^2 / T
+    np.testing.assert_allclose(f.offsets(6.0 - 1e-9)[0], b.offsets, atol=1e-8)
