@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import math
+import queue
 import re
+import struct
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import numpy as np
@@ -18,10 +21,10 @@ from csmc.types import Pose2D, Twist2D
 from firmware_bridge import host
 from firmware_bridge.bridge_robot import BridgeRobot
 from firmware_bridge.emulator.device import Device
-from firmware_bridge.host import HandshakeError, HostLink
+from firmware_bridge.host import HandshakeError, HostLink, NodeView, answers
 from firmware_bridge.odometry import Odometry
-from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, decode, wrap_i16
-from firmware_bridge.protocol.params import COUNTS_PER_TURN
+from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, decode, encode, wrap_i16
+from firmware_bridge.protocol.params import COUNTS_PER_TURN, param
 from firmware_bridge.robots_file import RobotsFileError, parse_robots
 from firmware_bridge.transport import Transport, TransportError, open_transport, parse_url
 from firmware_bridge.transport.can_bus import CanTransport
@@ -165,6 +168,30 @@ def test_a_gap_of_exactly_max_gap_ms_is_integrated() -> None:
     x = odo.fused.x
     assert not odo.update((2 * per_gap,) * 4, 2 * MAX_GAP_MS + 1, 0.0), "one ms more is a gap"
     assert odo.gaps == 1 and odo.fused.x == x
+
+
+def test_uptime_differences_wrap_at_32_bits_and_a_65_s_silence_is_a_gap() -> None:
+    """STATUS.Uptime is a 32-bit ms counter: 2**32 - 5 -> 5 is a 10 ms step, but 65.546 s (2**16 + 10 ms) is a gap."""
+    odo = Odometry(GEOM, Pose2D())
+    odo.update((0,) * 4, 2**32 - 5, 0.0)
+    assert odo.update((13,) * 4, 5, 0.0), "the counter wrapped: a 10 ms sample"
+    assert odo.twist.vx == pytest.approx(GEOM.wheel_radius * 13 * RAD_PER_COUNT / 0.01, rel=1e-9)
+    x = odo.fused.x
+    assert not odo.update((26,) * 4, 5 + (1 << 16) + 10, 0.0), "not a 10 ms sample: 65.546 s passed"
+    assert odo.gaps == 1 and odo.fused.x == x
+
+
+def test_headings_stay_in_minus_pi_to_pi_after_turning_more_than_half_a_turn() -> None:
+    """About 4 rad turned on the spot: fused and encoder headings are that angle wrapped into (-pi, pi]."""
+    n, steps = 10, 420
+    omega = GEOM.wheel_radius * n * RAD_PER_COUNT / GEOM.k / 0.01
+    odo = Odometry(GEOM, Pose2D(), gyro_weight=0.5)
+    _feed(odo, (-n, n, -n, n), steps, omega)
+    turned = omega * steps * 0.01
+    assert turned > 3.5
+    for pose in (odo.fused, odo.encoders):
+        assert -math.pi < pose.theta <= math.pi
+        assert pose.theta == pytest.approx(turned - math.tau, rel=1e-9)
 
 
 # ---- robot over an emulated node -------------------------------------------------------------------
@@ -731,6 +758,204 @@ def test_bus_error_stops_reports_and_reconnects(mode: str) -> None:
     assert state_after != choice("STATUS", "State", "ARMED")
     assert max(abs(w) for w in wheels_after) < 0.5
     assert resumed.fault is None and resumed.twist.vx > 0.1, "the robot drives again only after clear_fault()"
+
+
+# ---- HostLink on a scripted transport (no bus, no emulator) -------------------------------------
+
+
+class ScriptedTransport(Transport):
+    """A link with no bus: the test queues what nodes send, `reply` answers each frame the host sends, and
+    `fail_send` / `fail_recv` (an exception) make send / recv raise."""
+
+    def __init__(self, reply=lambda frame: []) -> None:
+        self.inbox: queue.Queue[Frame] = queue.Queue()
+        self.sent: list[Frame] = []
+        self.reply = reply
+        self.fail_send: Exception | None = None
+        self.fail_recv: Exception | None = None
+        self.closed = False
+
+    def send(self, frame: Frame) -> None:
+        if self.fail_send is not None:
+            raise self.fail_send
+        self.sent.append(frame)
+        for answer in self.reply(frame):
+            self.inbox.put(answer)
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        if self.fail_recv is not None:
+            raise self.fail_recv
+        try:
+            return self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def scripted_link(transport: ScriptedTransport, heartbeat: bool = False, **kw) -> HostLink:
+    """A HostLink on `transport` whose reopening fails, so a link fault stays until the test ends."""
+    opened = iter([transport])
+
+    def opener(url: str) -> Transport:
+        t = next(opened, None)
+        if t is None:
+            raise TransportError("no such device (scripted)")
+        return t
+
+    return HostLink("scripted:test", opener=opener, heartbeat=heartbeat, **kw)
+
+
+def status_frame(node: int, uptime: int = 0) -> Frame:
+    """STATUS packed by hand (protocol.md): State ARMED (2) and HostSeen 1 in byte 0, Faults, LastSeq, Uptime."""
+    return Frame(0x040 | node, struct.pack("<BHBI", 0x12, 0, 0, uptime))
+
+
+def test_a_failed_link_is_down_names_the_error_and_sends_nothing_more() -> None:
+    """A fresh STATUS does not make a failed link up, and nothing is reported sent until it is back."""
+    t = ScriptedTransport()
+    link = scripted_link(t, stale_after=10.0)
+    try:
+        t.inbox.put(status_frame(1))
+        assert link.wait_for(1, lambda v: v.status is not None, 1.0) and link.link_up(1)
+        t.fail_send = TransportError("adapter unplugged (scripted)")
+        assert not link.send("HEARTBEAT", 0, Counter=0, ProtoMajor=PROTO_MAJOR)
+        t.fail_send = None
+        assert link.fault == "link error on scripted:test: adapter unplugged (scripted)" and t.closed
+        assert not link.link_up(1), "down, though its last STATUS is 0 s old"
+        assert not link.send("HEARTBEAT", 0, Counter=1, ProtoMajor=PROTO_MAJOR), "no transport: not sent"
+        assert t.sent == []
+    finally:
+        link.close()
+
+
+def test_an_exception_of_the_driver_in_recv_fails_the_link_with_a_link_lost_estop() -> None:
+    """docs/bridge.md: a driver's own exception in the receive thread fails the link instead of ending the thread."""
+    t = ScriptedTransport()
+    t.fail_recv = OSError("driver bug (scripted)")
+    link = scripted_link(t)
+    try:
+        assert until(lambda: t.closed, within=2.0), "the failed transport is closed"
+        assert "driver bug (scripted)" in link.fault and link._reader.is_alive()
+        link_lost = bytes([choice("ESTOP", "Reason", "LINK_LOST")])
+        assert [(f.arbitration_id, f.data) for f in t.sent] == [(0x000, link_lost)], "broadcast ESTOP LINK_LOST"
+    finally:
+        link.close()
+
+
+def test_a_status_exactly_stale_after_old_still_counts_and_one_a_hair_older_does_not(monkeypatch) -> None:
+    """The link is up while the last STATUS is at most stale_after old (a frozen host clock, so exact)."""
+    monkeypatch.setattr(host, "time", SimpleNamespace(monotonic=lambda: 100.0))
+    link = scripted_link(ScriptedTransport(), stale_after=0.5)
+    try:
+        v = link.view(1)
+        v.status_time = 99.5
+        assert link.link_up(1)
+        v.status_time = math.nextafter(99.5, 0.0)
+        assert not link.link_up(1)
+    finally:
+        link.close()
+
+
+def test_feedback_is_kept_in_wheel_order_and_handed_on_when_imu_ends_the_group() -> None:
+    """Bring-up checklist: odometry runs when IMU arrives, with that group's STATUS and ticks; wheels FL FR RL RR."""
+    v = NodeView(1)
+    seen = []
+    v.listeners.append(lambda view: seen.append((view.status["Uptime"], view.ticks, view.wheel_vel, view.imu["GyroZ"])))
+    group = [
+        status_frame(1, uptime=1000),
+        Frame(0x051, struct.pack("<4h", 1, -2, 3, -4)),
+        Frame(0x061, struct.pack("<4h", 150, -250, 350, -450)),  # 0.01 rad/s a count
+    ]
+    for f in group:
+        v.on(decode(f), 0.0)
+    assert seen == [], "no odometry before the group's IMU"
+    v.on(decode(Frame(0x071, struct.pack("<4h", 700, 0, 0, 9810))), 0.0)  # GyroZ 0.7 rad/s
+    [(uptime, ticks, vel, gyro)] = seen
+    assert (uptime, ticks) == (1000, (1, -2, 3, -4))
+    assert vel == pytest.approx((1.5, -2.5, 3.5, -4.5)) and gyro == pytest.approx(0.7)
+
+
+def test_heartbeats_go_to_node_0_with_the_protocol_major_and_a_counter_wrapping_255_to_0(monkeypatch) -> None:
+    """protocol.md: HEARTBEAT to node 0 (id 0x080), Counter 8 bits; a counter that did not wrap ended the thread."""
+    monkeypatch.setattr(host, "HEARTBEAT_PERIOD_S", 0.0002)
+    t = ScriptedTransport()
+    link = scripted_link(t, heartbeat=True)
+    try:
+        assert until(lambda: len(t.sent) >= 260, within=10.0)
+    finally:
+        link.close()
+    assert {f.arbitration_id for f in t.sent} == {0x080}
+    assert [f.data for f in t.sent] == [bytes([k & 0xFF, PROTO_MAJOR]) for k in range(len(t.sent))]
+
+
+def test_a_handshake_is_answered_only_by_a_fw_version_heard_after_it_asks() -> None:
+    """The node answered once and then fell silent: the FW_VERSION heard before does not pass the next handshake."""
+    asked = []
+    version = Frame(0x0A1, bytes([PROTO_MAJOR, 0, 1, 0, 0]) + PROTOCOL_HASH.to_bytes(3, "little"))  # firmware 1.0.0
+
+    def answer_once(frame: Frame) -> list[Frame]:
+        asked.append(frame)
+        return [version] if len(asked) == 1 else []
+
+    link = scripted_link(ScriptedTransport(answer_once))
+    try:
+        assert link.handshake(1, timeout=0.3)["ProtoHash"] == PROTOCOL_HASH
+        with pytest.raises(HandshakeError, match="node 1: no FW_VERSION within 0.3 s"):
+            link.handshake(1, timeout=0.3)
+    finally:
+        link.close()
+
+
+def test_which_param_resp_answers_a_request_is_protocol_mds_rule() -> None:
+    """Parameters: an OK with another value, or a refusal of a value in range, answers an earlier request;
+    UNKNOWN_PARAM is true of the parameter whatever was asked, and a read is answered by OK only."""
+    ok, unknown, out = (choice("PARAM_RESP", "Result", r) for r in ("OK", "UNKNOWN_PARAM", "OUT_OF_RANGE"))
+    ramp = param("RAMP_MS")  # 1..1000 ms
+
+    def resp(result: int, value: float = 30.0) -> dict:
+        return {"Result": result, "ParamId": ramp.id, "Value": value}
+
+    assert answers(ramp, None, resp(ok)) and answers(ramp, None, resp(unknown))
+    assert not answers(ramp, None, resp(out)), "a refusal answers a write, never a read"
+    assert answers(ramp, 50.0, resp(ok, 50.0)) and answers(ramp, 50.0, resp(unknown))
+    assert not answers(ramp, 50.0, resp(ok, 30.0)) and not answers(ramp, 50.0, resp(out))
+    assert answers(ramp, 5000.0, resp(out)) and not answers(ramp, 5000.0, resp(ok, 30.0))
+    assert answers(param("PID_KD"), 0.1, resp(ok, float(np.float32(0.1)))), "the float32 of the value sent"
+
+
+def test_a_parameter_the_node_does_not_know_is_refused_not_returned() -> None:
+    """PARAM_RESP UNKNOWN_PARAM (firmware without that parameter) is a refusal at once, for a read or a write."""
+
+    def unknown(frame: Frame) -> list[Frame]:
+        d = decode(frame)
+        if d.name != "PARAM_REQ":
+            return []
+        result = choice("PARAM_RESP", "Result", "UNKNOWN_PARAM")
+        return [encode("PARAM_RESP", 1, Result=result, ParamId=d.signals["ParamId"], Value=0.0)]
+
+    link = scripted_link(ScriptedTransport(unknown))
+    try:
+        with pytest.raises(ValueError, match="node 1 refused PID_KD=0.5: UNKNOWN_PARAM"):
+            link.write_param(1, "PID_KD", 0.5, timeout=1.0)
+        with pytest.raises(ValueError, match="node 1 refused PID_KD=None: UNKNOWN_PARAM"):
+            link.read_param(1, "PID_KD", timeout=1.0)
+    finally:
+        link.close()
+
+
+def test_frames_that_claim_node_0_make_no_node() -> None:
+    """Node 0 is the broadcast, host to nodes only (protocol.md): a STATUS with node 0 is nobody's."""
+    t = ScriptedTransport()
+    link = scripted_link(t)
+    try:
+        t.inbox.put(status_frame(0))
+        t.inbox.put(status_frame(1))
+        assert link.wait_for(1, lambda v: v.status is not None, 1.0)
+        assert sorted(link.nodes) == [1]
+    finally:
+        link.close()
 
 
 # ---- robots file ---------------------------------------------------------------------------------

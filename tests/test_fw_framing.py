@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import binascii
+import re
+from pathlib import Path
 
+import pytest
 from cobs import cobs
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -12,6 +15,7 @@ from firmware_bridge.framing import MAX_ENCODED, FrameDecoder, crc16, encode_fra
 from firmware_bridge.protocol import Frame
 
 frames = st.builds(Frame, st.integers(0, 0x7FF), st.binary(max_size=8))
+PROTOCOL_MD = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
 
 def _wire(raw: bytes) -> bytes:
@@ -192,3 +196,44 @@ def test_empty_blocks_between_delimiters_are_not_frames_nor_errors() -> None:
     f = Frame(0x021, b"\x01")
     assert d.feed(b"\x00" + encode_frame(f) + b"\x00\x00") == [f]
     assert d.stats.bad == 0 and d.stats.frames == 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(frames)
+def test_fuzz_encoded_bytes_are_the_documented_layout(f: Frame) -> None:
+    """hdr = DLC << 12 | id big-endian, the data, CRC-16/CCITT-FALSE of both big-endian, COBS, 0x00: byte for byte."""
+    header = (len(f.data) << 12 | f.arbitration_id).to_bytes(2, "big")
+    assert encode_frame(f) == _wire(header + f.data)
+
+
+def test_the_uart_example_of_protocol_md_is_cobs_of_header_data_and_crc() -> None:
+    """The documented WHEEL_CMD example, rebuilt from its CAN id and data with cobs and binascii alone."""
+    text = PROTOCOL_MD.read_text()
+    can = re.search(r"-> id 0x([0-9A-F]{3}), data `([0-9a-f ]+)`", text)
+    uart = bytes.fromhex(re.search(r"on the UART is `([0-9a-f ]+)`", text).group(1))
+    ident, data = int(can.group(1), 16), bytes.fromhex(can.group(2))
+    assert _wire((len(data) << 12 | ident).to_bytes(2, "big") + data) == uart
+    assert encode_frame(Frame(ident, data)) == uart
+    assert FrameDecoder().feed(uart) == [Frame(ident, data)]
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [Frame(0x021, bytes(9)), Frame(0x800, b""), Frame(0xFFF, b"\x01"), Frame(-1, b"")],
+    ids=["9-bytes", "id-0x800", "id-0xfff", "id-negative"],
+)
+def test_encode_refuses_what_the_header_cannot_carry(frame: Frame) -> None:
+    """DLC is 0-8 and bit 11 is zero: a 9-byte payload or an identifier beyond 11 bits is refused, never sent."""
+    with pytest.raises(ValueError, match="expected"):
+        encode_frame(frame)
+
+
+def test_a_crc_over_the_data_alone_or_the_header_alone_is_a_crc_error() -> None:
+    """The CRC covers header and data together: one computed over either part alone is a bad frame."""
+    header, data = (3 << 12 | 0x123).to_bytes(2, "big"), b"\x01\x02\x03"
+    for covered in (data, header):
+        crc = binascii.crc_hqx(covered, 0xFFFF)
+        assert crc != binascii.crc_hqx(header + data, 0xFFFF)
+        d = FrameDecoder()
+        assert d.feed(cobs.encode(header + data + crc.to_bytes(2, "big")) + b"\x00") == []
+        assert (d.stats.bad_crc, d.stats.bad) == (1, 1)

@@ -3,16 +3,28 @@
 from __future__ import annotations
 
 import math
+import re
+import struct
 from pathlib import Path
 
+import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge import protocol
-from firmware_bridge.protocol import Frame, ProtocolError, decode, encode, frame_id, split_id
+from firmware_bridge.protocol import (
+    Frame,
+    ProtocolError,
+    decode,
+    encode,
+    frame_id,
+    is_host_message,
+    split_id,
+    wrap_i16,
+)
 from firmware_bridge.protocol.docs import DOC_PATH, render
-from firmware_bridge.protocol.params import PARAMS
+from firmware_bridge.protocol.params import PARAMS, param
 
 REQUIRED = {
     "ESTOP", "CONTROL", "WHEEL_CMD", "ERROR", "STATUS", "WHEEL_TICKS", "WHEEL_VEL", "IMU",
@@ -177,3 +189,79 @@ def test_every_narrowed_range_is_enforced(name, signal) -> None:
     for v in outside:
         with pytest.raises(ProtocolError, match=f"{name}: cannot encode.*{signal}"):
             encode(name, 1, **{**base, signal: v})
+
+
+def _doc_rows(heading: str) -> list[list[str]]:
+    """The body rows (stripped cells) of the first table after the docs/protocol.md line starting with `heading`."""
+    lines = DOC_PATH.read_text().split(f"\n{heading}", 1)[1].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines[start + 2 : end]]  # past header, ---:
+
+
+def test_host_messages_are_the_tables_host_rows_for_every_node() -> None:
+    """Sender HOST in the identifier table, node 0-15 alike; WHEEL messages and unknown codes are not."""
+    senders = {int(r[1], 16): r[4] for r in _doc_rows("## Identifiers")}
+    assert len(senders) == 14 and set(senders.values()) == {"HOST", "WHEEL"}
+    for code in range(0x80):
+        for node in range(16):
+            f = Frame(code << 4 | node, b"")
+            assert is_host_message(f) == (senders.get(code << 4) == "HOST"), hex(f.arbitration_id)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(-(1 << 40), 1 << 40))
+@example(32767)
+@example(32768)  # the edges of the 16-bit range, where a shifted wrap goes wrong
+@example(-32768)
+@example(-32769)
+@example(65535)
+def test_wrap_i16_is_the_twos_complement_of_the_low_16_bits(value: int) -> None:
+    """What a free-running 16-bit encoder counter holds (protocol.md, Conventions), computed with int.from_bytes."""
+    expected = int.from_bytes((value & 0xFFFF).to_bytes(2, "little"), "little", signed=True)
+    assert wrap_i16(value) == expected
+    f = encode("WHEEL_TICKS", 1, TicksFL=wrap_i16(value), TicksFR=0, TicksRL=0, TicksRR=0)
+    assert f.data[:2] == (value & 0xFFFF).to_bytes(2, "little")
+
+
+def test_every_parameter_takes_exactly_its_documented_range_by_id_and_by_name() -> None:
+    """The Parameters table: Min and Max accepted, one float32 step beyond either or a non-finite value refused."""
+    rows = _doc_rows("## Parameters")
+    assert len(rows) == len(PARAMS)
+    for pid, name, unit, default, lo, hi, _ in rows:
+        spec = param(int(pid))
+        assert spec is param(name) and (spec.id, spec.name, spec.unit) == (int(pid), name, unit)
+        lo_f, hi_f = float(lo), float(hi)
+        assert spec.accepts(lo_f) and spec.accepts(hi_f) and spec.accepts(float(default))
+        below = float(np.nextafter(np.float32(lo_f), np.float32(-np.inf)))
+        above = float(np.nextafter(np.float32(hi_f), np.float32(np.inf)))
+        for refused in (below, above, math.inf, -math.inf, math.nan):
+            assert not spec.accepts(refused), (name, refused)
+    with pytest.raises(KeyError, match="unknown parameter 7"):
+        param(7)
+
+
+def _pack(signals: list[list[str]], values: dict[str, float], length: int) -> bytes:
+    """Little-endian bit fields by protocol.md's Signal table: raw = value / scale, two's complement when signed."""
+    word = 0
+    for name, start, bits, kind, scale, *_ in signals:
+        if kind == "float32":
+            raw = int.from_bytes(struct.pack("<f", values[name]), "little")
+        else:
+            raw = round(values[name] / float(scale)) & ((1 << int(bits)) - 1)
+        word |= raw << int(start)
+    return word.to_bytes(length, "little")
+
+
+def test_the_documented_examples_are_the_signal_tables_bit_layout() -> None:
+    """Each "Example, node 1" of protocol.md, packed by hand from its message's Signal table, is encode()'s frame."""
+    sections = DOC_PATH.read_text().split("\n### ")[1:]
+    example = r"(\w+) \(0x(\w+) (?s:.*)\nExample, node 1: (.*) -> id 0x(\w+), data `(.*)`"
+    examples = [m.groups() for m in map(re.compile(example).match, sections) if m]
+    assert {e[0] for e in examples} == {"WHEEL_CMD", "STATUS", "FW_VERSION", "PARAM_REQ"}
+    for name, base, assigned, ident, data in examples:
+        values = {k: float(v) for k, v in (a.split("=") for a in assigned.split(", "))}
+        expected = bytes.fromhex(data)
+        assert _pack(_doc_rows(f"### {name} ("), values, len(expected)) == expected, name
+        f = encode(name, 1, **{k: int(v) if v.is_integer() else v for k, v in values.items()})
+        assert f == Frame(int(base, 16) | 1, expected) and f.arbitration_id == int(ident, 16), name
