@@ -453,11 +453,15 @@ def test_connect_gives_the_parameter_read_its_whole_timeout() -> None:
             r.link.close()
 
 
-def test_handshake_times_out_on_a_silent_node_and_names_the_node_that_answers() -> None:
-    with emulated_bus((1,)) as (url, _):
+@pytest.mark.parametrize(
+    ("nodes", "heard"),
+    [((1,), "node 1 answers on it: is that the robot"), ((1, 2), "nodes 1, 2 answer on it: is one of them the robot")],
+)
+def test_handshake_times_out_on_a_silent_node_and_names_the_nodes_that_answer(nodes, heard) -> None:
+    with emulated_bus(nodes) as (url, _):
         link = HostLink(url)
-        assert link.wait_for(1, lambda v: v.frames > 0, 2.0)
-        with pytest.raises(HandshakeError, match="node 7: no FW_VERSION within 0.2 s; node 1 answers on it: is that"):
+        assert all(link.wait_for(n, lambda v: v.frames > 0, 2.0) for n in nodes)
+        with pytest.raises(HandshakeError, match=f"node 7: no FW_VERSION within 0.2 s; {heard}"):
             link.handshake(7, timeout=0.2)
         link.close()
 
