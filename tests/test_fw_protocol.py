@@ -114,9 +114,12 @@ def test_version_and_hash_come_from_the_dbc() -> None:
         ('SG_ WheelFL : 0|14@1- (0.01,0) [-81.92|81.91] "rad/s"', 'SG_ WheelFL : 0|14@1- (0.01,0) [-80|80] "rad/s"'),
         ('SG_ Seq : 56|8@1+ (1,0) [0|255] "" WHEEL', 'SG_ Seq : 56|8@1- (1,0) [0|255] "" WHEEL'),
         ('2 "ARM"', '2 "ENGAGE"'),
+        ('SG_ Uptime : 32|32@1+ (1,0) [0|4294967295] "ms"', 'SG_ Uptime : 32|32@1+ (1,0) [0|4294967294] "ms"'),
+        ('SG_ Uptime : 32|32@1+ (1,0) [0|4294967295] "ms"', 'SG_ Uptime : 32|32@1+ (1,0) [0|4294967295] "us"'),
+        ("BO_ 64 STATUS: 8 WHEEL", "BO_ 64 STATUS: 8 HOST"),
     ],
 )
-def test_the_hash_covers_scale_range_signedness_and_choices(monkeypatch, old, new) -> None:
+def test_the_hash_covers_scale_range_signedness_byte_order_sender_unit_and_choices(monkeypatch, old, new) -> None:
     """A firmware built from a DBC that differs in any of these must not pass the handshake's hash check."""
     import cantools
 
@@ -125,6 +128,18 @@ def test_the_hash_covers_scale_range_signedness_and_choices(monkeypatch, old, ne
     edited = cantools.database.load_string(text.replace(old, new, 1), database_format="dbc")
     original = protocol.canonical_table()
     monkeypatch.setattr(protocol, "database", lambda: edited)
+    assert protocol.canonical_table() != original
+
+
+def test_the_hash_covers_byte_order_alone(monkeypatch) -> None:
+    """The same bits read the other way round are another protocol: Uptime big-endian at the same start bit."""
+    import cantools
+
+    edited = cantools.database.load_file(Path(protocol.__file__).parent / "wheel.dbc")
+    original = protocol.canonical_table()
+    monkeypatch.setattr(protocol, "database", lambda: edited)
+    assert protocol.canonical_table() == original
+    edited.get_message_by_name("STATUS").get_signal_by_name("Uptime").byte_order = "big_endian"
     assert protocol.canonical_table() != original
 
 

@@ -141,13 +141,20 @@ def label(message_name: str, signal: str, value: int) -> str:
 
 
 def canonical_table() -> str:
-    """The text the protocol hash covers: every identifier, length, signal layout, scale, range and choice."""
+    """The text the protocol hash covers: every identifier, length, sender, signal layout, scale, range, unit, choice.
+
+    Numbers are written exactly (repr), so a firmware built from a DBC differing in any of these fails the handshake.
+    """
     lines = []
     for msg in sorted(database().messages, key=lambda m: m.frame_id):
-        lines.append(f"{msg.frame_id:03x} {msg.name} {msg.length}")
+        lines.append(f"{msg.frame_id:03x} {msg.name} {msg.length} {','.join(msg.senders)}")
         for s in sorted(msg.signals, key=lambda s: s.start):
             kind = "f" if s.is_float else ("s" if s.is_signed else "u")
-            lines.append(f" {s.name} {s.start} {s.length} {kind} {s.scale:g} {s.offset:g} {s.minimum:g} {s.maximum:g}")
+            order = "le" if s.byte_order == "little_endian" else "be"
+            lines.append(
+                f" {s.name} {s.start} {s.length} {order} {kind} {s.scale!r} {s.offset!r} {s.minimum!r} {s.maximum!r}"
+                f" {s.unit or '-'}"
+            )
             for value, name in sorted((s.choices or {}).items()):
                 lines.append(f"  {value} {name}")
     return "\n".join(lines) + "\n"
