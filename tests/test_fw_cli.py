@@ -585,17 +585,22 @@ def test_replay_checks_the_whole_fwlog_before_sending_anything(tmp_path: Path) -
     assert sent == [], "a log that fails part-way sends nothing"
 
 
+def refused_replay(log: Path, bus: str, capsys) -> tuple[str, list]:
+    """Replay `log` onto a fresh virtual bus that must be refused (exit 2): its error text, and what reached the bus."""
+    url = f"can:virtual:{bus_name(bus)}"
+    spy = Spy(url)
+    assert main(["replay", "-t", url, str(log), "--speed", "0"]) == 2
+    sent = spy.frames()
+    spy.close()
+    return capsys.readouterr().err, sent
+
+
 @pytest.mark.parametrize("suffix", [".asc", ".trc", ".csv", ".blf", ".log", ".asc.gz", ".trc.gz"])
 def test_replay_of_a_garbage_can_log_is_an_error_naming_it(tmp_path: Path, capsys, suffix) -> None:
     """A gzipped log is named by both its suffixes: the error said "expected a python-can .gz file"."""
     log = tmp_path / f"junk{suffix}"
     log.write_bytes(b"this is not a CAN log\nnor is this line\n" + bytes(range(256)) * 2)
-    url = f"can:virtual:{bus_name('junk')}"
-    spy = Spy(url)
-    assert main(["replay", "-t", url, str(log), "--speed", "0"]) == 2
-    sent = spy.frames()
-    spy.close()
-    err = capsys.readouterr().err
+    err, sent = refused_replay(log, "junk", capsys)
     assert re.search(rf"{re.escape(str(log))}: (not a readable CAN log|no frames in its \d+ bytes)", err), err
     assert f"expected a python-can {suffix} file" in err and sent == []
 
@@ -666,12 +671,7 @@ def test_replaying_a_silent_bus_recording_is_refused_in_every_format(tmp_path: P
     link = "uart:loop://" if fmt == ".fwlog" else f"can:virtual:{bus_name('silent')}"
     assert main(["record", "-t", link, str(log), "--duration", "0.2"]) == 0
     assert "recorded 0 frames" in capsys.readouterr().out
-    url = f"can:virtual:{bus_name('silentreplay')}"
-    spy = Spy(url)
-    assert main(["replay", "-t", url, str(log), "--speed", "0"]) == 2
-    sent = spy.frames()
-    spy.close()
-    err = capsys.readouterr().err
+    err, sent = refused_replay(log, "silentreplay", capsys)
     assert err.startswith(f"fwbridge replay: {log}: no frames in its {log.stat().st_size} bytes, so nothing was sent")
     assert "the recording of a silent bus: nothing to replay" in err and sent == []
 
