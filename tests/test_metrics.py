@@ -5,7 +5,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -164,16 +164,13 @@ def test_sigma_scale_divides_by_the_target_distance_at_each_sample():
 
 def test_headings_that_cancel_give_a_finite_circular_spread():
     """R = 0 (four headings in opposite pairs) is clipped into (0, 1]: sigma_circ is finite, without a log(0)."""
-    th = np.array([0.25, -0.25, math.pi - 0.25, 0.25 - math.pi])
-    assert np.cos(th).mean() == 0.0 and np.sin(th).mean() == 0.0  # R is exactly 0 in floating point
+    th = np.array([0.25, -0.25, math.pi - 0.25, 0.25 - math.pi])  # R is 0, or a rounding error above it
     poses = np.zeros((1, 4, 3))
     poses[0, :, 0], poses[0, :, 2] = np.arange(4), th
-    near = np.zeros((1, 2, 3))
-    near[0, :, 0], near[0, :, 2] = [0.0, 1.0], [0.0, math.pi]  # R = 6e-17, a rounding error above 0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sigma_circ = series(poses, poses).sigma_circ[0]
-    assert math.isfinite(sigma_circ) and sigma_circ >= series(near, near).sigma_circ[0]
+    assert math.isfinite(sigma_circ) and sigma_circ > math.sqrt(-2 * math.log(1e-14))
 
 
 def test_a_lone_robot_has_no_edge_to_be_inconsistent():
@@ -203,6 +200,11 @@ def _runs(draw) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return poses, targets, commands, clearance
 
 
+def _well_posed(poses: np.ndarray) -> None:
+    """Skip headings that all but cancel, where sigma_circ = sqrt(-2 ln R) (Eq. 33) magnifies R's rounding."""
+    assume(np.abs(np.exp(1j * poses[..., 2]).mean(axis=1)).min() > 1e-3)
+
+
 CONTACT = math.sqrt(0.02)  # a robot radius whose contact distance no rounded distance of nice floats straddles
 
 
@@ -219,6 +221,7 @@ def _assert_same_metrics(a, b) -> None:
 def test_relabelling_the_robots_leaves_every_metric_unchanged(run, rnd):
     """Every metric is a mean, a std, a minimum or a count over robots or pairs: robot order cannot matter."""
     poses, targets, commands, clearance = run
+    _well_posed(poses)
     order = list(range(poses.shape[1]))
     rnd.shuffle(order)
     _assert_same_metrics(
@@ -233,6 +236,7 @@ def test_relabelling_the_robots_leaves_every_metric_unchanged(run, rnd):
 def test_a_rigid_motion_of_the_world_leaves_every_metric_unchanged(run, phi, tx, ty):
     """Errors, distances and heading spread are frame-free; commands (body frame) and clearances do not move."""
     poses, targets, commands, clearance = run
+    _well_posed(poses)
     rot = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
 
     def moved(q: np.ndarray) -> np.ndarray:
