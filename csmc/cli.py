@@ -289,8 +289,6 @@ def main(argv: list[str] | None = None) -> int:
             code = HANDLERS[args.cmd](args)
             sys.stdout.flush()  # a reader that left shows here, not as Python's complaint at exit
             return code
-    except BrokenPipeError:
-        return reader_gone()
     except KeyboardInterrupt as stop:
         runner = sys.modules.get("csmc.runner")  # a run's own interrupt comes only once the runner is imported
         run_stop = stop if runner is not None and isinstance(stop, runner.RunInterrupted) else None
@@ -305,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
             _warn_robot_faults(run_stop.robot_faults)
         return exit_code(stop)
     except (ValueError, OSError, RuntimeError) as exc:  # ScenarioError, UnknownBackendError among them
+        if isinstance(exc, BrokenPipeError) and reader_gone():
+            return 1
         print(f"csmc {args.cmd}: error: {exc}", *getattr(exc, "__notes__", ()), sep="\n  ", file=sys.stderr)
         return 2
 

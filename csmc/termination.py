@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import select
 import signal
 import sys
 import threading
@@ -100,7 +101,16 @@ def exit_code(stop: BaseException) -> int:
     return 128 + cause.signum if isinstance(cause, Terminated) else 130
 
 
-def reader_gone() -> int:
-    """Exit status 1 once the reader of stdout left (`| head`): the rest to devnull, as Python's signal docs advise."""
-    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-    return 1
+def reader_gone() -> bool:
+    """Whether stdout's reader left (`| head`: its pipe polls POLLERR); if so, the rest goes to devnull."""
+    # only then is a BrokenPipeError no failure: one from a backend's socket must still be reported
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # replaced by a capture (pytest's), which has no pipe
+        return False
+    poller = select.poll()
+    poller.register(fd, 0)
+    if not any(events & select.POLLERR for _, events in poller.poll(0)):
+        return False
+    os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+    return True

@@ -468,8 +468,10 @@ def main(argv: list[str] | None = None) -> int:
             code = HANDLERS[args.cmd](args)
             sys.stdout.flush()
         return code
-    except BrokenPipeError:
-        return reader_gone()
+    except BrokenPipeError as e:
+        if not reader_gone():
+            _error(args.cmd, e)  # the link's, not stdout's
+        return 1
     except (ValueError, FileNotFoundError) as e:  # bad input: the command line, or a file or URL it names
         _error(args.cmd, e)
         return 2

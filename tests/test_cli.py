@@ -191,6 +191,18 @@ def test_output_into_a_closed_pipe_ends_quietly():
     assert proc.returncode == 1
 
 
+def test_a_broken_pipe_that_is_not_stdouts_is_reported():
+    """A backend's socket breaking mid-command is a failure to report, not the reader of our output leaving."""
+    code = (
+        "import sys; from csmc import cli\n"
+        "def broken(args): raise BrokenPipeError(32, 'Broken pipe: the robot link')\n"
+        "cli.HANDLERS['scenarios'] = broken; sys.exit(cli.main(['scenarios']))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "csmc scenarios: error: [Errno 32] Broken pipe: the robot link" in proc.stderr
+
+
 def test_backend_options_reach_the_backend(tmp_path):
     from csmc.kinematic_backend import KinematicBackend
     from csmc.robot import register_backend
