@@ -101,7 +101,7 @@ def test_version_and_hash_come_from_the_dbc() -> None:
     import zlib
 
     assert protocol.PROTOCOL_HASH == zlib.crc32(protocol.canonical_table().encode()) & 0xFFFFFF
-    assert "020 WHEEL_CMD 8" in protocol.canonical_table()
+    assert "020 std WHEEL_CMD 8 HOST" in protocol.canonical_table()
 
 
 @pytest.mark.parametrize(
@@ -140,6 +140,36 @@ def test_the_hash_covers_byte_order_alone(monkeypatch) -> None:
     monkeypatch.setattr(protocol, "database", lambda: edited)
     assert protocol.canonical_table() == original
     edited.get_message_by_name("STATUS").get_signal_by_name("Uptime").byte_order = "big_endian"
+    assert protocol.canonical_table() != original
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("SG_ Uptime : 32|32@1+ (1,0) [0|4294967295]", "SG_ Uptime : 32|32@1+ (1.0,0.0) [0|4.294967295E+009]"),
+        ('SG_ Reason : 0|8@1+ (1,0) [0|3] ""', 'SG_ Reason : 0|8@1+ (1.0,0) [0.0|3.0] ""'),
+    ],
+)
+def test_the_hash_does_not_depend_on_how_a_number_is_spelled(monkeypatch, old, new) -> None:
+    """A DBC re-saved by an editor that writes 1 as 1.0 or 1E+000 is the same protocol and must pass the handshake."""
+    import cantools
+
+    text = (Path(protocol.__file__).parent / "wheel.dbc").read_text()
+    assert old in text
+    edited = cantools.database.load_string(text.replace(old, new, 1), database_format="dbc")
+    original = protocol.canonical_table()
+    monkeypatch.setattr(protocol, "database", lambda: edited)
+    assert protocol.canonical_table() == original
+
+
+def test_the_hash_covers_an_ids_kind(monkeypatch) -> None:
+    """WHEEL_CMD on a 29-bit id is another frame on the bus."""
+    import cantools
+
+    edited = cantools.database.load_file(Path(protocol.__file__).parent / "wheel.dbc")
+    original = protocol.canonical_table()
+    monkeypatch.setattr(protocol, "database", lambda: edited)
+    edited.get_message_by_name("WHEEL_CMD").is_extended_frame = True
     assert protocol.canonical_table() != original
 
 

@@ -140,21 +140,22 @@ def label(message_name: str, signal: str, value: int) -> str:
     return str(choices.get(int(value), value))
 
 
-def canonical_table() -> str:
-    """The text the protocol hash covers: every identifier, length, sender, signal layout, scale, range, unit, choice.
+def _exact(x: float | None) -> str:
+    """A DBC number as its value, not its spelling: 1, 1.0 and 1E+000 are one number, written exactly (repr)."""
+    return "-" if x is None else repr(float(x))
 
-    Numbers are written exactly (repr), so a firmware built from a DBC differing in any of these fails the handshake.
-    """
+
+def canonical_table() -> str:
+    """What the protocol hash covers: ids and their kind, lengths, senders, signal layouts, numbers, units, choices."""
     lines = []
     for msg in sorted(database().messages, key=lambda m: m.frame_id):
-        lines.append(f"{msg.frame_id:03x} {msg.name} {msg.length} {','.join(msg.senders)}")
+        ext = "ext" if msg.is_extended_frame else "std"
+        lines.append(f"{msg.frame_id:03x} {ext} {msg.name} {msg.length} {','.join(msg.senders)}")
         for s in sorted(msg.signals, key=lambda s: s.start):
             kind = "f" if s.is_float else ("s" if s.is_signed else "u")
             order = "le" if s.byte_order == "little_endian" else "be"
-            lines.append(
-                f" {s.name} {s.start} {s.length} {order} {kind} {s.scale!r} {s.offset!r} {s.minimum!r} {s.maximum!r}"
-                f" {s.unit or '-'}"
-            )
+            numbers = " ".join(_exact(x) for x in (s.scale, s.offset, s.minimum, s.maximum))
+            lines.append(f" {s.name} {s.start} {s.length} {order} {kind} {numbers} {s.unit or '-'}")
             for value, name in sorted((s.choices or {}).items()):
                 lines.append(f"  {value} {name}")
     return "\n".join(lines) + "\n"
