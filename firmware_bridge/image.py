@@ -109,10 +109,10 @@ def load_image(path: Path) -> tuple[int, bytes]:
 
 
 def _read(path: Path) -> bytes:
-    """The file's bytes; one the user may not read is bad input named as such, not the bare errno of a failed link."""
+    """The file's bytes; one the user may not read is bad input (exit 2), where a failing disk (EIO) stays a failure."""
     try:
         return path.read_bytes()
-    except OSError as exc:
+    except PermissionError as exc:
         raise ImageError(
             f"{path}: cannot read the firmware file ({exc.strerror or exc}); expected a readable .bin or .hex image"
         ) from None

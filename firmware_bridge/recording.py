@@ -155,8 +155,9 @@ def read_log(path: Path) -> list[Frame]:
         raise FileNotFoundError(f"{path}: no such log file")
     try:
         path.open("rb").close()  # python-can's readers and read_fwlog would raise the bare errno
-    except OSError as exc:
+    except PermissionError as exc:  # bad input (exit 2); a failing disk (EIO) stays a failure
         raise ValueError(f"{path}: cannot read the log ({exc.strerror or exc}); expected a readable log file") from None
+    dropped = 0
     if is_fwlog(path):
         frames = list(read_fwlog(path))
         expected = "expected a .fwlog such as `fwbridge record -t uart:PORT` writes"
@@ -168,6 +169,12 @@ def read_log(path: Path) -> list[Frame]:
             raise ValueError(f"{path}: not a readable CAN log ({exc}); {expected}") from None
         frames = [Frame(m.arbitration_id, bytes(m.data), m.timestamp) for m in messages
                   if not m.is_error_frame and not m.is_extended_id]  # fmt: skip
+        dropped = len(messages) - len(frames)
+    if not frames and dropped:
+        raise ValueError(
+            f"{path}: its {dropped} frames are all 29-bit or error frames, which the wheel protocol does not use,"
+            f" so nothing was sent; {expected}"
+        )
     if not frames:
         raise ValueError(
             f"{path}: no frames in its {path.stat().st_size} bytes, so nothing was sent; {expected} (or this is"

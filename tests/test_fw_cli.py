@@ -676,8 +676,23 @@ def test_replaying_a_silent_bus_recording_is_refused_in_every_format(tmp_path: P
     assert "the recording of a silent bus: nothing to replay" in err and sent == []
 
 
+def test_a_log_of_only_29_bit_frames_is_refused_saying_so(tmp_path: Path, capsys) -> None:
+    """Frames the wheel protocol does not use are dropped; a log of only those is no silent bus's recording."""
+    import can
+
+    log = tmp_path / "ext.log"
+    with can.Logger(str(log)) as writer:
+        for k in range(2):
+            writer(can.Message(arbitration_id=0x18FF0001, data=bytes(8), is_extended_id=True, timestamp=1.0 + k))
+    err, sent = refused_replay(log, "extreplay", capsys)
+    assert f"{log}: its 2 frames are all 29-bit or error frames" in err and "silent bus" not in err and sent == []
+
+
+@pytest.mark.parametrize("failing", [False, True])
 @pytest.mark.parametrize("name", ["secret.bin", "secret.hex", "secret.fwlog", "secret.asc"])
-def test_an_unreadable_image_or_log_is_bad_input_named_as_such(tmp_path: Path, monkeypatch, capsys, name) -> None:
+def test_an_unreadable_image_or_log_is_bad_input_named_as_such(
+    tmp_path: Path, monkeypatch, capsys, name, failing
+) -> None:
     """docs/bridge.md, Exit codes: an unreadable firmware image or log is bad input, exit 2, in one line naming what
     was expected; it was the bare errno, exit 1 ("[Errno 13] Permission denied"). Root reads a mode-000 file, so the
     opening is refused here as the kernel refuses it to another user."""
@@ -700,12 +715,19 @@ def test_an_unreadable_image_or_log_is_bad_input_named_as_such(tmp_path: Path, m
 
     def refused(file, *args, **kwargs):
         if Path(file).name == name:
+            if failing:  # a disk failing under the file is no bad input: the read failed, exit 1
+                raise OSError(5, "Input/output error", str(file))
             raise PermissionError(13, "Permission denied", str(file))
         return real(file, *args, **kwargs)
 
     monkeypatch.setattr(io, "open", refused)
     monkeypatch.setattr(builtins, "open", refused)
     capsys.readouterr()
+    if failing:
+        cmd = ["flash", "--uart", "loop://"] if name.endswith((".bin", ".hex")) else ["replay", "-t", "can:virtual:x"]
+        assert main([*cmd, str(path)]) == 1
+        assert "[Errno 5] Input/output error" in capsys.readouterr().err
+        return
     if name.endswith((".bin", ".hex")):
         assert main(["flash", "--uart", "loop://", str(path)]) == 2
         expected = f"fwbridge flash: {path}: cannot read the firmware file (Permission denied); expected a readable"
