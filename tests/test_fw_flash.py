@@ -539,9 +539,11 @@ def test_a_refusal_before_any_erase_of_a_blank_node_does_not_promise_it_firmware
             emu.start()
             stack.callback(emu.stop)
         dev = emu.devices[0]
-        with pytest.raises(FlashError, match=r"Nothing was erased: the node's flash is as it was, but it was found"
-                           r" waiting in its ROM bootloader \(blank, or left there by a failed flash\), so it may have"
-                           r" no firmware to run") as refused:  # fmt: skip
+        seen = {"can": "it was found waiting in its ROM bootloader", "uart": "no application was heard on the port"}
+        kept = rf"Nothing was erased: the node's flash is as it was, but {seen[link]}, so it may be blank \(or left in"
+        with pytest.raises(
+            FlashError, match=kept + r" its bootloader by a failed flash\) and have no firmware to run"
+        ) as refused:
             if link == "can":
                 flash_can(url, FLASH_BASE, image, 1, in_bootloader=True)
             else:

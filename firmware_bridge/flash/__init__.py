@@ -71,21 +71,21 @@ def check_image(address: int, data: bytes) -> Descriptor:
     return desc
 
 
-def untouched(found_waiting: bool) -> str:
-    """What a refusal before any erase leaves: a node found in its bootloader (--in-bootloader) may have no firmware."""
-    if found_waiting:
+def untouched(found: str | None) -> str:
+    """What a refusal before any erase leaves; `found`: what the host saw of a node that may have no firmware at all."""
+    if found:
         return (
-            "Nothing was erased: the node's flash is as it was, but it was found waiting in its ROM bootloader (blank,"
-            " or left there by a failed flash), so it may have no firmware to run"
+            f"Nothing was erased: the node's flash is as it was, but {found}, so it may be blank (or left in its"
+            " bootloader by a failed flash) and have no firmware to run"
         )
     return "Nothing was erased: reset the robot (or power it off and on) and it runs the firmware it had"
 
 
-def check_part(product_id: int, size: int, interface: str, found_waiting: bool = False) -> Part:
+def check_part(product_id: int, size: int, interface: str, found: str | None = None) -> Part:
     """The part to erase by page number, or a refusal before the first erase: elsewhere those numbers erase other
     regions, an image its erase cannot name would be erased only in part, and a part whose ROM bootloader lacks the
     `interface` ("CAN", "USART") answering there is not the ROM bootloader SUPPORTED_PARTS describes."""
-    part, kept = SUPPORTED_PARTS.get(product_id), untouched(found_waiting)
+    part, kept = SUPPORTED_PARTS.get(product_id), untouched(found)
     if part is None:
         known = CHIP_IDS.get(product_id)
         what = f"{known} in stm32loader's list" if known else "a part stm32loader does not list"
@@ -125,14 +125,14 @@ def erase_chunks(pages: tuple[int, ...], chunk: int) -> list[tuple[int, ...]]:
     return [pages[max(0, i - chunk) : i] for i in range(len(pages), 0, -chunk)]
 
 
-def erase_refused(pages: tuple[int, ...], of: int, first: bool, why: str, found_waiting: bool = False) -> FlashError:
+def erase_refused(pages: tuple[int, ...], of: int, first: bool, why: str, found: str | None = None) -> FlashError:
     """What an erase the bootloader refused means: with the first command (the image's last pages), the image
     reaches beyond the device's flash and nothing was erased; later, the device keeps only part of its firmware."""
     if first:
         return FlashError(
             f"the bootloader refused to erase pages {pages[0]}-{pages[-1]}, the last of the image's {of} ({why}):"
             f" the image reaches beyond this device's flash, so expected firmware built for this board."
-            f" {untouched(found_waiting)}"
+            f" {untouched(found)}"
         )
     return FlashError(
         f"the bootloader refused to erase pages {pages[0]}-{pages[-1]} ({why}), after the image's later pages were"

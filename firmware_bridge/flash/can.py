@@ -33,6 +33,7 @@ ACK, NACK = 0x79, 0x1F
 SYNC_ID, DATA_ID = 0x79, 0x04
 GET, GET_ID, READ, GO, WRITE, ERASE = 0x00, 0x02, 0x11, 0x21, 0x31, 0x43
 REPLY_TIMEOUT = 1.0
+FOUND_WAITING = "it was found waiting in its ROM bootloader"  # --in-bootloader: maybe no firmware
 QUIET_S = 0.05
 """How long the bus must stay silent before an AN3154 session: every application node sends STATUS at 100 Hz."""
 SETTLE_S = 0.1
@@ -134,12 +135,12 @@ class An3154Host:
     """The host side of AN3154 on one transport; a frame on any id but the awaited reply's is cross-talk."""
 
     def __init__(
-        self, transport: Transport, node: int, timeout: float = REPLY_TIMEOUT, found_waiting: bool = False
+        self, transport: Transport, node: int, timeout: float = REPLY_TIMEOUT, found: str | None = None
     ) -> None:
         self.t = transport
         self.node = node
         self.timeout = timeout
-        self.found_waiting = found_waiting  # in its bootloader before this flash (--in-bootloader): maybe no firmware
+        self.found = found  # what was seen of a node that may have no firmware (found waiting: --in-bootloader)
         self.erased: list[int] = []
         self.written = 0
         self.started = False  # Go acknowledged: set inside the held command, which an interrupt may end at its close
@@ -200,7 +201,7 @@ class An3154Host:
         try:
             self._ack(ERASE, f"Erase pages {list(chunk)}")
         except FlashError as exc:
-            raise erase_refused(chunk, of, first, str(exc), self.found_waiting) from None
+            raise erase_refused(chunk, of, first, str(exc), self.found) from None
         self.erased += chunk  # its first ACK: the bootloader has begun erasing them
         self._ack(ERASE, f"Erase pages {list(chunk)} done")
 
@@ -389,11 +390,11 @@ def _program(bus: Transport, progress: Progress, address: int, data: bytes, sync
     layout refused), erase, write, verify every block by read-back, Go; the pages erased."""
     node = progress.node
     expect_quiet(bus, node, SETTLE_S + QUIET_S, SETTLE_S, f"with node {node} in its bootloader,")
-    host = progress.host = An3154Host(bus, node, found_waiting=not sync)
+    host = progress.host = An3154Host(bus, node, found=None if sync else FOUND_WAITING)
     if sync:
         host.sync()
     host.get()
-    pages = pages_for(address, len(data), check_part(host.get_id(), len(data), "CAN", not sync).page_size)
+    pages = pages_for(address, len(data), check_part(host.get_id(), len(data), "CAN", host.found).page_size)
     host.erase(pages)
     blocks = [(address + i, data[i : i + BLOCK]) for i in range(0, len(data), BLOCK)]
     for a, block in blocks:

@@ -149,13 +149,13 @@ def flash_uart(
         bl = Stm32Bootloader(bootloader_port(ser, reset, boot0), device_family="F1", verbosity=0)
         bl.reset_from_system_memory()
         bl.get()
-        waiting = heard is None  # no application heard, so the bootloader that answers was waiting: maybe blank
-        pages = pages_for(address, len(data), check_part(bl.get_id(), len(data), "USART", waiting).page_size)
+        found = None if heard is not None else "no application was heard on the port"  # blank, or silent
+        pages = pages_for(address, len(data), check_part(bl.get_id(), len(data), "USART", found).page_size)
         for k, chunk in enumerate(erase_chunks(pages, ERASE_CHUNK)):
             try:
                 bl.erase_memory(list(chunk))
             except CommandError as exc:
-                raise erase_refused(chunk, len(pages), k == 0, str(exc), waiting) from None
+                raise erase_refused(chunk, len(pages), k == 0, str(exc), found) from None
         bl.write_memory_data(address, data)
         read = bytes(bl.read_memory_data(address, len(data)))
         bad = first_mismatch(read, data)
