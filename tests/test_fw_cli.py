@@ -638,9 +638,11 @@ def test_record_refuses_a_name_it_cannot_write_and_read_back_before_the_bus_open
     out = tmp_path / name
     assert main(["record", "-t", "can:slcan:/dev/does-not-exist", str(out), "--duration", "0.1"]) == 2
     err = capsys.readouterr().err
+    from firmware_bridge.recording import can_log_formats
+
+    named = ", ".join(f"*{fmt}" for fmt in can_log_formats())  # each one recorded and replayed whole below
     assert err.startswith(f"fwbridge record: {out}: {why}") and err.rstrip().endswith(
-        "; expected a CAN recording named *.asc, *.blf, *.csv, *.db, *.log, *.trc, *.asc.gz, *.csv.gz, *.log.gz,"
-        " *.trc.gz"
+        f"; expected a CAN recording named {named}"
     )
     assert not out.exists()
 
@@ -649,12 +651,12 @@ def test_the_formats_record_takes_each_replay_whole(tmp_path: Path, capsys: pyte
     """python-can's writer and reader tables give them (recording.can_log_formats), each a real recording here."""
     from firmware_bridge.recording import can_log_formats
 
-    assert can_log_formats() == [".asc", ".blf", ".csv", ".db", ".log", ".trc", ".asc.gz", ".csv.gz", ".log.gz",
-                                 ".trc.gz"]  # fmt: skip
+    builtin = {".asc", ".blf", ".csv", ".db", ".log", ".trc", ".asc.gz", ".csv.gz", ".log.gz", ".trc.gz"}
+    assert builtin <= set(can_log_formats())  # python-can's own, needing no plugin or extra package
     with emulated_bus((1,), tag="formats") as (url, _):
         for fmt in can_log_formats():
             log = tmp_path / f"bus{fmt}"
-            assert main(["record", "-t", url, str(log), "--duration", "0.2"]) == 0
+            assert main(["record", "-t", url, str(log), "--duration", "0.05"]) == 0
             n = int(re.search(r"recorded (\d+) frames", capsys.readouterr().out)[1])
             assert n > 0 and len(read_log(log)) == n, fmt
 

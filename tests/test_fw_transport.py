@@ -36,7 +36,7 @@ def test_an_unknown_interface_is_bad_input_and_a_missing_port_a_failed_link() ->
 
 
 def test_an_option_the_can_interface_refuses_is_bad_input_and_a_missing_port_a_failed_link() -> None:
-    """python-can wraps slcan's "Invalid bitrate" as it wraps a port that does not open: it was exit 1, not 2."""
+    """An option slcan refuses is bad input: a bit rate not in its table before the port opens, another after it."""
     master, slave = os.openpty()
     try:
         tty = os.ttyname(slave)

@@ -58,7 +58,7 @@ class CanTransport(Transport):
         except (ValueError, TypeError, can.exceptions.CanInterfaceNotImplementedError) as exc:  # the URL's
             raise TransportUrlError(f"{url.text}: cannot open CAN interface {url.interface!r}: {exc}") from exc
         except can.CanError as exc:
-            # python-can wraps an option its interface refuses (slcan's `bitrate=fast`, "Invalid bitrate") the way
+            # python-can wraps an option its interface refuses (slcan's `sleep_after_open=abc`) the way
             # it wraps a port that does not open: the ValueError under it says which it is
             refused = isinstance(exc.__cause__, (ValueError, TypeError))
             error = TransportUrlError if refused else TransportError
