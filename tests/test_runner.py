@@ -454,3 +454,12 @@ def test_sigterm_stops_a_run_as_ctrl_c_does_and_exits_143(tmp_path, capsys, monk
     assert "csmc run: SIGTERM at t = 0.48 s; the robots were stopped" in err, err
     assert m["interrupted"] and m["stopped_by"] == "SIGTERM" and m["duration"] == pytest.approx(0.48)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL, "the handler before is back"
+
+
+def test_duration_is_a_cap_not_the_length_of_a_run():
+    """docs/core.md: open-field ends settled at its goal, and --duration 20000 ends at the same tick."""
+    shipped = load_scenario("open-field")
+    a = run(shipped, "kinematic")
+    b = run(shipped.model_copy(update={"duration": 20000.0}), "kinematic")
+    assert a.metrics.success and b.metrics.success and a.log.t[-1] < shipped.duration
+    assert b.log.t == a.log.t and b.metrics.j_overall == a.metrics.j_overall
