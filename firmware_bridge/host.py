@@ -183,8 +183,10 @@ class HostLink:
         if not self._ask(node, "FW_VERSION_REQ", lambda n: n.version is not None, timeout, True):
             with self._lock:
                 others = sorted(n for n, w in self.nodes.items() if n != node and w.frames)
-            heard = f"; node {others[0]} answers on it: is that the robot?" if len(others) == 1 else ""
-            if len(others) > 1:
+            heard = ""
+            if len(others) == 1:
+                heard = f"; node {others[0]} answers on it: is that the robot?"
+            elif others:
                 heard = f"; nodes {', '.join(map(str, others))} answer on it: is one of them the robot?"
             raise HandshakeError(
                 f"{self.url} node {node}: no FW_VERSION within {timeout:.1f} s{heard}; check the transport, the node"

@@ -170,17 +170,17 @@ def read_log(path: Path) -> list[Frame]:
         frames = [Frame(m.arbitration_id, bytes(m.data), m.timestamp) for m in messages
                   if not m.is_error_frame and not m.is_extended_id]  # fmt: skip
         dropped = len(messages) - len(frames)
-    if not frames and dropped:
+    if frames:
+        return frames
+    if dropped:
         raise ValueError(
             f"{path}: its {dropped} frames are all 29-bit or error frames, which the wheel protocol does not use,"
             f" so nothing was sent; {expected}"
         )
-    if not frames:
-        raise ValueError(
-            f"{path}: no frames in its {path.stat().st_size} bytes, so nothing was sent; {expected} (or this is"
-            " the recording of a silent bus: nothing to replay)"
-        )
-    return frames
+    raise ValueError(
+        f"{path}: no frames in its {path.stat().st_size} bytes, so nothing was sent; {expected} (or this is"
+        " the recording of a silent bus: nothing to replay)"
+    )
 
 
 def replay(transport: Transport, path: Path, speed: float = 1.0, commands: bool = False) -> tuple[int, int]:

@@ -104,6 +104,17 @@ def test_version_and_hash_come_from_the_dbc() -> None:
     assert "020 std WHEEL_CMD 8 HOST" in protocol.canonical_table()
 
 
+def dbc_in_use(monkeypatch, old: str = "", new: str = ""):
+    """The shipped DBC, with `old` replaced by `new` in its text, made the database the protocol module reads."""
+    import cantools
+
+    text = (Path(protocol.__file__).parent / "wheel.dbc").read_text()
+    assert old in text
+    edited = cantools.database.load_string(text.replace(old, new, 1), database_format="dbc")  # "" for "": as is
+    monkeypatch.setattr(protocol, "database", lambda: edited)
+    return edited
+
+
 @pytest.mark.parametrize(
     ("old", "new"),
     [
@@ -121,23 +132,15 @@ def test_version_and_hash_come_from_the_dbc() -> None:
 )
 def test_the_hash_covers_scale_range_signedness_byte_order_sender_unit_and_choices(monkeypatch, old, new) -> None:
     """A firmware built from a DBC that differs in any of these must not pass the handshake's hash check."""
-    import cantools
-
-    text = (Path(protocol.__file__).parent / "wheel.dbc").read_text()
-    assert old in text
-    edited = cantools.database.load_string(text.replace(old, new, 1), database_format="dbc")
     original = protocol.canonical_table()
-    monkeypatch.setattr(protocol, "database", lambda: edited)
+    dbc_in_use(monkeypatch, old, new)
     assert protocol.canonical_table() != original
 
 
 def test_the_hash_covers_byte_order_alone(monkeypatch) -> None:
     """The same bits read the other way round are another protocol: Uptime big-endian at the same start bit."""
-    import cantools
-
-    edited = cantools.database.load_file(Path(protocol.__file__).parent / "wheel.dbc")
     original = protocol.canonical_table()
-    monkeypatch.setattr(protocol, "database", lambda: edited)
+    edited = dbc_in_use(monkeypatch)
     assert protocol.canonical_table() == original
     edited.get_message_by_name("STATUS").get_signal_by_name("Uptime").byte_order = "big_endian"
     assert protocol.canonical_table() != original
@@ -152,24 +155,15 @@ def test_the_hash_covers_byte_order_alone(monkeypatch) -> None:
 )
 def test_the_hash_does_not_depend_on_how_a_number_is_spelled(monkeypatch, old, new) -> None:
     """A DBC re-saved by an editor that writes 1 as 1.0 or 1E+000 is the same protocol and must pass the handshake."""
-    import cantools
-
-    text = (Path(protocol.__file__).parent / "wheel.dbc").read_text()
-    assert old in text
-    edited = cantools.database.load_string(text.replace(old, new, 1), database_format="dbc")
     original = protocol.canonical_table()
-    monkeypatch.setattr(protocol, "database", lambda: edited)
+    dbc_in_use(monkeypatch, old, new)
     assert protocol.canonical_table() == original
 
 
 def test_the_hash_covers_an_ids_kind(monkeypatch) -> None:
     """WHEEL_CMD on a 29-bit id is another frame on the bus."""
-    import cantools
-
-    edited = cantools.database.load_file(Path(protocol.__file__).parent / "wheel.dbc")
     original = protocol.canonical_table()
-    monkeypatch.setattr(protocol, "database", lambda: edited)
-    edited.get_message_by_name("WHEEL_CMD").is_extended_frame = True
+    dbc_in_use(monkeypatch).get_message_by_name("WHEEL_CMD").is_extended_frame = True
     assert protocol.canonical_table() != original
 
 
