@@ -319,3 +319,29 @@ def test_a_tilted_scan_reads_the_floor_as_a_return():
     ahead = int(np.argmin(np.abs(scans[0].angles)))
     assert b.plane == 0 and hits[0][ahead] == b.plane
     assert scans[0].ranges[ahead] == pytest.approx(origin[2] / math.sin(t), abs=1e-3)  # where the beam meets z = 0
+
+
+def test_a_lidar_frame_whose_rotation_is_lost_reads_nan():
+    """A finite origin with a NaN rotation is a lost frame too: its beams point nowhere, so REP-117 NaN, not +inf."""
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0.0, 0.0, 0.0)], lidar=LidarSpec(noise=0.0))
+    try:
+        origin, rot = b.robots[0].lidar_frame()
+        scans, _ = b.lidar.scan(0.0, [(origin, np.full_like(rot, np.nan))], [b.robots[0].body], [b.robots[0].name])
+    finally:
+        b.close()
+    assert np.all(np.isnan(scans[0].ranges))
+
+
+def test_an_unknown_clearance_counts_as_too_close():
+    """A clearance bound that is NaN proves nothing, so the beams are cast from the centre: a wall inside
+    range_min reads -inf as it does with the backend's own bound."""
+    sc = scenario(robot={"lidar_range": [0.3, 8.0], "lidar_noise": 0.0})
+    b = PyBulletBackend(sc, starts=[Pose2D(HX - 0.25, 0.0, 0.0)])
+    try:
+        unknown = lidar_mod.Lidar(b._cid, b.lidar.spec, np.random.default_rng(0), lambda o: np.full(len(o), np.nan))
+        r = b.robots[0]
+        scans, _ = unknown.scan(0.0, [r.lidar_frame()], [r.body], [r.name])
+    finally:
+        b.close()
+    ahead = np.abs(scans[0].angles) < math.acos(0.25 / 0.3) - 0.02
+    assert ahead.sum() > 10 and np.all(scans[0].ranges[ahead] == -np.inf)
