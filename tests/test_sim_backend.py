@@ -18,7 +18,8 @@ from csmc.types import Pose2D, Twist2D
 from csmc.worldmap import StartBlockedError
 from sim.backend import PyBulletBackend
 from sim.collisions import ContactCounter
-from sim.world import PRISM_TOLERANCE, StartPoseError, build, mesh_overshoot
+from sim.robot import yaw_of
+from sim.world import PRISM_TOLERANCE, StartPoseError, build, mesh_overshoot, prism
 from tests.conftest import odometry_twists
 
 
@@ -297,6 +298,62 @@ def test_same_seed_same_trajectory_bit_for_bit():
     assert a == b
     c = trajectory(8)
     assert c != a
+
+
+def _noise_run(seed: int, actuator: float = 0.0, odometry: float = 0.0, lidar: float = 0.0) -> tuple:
+    """Truth, odometry and scans of one robot driven for 0.3 s (LiDAR ticks at 0, 0.1, 0.2 and 0.3 s)."""
+    robot = {"actuator_noise": actuator, "odometry_noise": odometry, "lidar_noise": lidar}
+    b = PyBulletBackend(scenario(robot=robot, walls=[{"from": [2.0, -2.0], "to": [2.0, 2.0]}]), seed=seed)
+    truth, odom, scans = [], [], []
+    try:
+        r = b.robots[0]
+        for _ in range(15):
+            r.command(Twist2D(0.3, 0.1, 0.5))
+            b.step(0.02)
+            s = r.read()
+            truth.append(s.pose.as_tuple())
+            odom.append(s.odometry.as_tuple())
+            scans.append(s.scan.ranges.tobytes())
+    finally:
+        b.close()
+    return truth, odom, scans
+
+
+def test_each_noise_follows_the_seed_and_draws_from_its_own_stream():
+    """The seed picks the actuator, odometry and LiDAR noise alike, and each draws from a stream of its own: the
+    encoders' or the LiDAR's noise never changes where the robot drives, and the actuators' noise does."""
+    for kind, moves in (("odometry", (False, True, False)), ("lidar", (False, False, True))):
+        a, b = _noise_run(1, **{kind: 0.05}), _noise_run(2, **{kind: 0.05})
+        assert [x == y for x, y in zip(a, b, strict=True)] == [not m for m in moves], kind
+    driven = _noise_run(1, actuator=0.5)
+    assert driven[0] != _noise_run(2, actuator=0.5)[0]
+    assert _noise_run(1, actuator=0.5, odometry=0.05)[0] == driven[0]  # the encoders draw from another stream
+
+
+def test_actuator_noise_is_drawn_for_each_wheel_apart():
+    """Each hub's target gets its own draw: four wheels sharing one draw would be a bias in vx, not noise."""
+    b = PyBulletBackend(scenario(robot={"actuator_noise": 0.3}), seed=5)
+    try:
+        r = b.robots[0]
+        targets = []
+        for _ in range(400):
+            r.command(Twist2D())
+            targets.append(r.wheel_targets)
+    finally:
+        b.close()
+    t = np.array(targets)
+    assert t.std(axis=0) == pytest.approx([0.3] * 4, rel=0.15)
+    off_diagonal = np.corrcoef(t.T)[~np.eye(4, dtype=bool)]
+    assert np.abs(off_diagonal).max() < 0.2
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-1.5, 1.5), st.floats(-math.pi, math.pi))
+def test_the_heading_is_where_the_body_x_axis_points_in_the_plane(roll, pitch, yaw):
+    """yaw_of reads the heading of a tilted body as the direction of its x axis seen from above."""
+    q = p.getQuaternionFromEuler((roll, pitch, yaw))
+    x_axis = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)[:, 0]
+    assert math.remainder(yaw_of(q) - math.atan2(x_axis[1], x_axis[0]), math.tau) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_odometry_integrates_the_wheels_and_drifts_only_with_noise():
@@ -583,6 +640,21 @@ def test_cylinders_reach_beyond_the_map_disc_by_at_most_the_mesh_overshoot(radiu
     assert mesh_overshoot(spec) <= PRISM_TOLERANCE  # more sides for a bigger cylinder
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(3, 64), st.floats(0.01, 5.0), st.floats(0.01, 2.0), st.floats(-math.pi, math.pi))
+def test_prism_triangles_are_wound_outward(n, radius, height, turn):
+    """Every face of an obstacle's prism, sides and caps, has its right-hand normal pointing out of the solid."""
+    polygon = [
+        (radius * math.cos(turn + math.tau * k / n), radius * math.sin(turn + math.tau * k / n)) for k in range(n)
+    ]
+    verts, tris = prism(polygon, height)
+    v = np.array(verts)
+    faces = v[np.array(tris).reshape(-1, 3)]
+    normals = np.cross(faces[:, 1] - faces[:, 0], faces[:, 2] - faces[:, 0])
+    outward = np.einsum("ij,ij->i", normals, faces.mean(axis=1) - v.mean(axis=0))
+    assert len(faces) == 2 * n + 2 * (n - 2) and np.all(outward > 0)
+
+
 def test_a_cylinder_too_big_for_a_prism_a_world_too_far_out_and_too_low_a_physics_rate_are_refused():
     huge = scenario(cylinders=[{"center": [0.0, 3504.0], "radius": 3500.0}])
     with pytest.raises(
@@ -721,6 +793,21 @@ def test_the_nearest_of_a_pairs_contact_points_decides(monkeypatch):
     manifolds = [[5e-3, -1e-3, 4e-3], [4e-3, 3e-3], [6e-3, 7e-3, -2e-4]]
     _, counts = _scripted_counter(monkeypatch, [[_wall_point(d) for d in m] for m in manifolds])
     assert counts == [1, 1, 2]  # touching, apart beyond RELEASE (nearest 3 mm), touching again
+
+
+def test_a_contact_at_exactly_zero_counts_and_obstacles_touching_each_other_do_not(monkeypatch):
+    """distance <= 0 is a contact (a body resting exactly on a face is touching it); a point between two obstacles
+    is no robot's collision."""
+    import sim.collisions as collisions
+
+    script = iter([[(0, 7, 8, -1, -1, None, None, None, -1e-3)], [(0, 1, 7, -1, -1, None, None, None, 0.0)]])
+    monkeypatch.setattr(collisions.p, "getContactPoints", lambda physicsClientId: next(script))
+    monkeypatch.setattr(collisions.p, "getClosestPoints", lambda a, b, distance, physicsClientId: [])
+    counter = ContactCounter(0, [1], [7, 8], 0)
+    counter.update()
+    assert counter.count == 0 and counter.touching == set()
+    counter.update()
+    assert counter.count == 1 and counter.onsets == [(1, 7)]
 
 
 @pytest.mark.parametrize("against", ["robot", "wall"])
