@@ -123,6 +123,51 @@ def test_every_inertia_is_physical_and_sized_to_its_link(robot):
         assert a >= m * 0.005**2 / 12, link.name
 
 
+def _unit_moments(inside, half: tuple[float, float, float], n: int = 101) -> np.ndarray:
+    """Inertia tensor per unit mass about the centroid of a uniform solid, by a midpoint grid over its box."""
+    axes = [(np.arange(n) + 0.5) / n * 2 * h - h for h in half]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    q = grid[inside(grid)]
+    q -= q.mean(axis=0)
+    c = q.T @ q / len(q)
+    return np.trace(c) * np.eye(3) - c
+
+
+def _solid(link) -> tuple[np.ndarray, np.ndarray]:
+    """A link's solid, as the generator sizes it (rollers: the collision capsule; the rest: the first visual):
+    its unit moments in its own frame and that frame's rotation on the link."""
+    if link.name.startswith("roller_"):
+        cyl = next(c.geometry.cylinder for c in link.collisions if c.geometry.cylinder is not None)
+        r, h = cyl.radius, cyl.length / 2
+        return _unit_moments(
+            lambda q: np.hypot(np.hypot(q[:, 0], q[:, 1]), q[:, 2] - np.clip(q[:, 2], -h, h)) <= r, (r, r, h + r)
+        ), np.eye(3)
+    visual = link.visuals[0]
+    turn, g = _tf(visual.origin)[:3, :3], visual.geometry
+    if g.box is not None:
+        return _unit_moments(lambda q: np.ones(len(q), dtype=bool), tuple(np.asarray(g.box.size) / 2)), turn
+    r, h = g.cylinder.radius, g.cylinder.length / 2
+    return _unit_moments(lambda q: np.hypot(q[:, 0], q[:, 1]) <= r, (r, r, h)), turn
+
+
+def test_every_inertia_is_its_solids_own(robot):
+    """Each link's inertia is that of its solid (box, cylinder along its turned axis, capsule) about its centre,
+    integrated numerically here: a formula slip or a hub's moments about the wrong axis differs by percents."""
+    solids = {}
+    for link in robot.links:
+        key = link.name.split("_")[0]  # base, wheel, roller, lidar: one solid each
+        if key not in solids:
+            solids[key] = _solid(link)
+        unit, turn = solids[key]
+        want = link.inertial.mass * turn @ unit @ turn.T
+        np.testing.assert_allclose(link.inertial.inertia, want, rtol=0.01, atol=1e-3 * np.abs(want).max())
+
+
+def test_a_total_mass_the_wheels_and_lidar_use_up_is_refused():
+    with pytest.raises(ValueError, match=r"total_mass 0.5 kg leaves no mass for the base"):
+        _generator().generate(_generator().Dimensions(total_mass=0.5))
+
+
 def _roller_axes(robot, wheel: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """(centre, axis) of each roller of a wheel, in the hub frame."""
     hub = next(j for j in robot.joints if j.name == f"wheel_{wheel}_joint")
@@ -199,10 +244,17 @@ def test_loads_in_pybullet_raw_and_with_fused_capsules():
         p.disconnect(physicsClientId=cid)
 
 
-def _link(cyl_len: float, sphere_z: tuple[float, float], sphere_r: float) -> str:
-    cols = f'<collision><geometry><cylinder radius="0.01" length="{cyl_len}"/></geometry></collision>'
+def _link(
+    cyl_len: float, sphere_z: tuple[float, float], sphere_r: float, cyl_rpy: str = "0 0 0", sphere_x: float = 0.0
+) -> str:
+    cols = (
+        f'<collision><origin rpy="{cyl_rpy}"/><geometry><cylinder radius="0.01" length="{cyl_len}"/></geometry>'
+        "</collision>"
+    )
     for z in sphere_z:
-        cols += f'<collision><origin xyz="0 0 {z}"/><geometry><sphere radius="{sphere_r}"/></geometry></collision>'
+        cols += (
+            f'<collision><origin xyz="{sphere_x} 0 {z}"/><geometry><sphere radius="{sphere_r}"/></geometry></collision>'
+        )
     inertia = '<inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>'
     return f'<link name="l">{inertia}{cols}</link>'
 
@@ -213,6 +265,8 @@ def _link(cyl_len: float, sphere_z: tuple[float, float], sphere_r: float) -> str
         (_link(0.02, (0.01, -0.01), 0.01), 1),
         (_link(0.02, (0.01, -0.01), 0.012), 0),  # caps of another radius: not a capsule
         (_link(0.02, (0.02, -0.01), 0.01), 0),  # a cap off the cylinder's end
+        (_link(0.02, (0.01, -0.01), 0.01, cyl_rpy="1.570796327 0 0"), 0),  # a cylinder across its caps' line
+        (_link(0.02, (0.01, -0.01), 0.01, sphere_x=0.005), 0),  # caps beside the cylinder's axis
     ],
 )
 def test_only_exact_capsule_decompositions_are_fused(tmp_path, link, fused):
@@ -245,11 +299,12 @@ def test_the_default_copy_lives_in_a_private_directory_and_a_changed_copy_is_rew
     assert again == out and again.read_bytes() == good
 
 
-def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
+@pytest.mark.parametrize("mode", [0o777, 0o770])  # anyone, or the user's group
+def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch, mode):
     monkeypatch.setattr("sim.capsules.tempfile.gettempdir", lambda: str(tmp_path))
     shared = tmp_path / f"csmc-sim-{os.getuid()}"
-    shared.mkdir(mode=0o777)
-    shared.chmod(0o777)
+    shared.mkdir(mode=mode)
+    shared.chmod(mode)
     with pytest.raises(PermissionError, match="expected a directory of uid .* that only it can write.*set TMPDIR"):
         pybullet_urdf(URDF)
     monkeypatch.undo()  # the advice: a temp directory of one's own
@@ -302,6 +357,16 @@ def test_a_cache_directory_others_can_write_is_refused(tmp_path, monkeypatch):
             '<origin xyz="0.1 0.1 0" rpy="0 0 0"/>',
             '<origin xyz="0.1 0.1 0.01" rpy="0 0 0"/>',
             r"hub joints: expected all four hubs at one height on base_link, got z \[0.01, 0.0, 0.0, 0.0\]",
+        ),
+        (  # a plain wheel's roller, along x: no Mecanum pattern at all
+            '<child link="roller_fl_00_link"/>\n    <origin xyz="0 0 -0.028" rpy="0 1.570796327 -0.785398163"/>',
+            '<child link="roller_fl_00_link"/>\n    <origin xyz="0 0 -0.028" rpy="0 1.570796327 0"/>',
+            r"wheel_fl_joint: expected its ground-contact roller's axis along \(1, -1\)",
+        ),
+        (  # one hub farther out in y: the IK's single ly would be wrong for it
+            '<origin xyz="0.1 0.1 0" rpy="0 0 0"/>',
+            '<origin xyz="0.1 0.12 0" rpy="0 0 0"/>',
+            r"hub joints: expected a symmetric base \(equal \|x\| and \|y\|\)",
         ),
         (  # a hub on another link: its origin would not be its place on base_link
             '<parent link="base_link"/>\n    <child link="wheel_fl_link"/>',
@@ -364,6 +429,17 @@ def test_relative_mesh_filenames_still_resolve_from_the_fused_copy(tmp_path):
         assert shape[2] == p.GEOM_MESH
     finally:
         p.disconnect(physicsClientId=cid)
+
+
+def test_mesh_filenames_that_are_urls_or_absolute_are_left_as_they_are(tmp_path):
+    """Only a relative filename is the source's own: package:// and file:// URLs and absolute paths mean the same
+    from the copy, and made absolute against the source's directory they would name nothing."""
+    names = ("package://robot/meshes/a.obj", "file:///opt/robot/b.obj", "/opt/robot/c.obj")
+    visuals = "".join(f'<visual><geometry><mesh filename="{n}"/></geometry></visual>' for n in names)
+    src = tmp_path / "urls.urdf"
+    src.write_text(f'<?xml version="1.0"?><robot name="r"><link name="l">{visuals}</link></robot>')
+    copy, _ = pybullet_urdf(src, cache_dir=tmp_path)
+    assert all(f'filename="{n}"' in copy.read_text() for n in names)
 
 
 def test_the_backends_urdf_errors_name_the_users_file_not_the_fused_copy(tmp_path):
@@ -434,6 +510,46 @@ def test_a_base_whose_principal_axes_are_turned_is_refused(tmp_path, old, new):
     bad = _edited(tmp_path, "turned", (old, new))
     with pytest.raises(ValueError, match=rf"^{re.escape(str(bad))}: expected base_link's principal axes along"):
         PyBulletBackend(scenario(), urdf=bad)
+
+
+def test_wheels_of_different_rolling_radii_are_refused(tmp_path):
+    """One wheel's rollers 0.5 mm fatter roll that wheel 1 % farther a turn: the IK's one radius would be wrong."""
+    text = URDF.read_text()
+    start, end = text.index('<link name="roller_fl_00_link">'), text.index('<link name="wheel_fr_link">')
+    fat = text[:start] + text[start:end].replace('radius="0.012"', 'radius="0.0125"') + text[end:]
+    path = tmp_path / "fat.urdf"
+    path.write_text(fat)
+    with pytest.raises(ValueError, match=r"fat.urdf: wheels: expected equal rolling radii"):
+        load_geometry(path)
+
+
+@pytest.mark.parametrize("offset", ["0.01 0 0", "0 0 0.01"])
+def test_a_base_whose_centre_of_mass_is_off_its_origin_is_refused(tmp_path, offset):
+    """pybullet reports the base by its centre of mass: poses and twists would be that point's, not base_link's."""
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    com = '<origin xyz="0 0 0" rpy="0 0 0"/>\n      <mass value="1.878776147"/>'
+    bad = _edited(tmp_path, "offset", (com, com.replace('xyz="0 0 0"', f'xyz="{offset}"')))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(bad))}: expected base_link's inertial origin at the link"):
+        PyBulletBackend(scenario(), urdf=bad)
+
+
+def test_a_hub_motor_without_torque_is_refused_and_one_without_a_speed_limit_is_not_capped(tmp_path):
+    """effort 0 is a motor that cannot turn its wheel; the backend reads velocity 0 as no no-load speed to clip to."""
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    limit = '<limit effort="0.4" velocity="34.5"/>'
+    weak = _edited(tmp_path, "weak", (limit, '<limit effort="0" velocity="34.5"/>'))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(weak))}: expected a positive <limit effort>"):
+        PyBulletBackend(scenario(), urdf=weak)
+    free = _edited(tmp_path, "free", *[(limit, '<limit effort="0.4" velocity="0"/>')] * 4)
+    b = PyBulletBackend(scenario(), urdf=free)
+    try:
+        assert all(r.wheel_cap == math.inf for r in b.robots)
+    finally:
+        b.close()
 
 
 LIDAR_JOINT = (
