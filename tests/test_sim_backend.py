@@ -416,6 +416,23 @@ def test_wheel_speed_limit_scales_the_whole_command():
         b.close()
 
 
+def test_stop_zeroes_the_hub_targets_and_the_robot_comes_to_rest():
+    b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
+    try:
+        r = b.robots[0]
+        r.command(Twist2D(0.4, 0.0, 0.0))
+        for _ in range(10):
+            b.step(0.02)
+        assert r.read().twist.vx > 0.2
+        r.stop()
+        for _ in range(25):
+            b.step(0.02)
+        assert r.wheel_targets == (0.0, 0.0, 0.0, 0.0)
+        assert abs(r.read().twist.vx) < 0.01
+    finally:
+        b.close()
+
+
 def test_noisy_wheel_targets_never_exceed_the_motors_no_load_speed():
     b = PyBulletBackend(scenario(robot={"max_wheel_speed": 34.5, "actuator_noise": 1.0}), seed=4)
     try:
@@ -754,6 +771,34 @@ def test_robots_meeting_corner_first_at_full_wheel_speed_count_every_onset(monke
     finally:
         b.close()
     assert b.collisions == every_step.count >= 4
+
+
+def test_a_corner_first_approach_is_seen_at_the_physics_step_the_contact_begins(monkeypatch):
+    """The footprint's corner, the point at the robot's reach, leads it into a wall at the motors' no-load speed:
+    from each start the watched counter's contacts are those of a count at every physics step, step by step,
+    even where the contact begins within a control tick the horizon let start unwatched."""
+    corner = math.atan2(0.12, 0.145)  # the footprint's corner, seen from the centre
+    walls = [{"from": [1.0, -2.0], "to": [1.0, 2.0], "thickness": 0.1}]
+    real = p.stepSimulation
+    for x0 in np.arange(0.25, 0.30, 0.007):
+        b = PyBulletBackend(scenario(walls=walls, robot={"max_wheel_speed": 34.5}), starts=[Pose2D(x0, 0, -corner)])
+        every_step = ContactCounter(b._cid, [r.body for r in b.robots], [o.body for o in b.obstacles], b.plane)
+        behind = []
+
+        def step(*a, b=b, every_step=every_step, behind=behind, **kw):
+            behind.append(b.contacts.touching != every_step.touching)  # both as of the step before
+            real(*a, **kw)
+            every_step.update()
+
+        monkeypatch.setattr(p, "stepSimulation", step)
+        try:
+            b.robots[0].command(Twist2D(2.0 * math.cos(corner), 2.0 * math.sin(corner), 0.0))  # world +x
+            for _ in range(35):
+                b.step(0.02)
+        finally:
+            monkeypatch.setattr(p, "stepSimulation", real)
+            b.close()
+        assert every_step.count == 1 and not any(behind), x0
 
 
 def _scripted_counter(monkeypatch, steps):
