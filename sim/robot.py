@@ -91,8 +91,9 @@ class PyBulletRobot:
         self.wheel_torque = [info[j][10] for j in self.hubs]  # URDF <limit effort>, N m
         if min(self.wheel_torque) <= 0:
             raise ValueError(f"{source}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
-        no_load = min(info[j][11] for j in self.hubs)  # URDF <limit velocity>, rad/s: the motor's no-load speed
-        self.wheel_cap = no_load if no_load > 0 else math.inf  # no hub target goes beyond it, noise included
+        # URDF <limit velocity>, rad/s: the motor's no-load speed; 0 is none, so the hubs that have one bound all
+        no_load = [v for v in (info[j][11] for j in self.hubs) if v > 0]
+        self.wheel_cap = min(no_load, default=math.inf)  # no hub target goes beyond it, noise included
         # pybullet reads and places the base by its inertial frame (a non-diagonal <inertia> turns it to the
         # principal axes): only where that frame is base_link's own are poses, twists and yaw base_link's
         local, turn = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3:5]

@@ -536,7 +536,7 @@ def test_a_base_whose_centre_of_mass_is_off_its_origin_is_refused(tmp_path, offs
 
 
 def test_a_hub_motor_without_torque_is_refused_and_one_without_a_speed_limit_is_not_capped(tmp_path):
-    """effort 0 is a motor that cannot turn its wheel; the backend reads velocity 0 as no no-load speed to clip to."""
+    """effort 0 is a motor that cannot turn its wheel; velocity 0 is no no-load speed, so the others' bounds hold."""
     from sim.backend import PyBulletBackend
     from tests.test_sim_backend import scenario
 
@@ -548,6 +548,12 @@ def test_a_hub_motor_without_torque_is_refused_and_one_without_a_speed_limit_is_
     b = PyBulletBackend(scenario(), urdf=free)
     try:
         assert all(r.wheel_cap == math.inf for r in b.robots)
+    finally:
+        b.close()
+    mixed = _edited(tmp_path, "mixed", (limit, '<limit effort="0.4" velocity="0"/>'))
+    b = PyBulletBackend(scenario(), urdf=mixed)
+    try:
+        assert all(r.wheel_cap == 34.5 for r in b.robots)  # one hub without a limit lifts no other hub's
     finally:
         b.close()
 
