@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from csmc.comm import Comm
-from csmc.controllers import CONTROLLERS, CommandLimits, make_controllers
+from csmc.controllers import CONTROLLERS, CommandLimits, FollowerController, make_controllers
 from csmc.formation import Formation, make_shape
 from csmc.graph import build_topology
 from csmc.runner import run
@@ -568,3 +568,88 @@ def test_flocking_takes_a_return_beyond_neighbour_radius_of_a_neighbour_for_an_o
     free, pushed = _flocking_command(None, 0.25), _flocking_command(post, 0.25)
     assert pushed.vx > free.vx + 1e-3 and pushed.vy < free.vy - 1e-3  # away from 150 degrees
     assert _flocking_command(post, 0.25, gains={"neighbour_radius": 0.26}) == free
+
+
+def _observe_with_one_value(ctrl, leader, q_d, v_d, state, k, value):
+    """observe() with the k-th of its thirteen inputs (pose, twist, q_d, v_d, leader stamp) replaced by `value`."""
+    values = [*state.pose.as_tuple(), *state.twist.as_tuple(), *q_d.as_tuple(), *v_d.as_tuple(), leader.stamp]
+    values[k] = value
+    state = RobotState(state.name, state.stamp, Pose2D(*values[0:3]), Twist2D(*values[3:6]))
+    leader = replace(leader, stamp=values[12])
+    return ctrl.observe(state, leader, (Pose2D(*values[6:9]), Twist2D(*values[9:12])))
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("k", range(13))
+def test_each_non_finite_input_invalidates_the_message_and_zeroes_the_command(name, k):
+    """Any one non-finite input is bad input: neighbours must not get it as a valid message (Eq. 7-9 would carry it)."""
+    topo = build_topology("complete", 3)
+    leader, formation, states = _world(5)
+    (q_d, v_d) = formation.desired(leader, 0.0)[0]
+    ctrl = make_controllers(name, topo, LIMITS, DT)[0]
+    assert _observe_with_one_value(ctrl, leader, q_d, v_d, states[0], k, 0.5).valid and ctrl.fault is None
+    msg = _observe_with_one_value(ctrl, leader, q_d, v_d, states[0], k, math.nan)
+    assert not msg.valid and ctrl.fault is not None and ctrl.fault_count == 1
+    assert ctrl.command({}) == Twist2D() and ctrl.last_command == (0.0, 0.0, 0.0)
+
+
+class _Fixed(FollowerController):
+    """A control law that returns a given (vx, vy, omega), to exercise the base class's safety net alone."""
+
+    def __init__(self, u):
+        super().__init__(0, build_topology("complete", 3), LIMITS, DT)
+        self.u = u
+
+    def _control(self, own, peers):
+        return self.u
+
+
+@pytest.mark.parametrize("u", [(math.nan, 0.0, 0.0), (0.0, math.inf, 0.0), (0.0, 0.0, math.nan), (0.0, 0.0, -math.inf)])
+def test_a_non_finite_component_of_any_control_law_is_a_fault_and_a_zero_twist(u):
+    """The limits would clamp an infinite omega to max_omega and pass NaN on: the net must catch every component."""
+    leader, formation, states = _world(2)
+    ctrl = _Fixed((0.1, 0.0, 0.1))
+    ctrl.observe(states[0], leader, formation.desired(leader, 0.0)[0])
+    assert ctrl.command({}) == Twist2D(0.1, 0.0, 0.1) and ctrl.fault is None
+    ctrl.u = u
+    ctrl.observe(states[0], leader, formation.desired(leader, 0.0)[0])
+    assert ctrl.command({}) == Twist2D() and ctrl.last_command == (0.0, 0.0, 0.0)
+    assert "non-finite command" in ctrl.fault and ctrl.fault_count == 1
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_a_message_from_a_follower_that_is_not_a_neighbour_is_ignored(name):
+    """Decentralised: follower 0 of a chain hears only follower 1, whatever else reaches its inbox."""
+    topo = build_topology("chain", 3)
+    assert topo.neighbours(0) == [1]
+    leader, formation, states = _world(4)
+    results = []
+    for extra in (False, True):
+        ctrls = make_controllers(name, topo, WIDE, DT)
+        desired = formation.desired(leader, 0.0)
+        msgs = [c.observe(s, leader, d) for c, s, d in zip(ctrls, states, desired, strict=True)]
+        inbox = Comm(topo).exchange(msgs)[0]
+        assert set(inbox) == {1}
+        if extra:
+            inbox[2] = msgs[2]
+        results.append(ctrls[0].command(inbox))
+    assert results[0] == results[1]
+
+
+@pytest.mark.parametrize(
+    ("given", "key"),
+    [
+        ({"c": (0.5, 0.5, 0.5, 0.5)}, "gains.c"),
+        ({"c": (0.5, 0.5)}, "gains.c"),
+        ({"delta": 0.0}, "gains.delta"),
+        ({"k": 0.0}, "gains.k"),
+        ({"i_max": 0.0}, "gains.i_max"),
+        ({"epsilon": -0.01}, "gains.epsilon"),
+    ],
+)
+def test_sliding_mode_gains_refuse_a_value_the_law_cannot_use_naming_it(given, key):
+    """delta = 0 makes Eq. 18 0/0 at sigma = 0, and a fourth weight in C would be dropped without a word."""
+    from csmc.controllers import SlidingModeGains
+
+    with pytest.raises(ValueError, match=rf"^{key}: expected"):
+        SlidingModeGains(**given)
