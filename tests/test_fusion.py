@@ -344,3 +344,17 @@ def test_one_outlier_neighbour_is_refused_as_open3d_would_drop_every_point():
     """With k = 1 a point's only neighbour is itself, mean distance 0, which open3d drops: the cloud would vanish."""
     with pytest.raises(ValueError, match=r"outlier_neighbors: expected 0 .* or at least 2 .* got 1"):
         FusionConfig(outlier_neighbors=1)
+
+
+def test_a_boxs_yaw_is_in_degrees_and_its_signed_distance_exact():
+    """A 2 x 0.2 m box turned 90 degrees stands along y: (0, 0.9) is 0.1 m inside it, (0.3, 0) 0.2 m off its side."""
+    world = WorldMap(
+        MapSpec.model_validate(
+            {"bounds": [[-3, -3], [3, 3]], "boxes": [{"center": [0, 0], "size": [2.0, 0.2], "yaw": 90}]}
+        )
+    )
+    np.testing.assert_allclose(
+        world.distance(np.array([[0.0, 0.9], [0.3, 0.0], [0.0, 1.5]])), [-0.1, 0.2, 0.5], atol=1e-12
+    )
+    scan = synthetic_scan(world, Pose2D(1.0, 0.0, 0.0), spec=LidarSpec(4))  # beams at -180, -90, 0, 90 degrees
+    assert scan.ranges[0] == pytest.approx(0.9)  # behind: the box's face at x = 0.1

@@ -8,7 +8,7 @@ import pytest
 from csmc.kinematics import MecanumGeometry
 from csmc.robot import Backend, Robot, UnknownBackendError, available_backends, create_backend
 from csmc.robot_description import load_geometry
-from csmc.types import Twist2D
+from csmc.types import Pose2D, Twist2D
 from tests.conftest import make_scenario, odometry_twists
 
 
@@ -71,10 +71,11 @@ def test_odometry_twist_is_what_the_odometry_pose_integrates():
     assert 0.02 < noise[..., :2].std() < 0.03  # std odometry_noise / 2 in vx and vy (docs/core.md)
 
 
-def test_non_finite_command_is_refused():
+@pytest.mark.parametrize("twist", [Twist2D(math.nan, 0, 0), Twist2D(0, math.inf, 0), Twist2D(0, 0, math.nan)])
+def test_non_finite_command_is_refused(twist):
     b = create_backend("kinematic", make_scenario(), seed=0)
     with pytest.raises(ValueError, match="finite twist"):
-        b.robots[0].command(Twist2D(math.nan, 0, 0))
+        b.robots[0].command(twist)
 
 
 @pytest.mark.parametrize("dt", [0.0, -0.02, math.nan, math.inf])
@@ -116,3 +117,42 @@ def test_scans_follow_the_scenarios_lidar():
         finite = scan.ranges[np.isfinite(scan.ranges)]
         assert len(finite) and (finite >= 0.2).all() and (finite <= 2.5).all()
         assert np.isinf(scan.ranges).any()  # along the corridor nothing is within 2.5 m
+
+
+def _starts_scenario():
+    """A wall far off listed first and a post beside follower0's slot at (0.6, 0), so the nearest is not labels[0]."""
+    return make_scenario(
+        map={
+            "bounds": [[-2, -4], [22, 4]],
+            "walls": [{"from": [-1, -3.5], "to": [5, -3.5]}],
+            "cylinders": [{"center": [0.6, 0.2], "radius": 0.1}],
+        },
+        start={},
+    )
+
+
+def test_a_start_whose_footprint_touches_an_obstacle_is_refused_naming_it_and_the_clearance():
+    """The centre is clear (0.1 m from the post's surface), the 0.15 m footprint is not: -0.050 m clearance."""
+    from csmc.worldmap import StartBlockedError
+
+    with pytest.raises(
+        StartBlockedError,
+        match=r"follower0 starts at \(0.60, 0.00\) with -0.050 m clearance to "
+        r"map.cylinders\[0\] at \[0.6, 0.2\]",
+    ):
+        create_backend("kinematic", _starts_scenario(), seed=0)
+    clear = [Pose2D(0.6, -0.06, 0.0), *_starts_scenario().follower_starts()[1:]]  # 0.16 m from the post's surface
+    assert create_backend("kinematic", _starts_scenario(), seed=0, starts=clear).robots[0].read().pose == clear[0]
+
+
+@pytest.mark.parametrize(("gap", "refused"), [(0.2, True), (0.29, True), (0.31, False)])
+def test_starts_closer_than_two_footprint_radii_are_refused(gap, refused):
+    """Two 0.15 m footprints overlap below 0.3 m between centres."""
+    from csmc.worldmap import StartBlockedError
+
+    starts = [Pose2D(0.0, 0.0, 0.0), Pose2D(gap, 0.0, 0.0), Pose2D(-1.0, 0.0, 0.0)]
+    if not refused:
+        assert len(create_backend("kinematic", make_scenario(), seed=0, starts=starts).robots) == 3
+        return
+    with pytest.raises(StartBlockedError, match=rf"follower0 and follower1 start {gap:.3f} m apart"):
+        create_backend("kinematic", make_scenario(), seed=0, starts=starts)

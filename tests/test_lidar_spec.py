@@ -38,7 +38,9 @@ def test_noise_is_seeded_and_has_the_stated_spread():
         ({"beams": 0}, "lidar beams: expected a whole number >= 1"),
         ({"beams": 2.5}, "lidar beams: expected a whole number >= 1, got 2.5"),
         ({"range_min": 2.0, "range_max": 1.0}, "lidar range: expected 0 < range_min < range_max"),
+        ({"range_max": float("inf")}, "lidar range: expected 0 < range_min < range_max < inf"),
         ({"noise": float("nan")}, "lidar noise: expected a std dev >= 0"),
+        ({"noise": -0.01}, "lidar noise: expected a std dev >= 0 in m, got -0.01"),
     ],
 )
 def test_an_impossible_lidar_is_refused(kwargs, expect):

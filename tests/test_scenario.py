@@ -69,6 +69,11 @@ seed: 0
         ({"topology": "mesh"}, r"topology"),
         ({"topology": [[0, 1], [1, 0]]}, r"expected a 3 x 3 matrix"),
         ({"map": {"bounds": [[0, 0], [-1, 5]]}}, r"map.bounds: .*max > min"),
+        ({"map": {"bounds": [[0, 0], [5, -1]]}}, r"map.bounds: .*max > min"),
+        (
+            {"map": {"bounds": [[-1, -1], [6, 1]]}, "leader": {"goal": [5, 3]}},
+            r"leader: path point \[5.0, 3.0\] lies outside",
+        ),
         ({"map": {"bounds": [[-1, -1], [3, 3]]}}, r"leader: path point \[5.*outside map.bounds"),
         ({"leader": {"start": [0, 0, 0]}}, r"leader: .*expected leader.goal or leader.waypoints"),
         ({"rates": {"control": 500}}, r"rates: .*control"),
@@ -93,6 +98,7 @@ seed: 0
         ({"gains": {"flocking": {"h_alpha": 1.0}}}, r"gains.flocking: gains.h_alpha: expected a number in \(0, 1\)"),
         ({"gains": {"flocking": {"k_theta": -1}}}, r"gains.flocking: gains.k_theta: expected a finite number >= 0"),
         ({"robot": {"lidar_range": [8, 0.12]}}, r"robot.lidar_range: .*expected \[range_min, range_max\].*\[8"),
+        ({"robot": {"lidar_range": [1, 1]}}, r"robot.lidar_range: .*with range_min < range_max, got \[1.0, 1.0\]"),
         ({"robot": {"lidar_range": [0, 8]}}, r"robot.lidar_range.0: Input should be greater than 0"),
         ({"robot": {"lidar_beams": 0}}, r"robot.lidar_beams: Input should be greater than or equal to 1"),
         ({"robot": {"lidar_beams": 2.5}}, r"robot.lidar_beams: Input should be a valid integer"),
@@ -376,6 +382,7 @@ def test_a_scalar_yaml_takes_for_a_date_that_is_none_names_the_file(tmp_path):
         ({"boxes": [{"center": [7.0, 0], "size": [1.0, 1.0]}]}, True),  # 0.5 m beyond x_max 6
         ({"boxes": [{"center": [6.4, 0], "size": [1.0, 1.0]}]}, False),  # straddles x_max
         ({"boxes": [{"center": [6.6, 0], "size": [1.0, 1.0], "yaw": 45}]}, False),  # only its corner reaches in
+        ({"boxes": [{"center": [6.3, 0], "size": [2.0, 0.2], "yaw": 90}]}, True),  # turned: 0.2 m wide in x
         ({"walls": [{"from": [-1, 2.04], "to": [5, 2.04], "thickness": 0.1}]}, False),  # its near face at 1.99
         ({"walls": [{"from": [-1, 2.2], "to": [5, 2.2], "thickness": 0.1}]}, True),
         ({"cylinders": [{"center": [0, -2.3], "radius": 0.2}]}, True),
@@ -412,3 +419,31 @@ def test_sparse_dense_grows_denser_and_closer_along_its_path():
     nearest = [float(world.distance(path[(k / 3 <= along) & (along <= (k + 1) / 3)]).min()) for k in range(3)]
     assert counts[0] < counts[1] < counts[2] and sum(counts) == len(centres)
     assert nearest[0] > nearest[1] > nearest[2]
+
+
+def test_waypoints_may_begin_at_the_start_when_a_later_one_leads_away():
+    """Only a path that never leaves the start is refused; a first waypoint repeating the start is harmless."""
+    s = parse_scenario({**BASE, "leader": {"start": [1, 2, 0], "waypoints": [[1, 2], [4, 2]]}})
+    assert s.given_path() == [(1, 2), (1, 2), (4, 2)]
+
+
+def test_equal_scale_bounds_are_a_fixed_scale():
+    """s_min <= s_max, as the error says: equal bounds hold the formation at one scale."""
+    s = parse_scenario({**BASE, "scaling": {"s_min": 0.8, "s_max": 0.8}})
+    assert (s.scaling.s_min, s.scaling.s_max) == (0.8, 0.8)
+
+
+def test_the_start_heading_noise_is_a_std_dev_in_degrees():
+    """One degree of noise never turns 30 starts by five degrees (five sigma), and does turn them."""
+    data = {**BASE, "formation": {"shape": "polygon", "count": 10}, "start": {"heading_noise_deg": 1.0}}
+    turned = [p.theta for seed in range(3) for p in parse_scenario({**data, "seed": seed}).follower_starts()]
+    exact = [p.theta for p in parse_scenario({**data, "start": {}}).follower_starts()]
+    offsets = np.abs([math.remainder(t - e, math.tau) for t, e in zip(turned, exact * 3, strict=True)])
+    assert math.radians(0.1) < offsets.max() < math.radians(5)
+
+
+def test_a_named_shapes_radius_or_count_given_as_null_takes_the_default():
+    """YAML writes an empty key as null: for a named shape that means not given, as for custom slots."""
+    given = parse_scenario({**BASE, "formation": {"shape": "triangle", "radius": None, "count": None}})
+    assert given.formation == parse_scenario(BASE).formation
+    assert (given.formation.radius, given.formation.count) == (0.6, 3)
