@@ -250,3 +250,51 @@ def test_a_run_without_scans_into_a_used_directory_leaves_no_earlier_scans_behin
     assert not (out / "scans.npz").exists()
     with pytest.raises(FileNotFoundError, match="scans"):
         load_frames(out)
+
+
+def test_saved_frames_load_back_as_they_were_recorded(tmp_path):
+    """Every field of every frame round-trips: range limits in order, each frame's scale, leader and cloud, and a
+    robot that had no scan that tick stays without one."""
+    from csmc.scanlog import ScanFrame, ScanRecorder
+    from csmc.types import LaserScan, Pose2D
+
+    def scan(k, i):
+        return LaserScan(0.1 * k, f"robot{i}", -3.0, 0.5, 0.12 + i, 8.0 - k, np.arange(4.0) + k + i)
+
+    recorder = ScanRecorder(Pose2D(0.1, 0.0, 0.2))
+    for k in range(3):
+        recorder.add(
+            ScanFrame(
+                0.1 * k,
+                1.0 - 0.1 * k,
+                Pose2D(k, -k, 0.3 * k),
+                [Pose2D(k, i, 0.0) for i in range(2)],
+                [scan(k, 0), None if k == 1 else scan(k, 1)],
+                LaserScan(0.1 * k, "leader", -3.1, 0.25, 0.05, 6.0, np.full(8, 2.0 + k)),
+                np.full((k + 1, 2), float(k)),
+            )
+        )
+    recorder.save(tmp_path)
+    frames, offset = load_frames(tmp_path)
+    assert offset == Pose2D(0.1, 0.0, 0.2) and len(frames) == 3
+    for got, want in zip(frames, recorder.frames, strict=True):
+        assert (got.stamp, got.scale, got.leader, got.poses) == (want.stamp, want.scale, want.leader, want.poses)
+        np.testing.assert_array_equal(got.cloud, want.cloud)
+        assert (got.fused.angle_min, got.fused.angle_increment, got.fused.range_min, got.fused.range_max) == (
+            -3.1,
+            0.25,
+            0.05,
+            6.0,
+        )
+        np.testing.assert_array_equal(got.fused.ranges, want.fused.ranges)
+        for g, w in zip(got.scans, want.scans, strict=True):
+            if w is None:
+                assert g is None
+                continue
+            assert (g.angle_min, g.angle_increment, g.range_min, g.range_max) == (
+                w.angle_min,
+                w.angle_increment,
+                w.range_min,
+                w.range_max,
+            )
+            np.testing.assert_array_equal(g.ranges, w.ranges)

@@ -156,3 +156,59 @@ def test_starts_closer_than_two_footprint_radii_are_refused(gap, refused):
         return
     with pytest.raises(StartBlockedError, match=rf"follower0 and follower1 start {gap:.3f} m apart"):
         create_backend("kinematic", make_scenario(), seed=0, starts=starts)
+
+
+def test_the_lag_acts_on_every_component_and_the_pose_moves_by_its_integral():
+    """From rest, each component is v (1 - exp(-t / tau)); over a step the pose moves v (dt - tau (1 - exp(-dt / tau))),
+    that integral, not the end-of-step or the commanded twist times dt."""
+    tau, dt = 0.1, 0.05
+    b = create_backend("kinematic", make_scenario(robot={"velocity_lag": tau}, start={}), seed=0)
+    before = [r.read().pose for r in b.robots]
+    assert all(p.theta == 0.0 for p in before)
+    b.robots[0].command(Twist2D(0.2, -0.1, 0.0))
+    b.robots[1].command(Twist2D(0.0, 0.0, 0.5))
+    b.step(dt)
+    reached, moved = 1 - math.exp(-dt / tau), dt - tau * (1 - math.exp(-dt / tau))
+    straight, turning = (r.read() for r in b.robots[:2])
+    assert straight.twist.as_tuple() == pytest.approx((0.2 * reached, -0.1 * reached, 0.0), abs=1e-12)
+    assert turning.twist.as_tuple() == pytest.approx((0.0, 0.0, 0.5 * reached), abs=1e-12)
+    assert straight.pose.x - before[0].x == pytest.approx(0.2 * moved, rel=1e-9)
+    assert straight.pose.y - before[0].y == pytest.approx(-0.1 * moved, rel=1e-9)
+    assert turning.pose.theta == pytest.approx(0.5 * moved, rel=1e-9)
+    assert straight.stamp == b.now() == pytest.approx(dt)
+
+
+def test_each_robot_gets_its_own_actuator_noise():
+    """Seeded wheel noise is drawn per robot: the same command from rest moves no two robots the same way."""
+    b = create_backend("kinematic", make_scenario(robot={"actuator_noise": 0.5, "velocity_lag": 0.0}, start={}), seed=0)
+    before = [r.read().pose for r in b.robots]
+    for r in b.robots:
+        r.command(Twist2D(0.2, 0.0, 0.0))
+    b.step(0.02)
+    steps = {
+        (round(r.read().pose.x - p.x, 12), round(r.read().pose.y - p.y, 12))
+        for r, p in zip(b.robots, before, strict=True)
+    }
+    assert len(steps) == len(b.robots)
+
+
+def test_scans_carry_the_scenarios_range_noise():
+    """robot.lidar_noise is a std dev in m: scans with it differ from the noiseless ones by about that much."""
+    walls = {
+        "bounds": [[-6, -4], [26, 3]],
+        "walls": [{"from": [-5, 1.0], "to": [25, 1.0]}, {"from": [-5, -3.0], "to": [25, -3.0]}],
+    }
+    clean, noisy = (
+        np.array(
+            [
+                r.read().scan.ranges
+                for r in create_backend(
+                    "kinematic", make_scenario(map=walls, start={}, robot={"lidar_noise": e}), seed=0
+                ).robots
+            ]
+        )
+        for e in (0.0, 0.05)
+    )
+    inside = np.isfinite(clean) & (clean > 0.5) & (clean < 7.5)  # away from the clip at the range limits
+    assert inside.sum() > 300
+    assert np.std(noisy[inside] - clean[inside]) == pytest.approx(0.05, rel=0.15)

@@ -463,3 +463,44 @@ def test_duration_is_a_cap_not_the_length_of_a_run():
     b = run(shipped.model_copy(update={"duration": 20000.0}), "kinematic")
     assert a.metrics.success and b.metrics.success and a.log.t[-1] < shipped.duration
     assert b.log.t == a.log.t and b.metrics.j_overall == a.metrics.j_overall
+
+
+@pytest.mark.parametrize(("duration", "ticks"), [(0.05, 3), (0.06, 3), (0.07, 4)])
+def test_a_run_has_every_control_tick_that_starts_within_its_duration(duration, ticks):
+    """At 50 Hz the ticks start at 0, 0.02, 0.04 s: 0.05 s holds three of them, where a floor would keep two."""
+    log = run(make_scenario(duration=duration), "kinematic").log
+    np.testing.assert_allclose(log.t, [0.02 * k for k in range(ticks)], atol=1e-12)
+
+
+def test_the_log_holds_the_robots_true_state_when_the_controllers_run_on_odometry():
+    """Metrics are of the actual poses (DESIGN.md): odometry feedback changes what the controllers see, not the log."""
+    from csmc.kinematic_backend import KinematicBackend
+
+    scenario = make_scenario(robot={"odometry_noise": 0.05}, state_source="odometry", duration=1)
+    world = KinematicBackend(scenario)
+    read = []
+    for robot in world.robots:
+        robot.read = (lambda original: lambda: read.append(original()) or read[-1])(robot.read)
+    log = run(scenario, world).log
+    states = np.array([[s.pose.as_tuple(), s.twist.as_tuple(), s.odometry.as_tuple()] for s in read])
+    states = states.reshape(len(log.t), len(world.robots), 3, 3)
+    np.testing.assert_array_equal(log.arrays()["poses"], states[:, :, 0])
+    np.testing.assert_array_equal(log.arrays()["twists"], states[:, :, 1])
+    assert np.abs(states[-1, :, 0] - states[-1, :, 2]).max() > 1e-3  # odometry had drifted from the truth
+
+
+def test_reaching_the_goal_is_no_success_while_the_followers_are_off_their_slots():
+    """The run succeeds once the leader is at its goal and every follower within 2 x goal_tolerance of its slot."""
+    from csmc.kinematic_backend import KinematicBackend
+
+    class Frozen(KinematicBackend):
+        """Robots that never move: the leader reaches its goal alone."""
+
+        def step(self, dt):
+            self._t += dt
+
+    scenario = make_scenario(leader={"start": [0, 0, 0], "waypoints": [[1, 0]], "max_speed": 0.3}, duration=10)
+    moving = run(scenario, "kinematic")
+    assert moving.metrics.success and moving.log.t[-1] < 9
+    frozen = run(scenario, Frozen(scenario))
+    assert not frozen.metrics.success and frozen.log.t[-1] == pytest.approx(10 - 0.02)
