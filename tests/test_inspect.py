@@ -298,3 +298,37 @@ def test_saved_frames_load_back_as_they_were_recorded(tmp_path):
                 w.range_max,
             )
             np.testing.assert_array_equal(g.ranges, w.ranges)
+
+
+def _rank_added(a):
+    return {"poses": a["poses"][..., None]}
+
+
+def _index_from_one(a):
+    index = a["cloud_index"].copy()
+    index[0] = 1
+    return {"cloud_index": index}
+
+
+def _index_falling(a):
+    index = a["cloud_index"].copy()
+    index[1] = index[-1]
+    return {"cloud_index": index}
+
+
+@pytest.mark.parametrize(
+    ("edit", "expect"),
+    [
+        (_rank_added, r"poses has shape \(40, 3, 3, 1\); expected \(T, n, 3\)"),
+        (_index_from_one, r"cloud_index: expected offsets rising from 0 to"),
+        (_index_falling, r"cloud_index: expected offsets rising from 0 to"),
+    ],
+)
+def test_a_scans_file_whose_arrays_do_not_fit_together_is_refused_naming_the_array(run_dir, tmp_path, edit, expect):
+    """load_frames slices the cloud by cloud_index and unpacks poses by row: either out of shape would misread."""
+    with np.load(run_dir / "scans.npz") as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    assert arrays["cloud_index"][1] > 0 and arrays["cloud_index"][2] < arrays["cloud_index"][-1]
+    np.savez(tmp_path / "scans.npz", **{**arrays, **edit(arrays)})
+    with pytest.raises(ValueError, match=expect):
+        load_frames(tmp_path)
