@@ -280,6 +280,10 @@ def test_metrics_refuses_a_malformed_trajectory_naming_the_line(tmp_path, capsys
         ((HEADER + "0,0," + "1" * 200_000 + ",0,0,0,0,0,1\n").encode(), "not a trajectory CSV (field larger than"),
         (HEADER.encode() + b"0,0,1,0,0,0,0,0,1\n\xff\xfe\n", "not a trajectory CSV ('utf-8' codec can't decode"),
         ((HEADER + "0,0,inf,0,0,0,0,0,1\n").encode(), "t.csv:2: expected finite numbers, or nan for a lost pose"),
+        (
+            b"t,robot,x,y,theta,x_d,y_d,theta_d\n0,0,1,0,0,0,0,0\n",
+            "expected trajectory columns t, robot, x, y, theta, x_d, y_d, theta_d, scale; missing scale",
+        ),
     ],
 )
 def test_metrics_refuses_a_file_that_is_not_a_trajectory_naming_it(tmp_path, capsys, data, expect):

@@ -504,3 +504,24 @@ def test_reaching_the_goal_is_no_success_while_the_followers_are_off_their_slots
     assert moving.metrics.success and moving.log.t[-1] < 9
     frozen = run(scenario, Frozen(scenario))
     assert not frozen.metrics.success and frozen.log.t[-1] == pytest.approx(10 - 0.02)
+
+
+def test_a_failure_just_after_a_lidar_tick_keeps_that_ticks_scans(tmp_path, monkeypatch):
+    """The last whole tick (t = 1.0 s, a LiDAR tick at 10 Hz) is in the trajectory, so its scans are kept too."""
+    from csmc.comm import Comm
+
+    exchange, calls = Comm.exchange, []
+
+    def failing_exchange(self, msgs):
+        calls.append(1)
+        if len(calls) == 52:  # tick 51, t = 1.02 s
+            raise ValueError("a controller's message (injected)")
+        return exchange(self, msgs)
+
+    monkeypatch.setattr(Comm, "exchange", failing_exchange)
+    with pytest.raises(ValueError, match="injected"):
+        run(load_scenario("corridor", duration=5), "kinematic", tmp_path)
+    with np.load(tmp_path / "scans.npz") as z:
+        stamps = z["stamp"]
+    assert read_trajectory(tmp_path / "trajectory.csv")["t"][-1] == pytest.approx(1.0)
+    assert stamps.max() == pytest.approx(1.0) and len(stamps) == 11
