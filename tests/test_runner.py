@@ -525,3 +525,11 @@ def test_a_failure_just_after_a_lidar_tick_keeps_that_ticks_scans(tmp_path, monk
         stamps = z["stamp"]
     assert read_trajectory(tmp_path / "trajectory.csv")["t"][-1] == pytest.approx(1.0)
     assert stamps.max() == pytest.approx(1.0) and len(stamps) == 11
+
+
+def test_trajectory_times_keep_every_tick_apart_at_a_fast_control_rate(tmp_path):
+    """At 250 Hz ticks are 4 ms apart: trajectory.csv must write t finely enough to read each back as its own."""
+    scenario = make_scenario(rates={"physics": 500, "control": 250, "lidar": 10}, duration=0.02)
+    result = run(scenario, "kinematic", tmp_path)
+    assert len(result.log.t) == 5
+    np.testing.assert_allclose(read_trajectory(tmp_path / "trajectory.csv")["t"], result.log.t, atol=1e-6)

@@ -103,6 +103,7 @@ seed: 0
         ({"robot": {"lidar_beams": 0}}, r"robot.lidar_beams: Input should be greater than or equal to 1"),
         ({"robot": {"lidar_beams": 2.5}}, r"robot.lidar_beams: Input should be a valid integer"),
         ({"comm": {"delay_ticks": [[0, 1], [1, 0]]}}, r"comm.delay_ticks: expected a number or a 3 x 3 matrix"),
+        ({"comm": {"delay_ticks": [[0, 1, 0], [1, 0, 1]]}}, r"comm.delay_ticks: .*got 2 row\(s\) of \[3, 3\] entries"),
         (
             {"map": {"bounds": [[-1, -1], [6, 6]], "walls": [{"from": [2, 0], "to": [2, 0], "thickness": 0.6}]}},
             r"map.walls.0: expected from and to at least 1 mm apart .*got \[2.0, 0.0\] and \[2.0, 0.0\]",
