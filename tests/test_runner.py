@@ -479,8 +479,16 @@ def test_the_log_holds_the_robots_true_state_when_the_controllers_run_on_odometr
     scenario = make_scenario(robot={"odometry_noise": 0.05}, state_source="odometry", duration=1)
     world = KinematicBackend(scenario)
     read = []
+
+    def recording(original):
+        def read_and_keep():
+            read.append(original())
+            return read[-1]
+
+        return read_and_keep
+
     for robot in world.robots:
-        robot.read = (lambda original: lambda: read.append(original()) or read[-1])(robot.read)
+        robot.read = recording(robot.read)
     log = run(scenario, world).log
     states = np.array([[s.pose.as_tuple(), s.twist.as_tuple(), s.odometry.as_tuple()] for s in read])
     states = states.reshape(len(log.t), len(world.robots), 3, 3)
