@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -17,6 +18,8 @@ from pathlib import Path
 import pytest
 import serial
 from fw_helpers import emulated_bus, until
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from stm32loader.bootloader import Stm32Bootloader
 
 from firmware_bridge.emulator.an3154 import An3154
@@ -30,6 +33,7 @@ from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_ua
 from firmware_bridge.image import (
     DESCRIPTOR_OFFSET,
     FLASH_BASE,
+    MAX_IMAGE,
     Descriptor,
     ImageError,
     build_image,
@@ -417,6 +421,88 @@ def test_a_sparse_hex_is_refused_by_its_span_before_the_gap_is_filled(tmp_path: 
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(ImageError, match=r"sparse.hex: data records span 0x08000000..0xFFFF0000 .*at most 524288"):
         load_image(path)
+
+
+def _hex_record(kind: int, address: int, payload: bytes) -> str:
+    """One Intel HEX record with its checksum (two's complement of the byte sum)."""
+    rec = bytes([len(payload)]) + address.to_bytes(2, "big") + bytes([kind]) + payload
+    return ":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper()
+
+
+@settings(max_examples=50, deadline=None)
+@given(fields=st.lists(st.integers(0, 255), min_size=5, max_size=5), proto_hash=st.integers(0, 0xFFFFFF))
+def test_a_descriptor_laid_out_as_protocol_md_says_reads_back(fields: list[int], proto_hash: int) -> None:
+    """The descriptor table of protocol.md, packed by hand (magic, five bytes, hash LE, CRC-32 LE), is what is read."""
+    body = b"CSMC" + bytes(fields) + proto_hash.to_bytes(3, "little")
+    block = body + zlib.crc32(body).to_bytes(4, "little")
+    image = bytes(DESCRIPTOR_OFFSET) + block
+    expected = Descriptor(fields[0], fields[1], (fields[2], fields[3], fields[4]), proto_hash)
+    assert read_descriptor(image) == expected
+    assert expected.pack() == block
+
+
+@settings(max_examples=50, deadline=None)
+@given(index=st.integers(0, 15), flip=st.integers(1, 255))
+def test_a_descriptor_with_any_byte_changed_is_no_descriptor(index: int, flip: int) -> None:
+    """A corrupt descriptor is refused: the CRC-32 catches any one changed byte of the 16."""
+    image = bytearray(IMAGE)
+    image[DESCRIPTOR_OFFSET + index] ^= flip
+    assert read_descriptor(bytes(image)) is None
+
+
+def test_a_descriptor_without_the_csmc_magic_is_no_descriptor_even_with_its_crc_right() -> None:
+    """The magic is checked on its own: a block whose CRC matches but starts with another word is no descriptor."""
+    body = b"CSMX" + bytes([PROTO_MAJOR, 0, 1, 0, 0]) + PROTOCOL_HASH.to_bytes(3, "little")
+    image = bytes(DESCRIPTOR_OFFSET) + body + zlib.crc32(body).to_bytes(4, "little")
+    assert read_descriptor(image) is None
+
+
+def test_a_hex_record_whose_byte_count_disagrees_with_its_data_is_refused(tmp_path: Path) -> None:
+    """A record's byte count must match its data, even when the checksum is right for the bytes given."""
+    rec = bytes([2, 0, 0, 0, 1, 2, 3])  # says 2 data bytes, carries 3
+    line = ":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper()
+    (tmp_path / "count.hex").write_text(f":020000040800F2\n{line}\n:00000001FF\n")
+    with pytest.raises(ImageError, match=r"count.hex:2: bad record length or checksum"):
+        load_image(tmp_path / "count.hex")
+
+
+def test_a_hex_extended_segment_address_is_the_segment_times_16(tmp_path: Path) -> None:
+    """Intel HEX type 02 gives a segment base of 16 x its value (type 04 gives 65536 x)."""
+    path = tmp_path / "segment.hex"
+    path.write_text("\n".join([_hex_record(2, 0, b"\x12\x34"), _hex_record(0, 0x10, b"\xaa\xbb"), ":00000001FF"]))
+    assert load_image(path) == (0x12340 + 0x10, b"\xaa\xbb")
+
+
+def test_a_hex_spanning_exactly_the_largest_image_loads_with_its_gap_erased(tmp_path: Path) -> None:
+    """MAX_IMAGE bytes are allowed, one more is not; a gap reads as erased flash (0xFF), as a linker leaves it."""
+
+    def write(last: int) -> Path:
+        upper = _hex_record(4, 0, (0x0800 + (last >> 16)).to_bytes(2, "big"))
+        lines = [":020000040800F2", _hex_record(0, 0, b"\x01"), upper, _hex_record(0, last & 0xFFFF, b"\x02")]
+        (path := tmp_path / "span.hex").write_text("\n".join([*lines, ":00000001FF"]))
+        return path
+
+    address, data = load_image(write(MAX_IMAGE - 1))
+    assert (address, len(data), data[0], data[-1]) == (FLASH_BASE, MAX_IMAGE, 1, 2)
+    assert set(data[1:-1]) == {0xFF}
+    with pytest.raises(ImageError, match=rf"\({MAX_IMAGE + 1} bytes\); expected one image of at most {MAX_IMAGE}"):
+        load_image(write(MAX_IMAGE))
+
+
+def test_an_upper_case_suffix_is_the_same_format(tmp_path: Path) -> None:
+    """FW.HEX and FW.BIN, as Windows tools name them, load as .hex and .bin do."""
+    assert load_image(_write_hex(tmp_path / "FW.HEX", IMAGE, ":020000040800F2")) == (FLASH_BASE, IMAGE)
+    (tmp_path / "FW.BIN").write_bytes(IMAGE)
+    assert load_image(tmp_path / "FW.BIN") == (FLASH_BASE, IMAGE)
+
+
+def test_a_hex_ends_at_its_end_of_file_record(tmp_path: Path) -> None:
+    """Intel HEX's EOF record is the last: records after it are not part of the image."""
+    path = tmp_path / "after.hex"
+    path.write_text(
+        "\n".join([":020000040800F2", _hex_record(0, 0, b"\x01"), ":00000001FF", _hex_record(0, 1, b"\x02")])
+    )
+    assert load_image(path) == (FLASH_BASE, b"\x01")
 
 
 def test_pty_has_no_modem_lines_so_reset_and_boot0_are_no_ops() -> None:
