@@ -978,6 +978,14 @@ def test_robots_file_validation_names_entry_and_key(tmp_path: Path) -> None:
         (one(node=16), r"robots\[0\].node: expected an integer 1-15"),
         (one(transport="bogus"), r"robots\[0\].transport: .*expected can:INTERFACE"),
         (one(start=[1, 2]), r"start: expected \[x, y, yaw_deg\]"),
+        (one(start=[1, 2, 3, 4]), r"start: expected \[x, y, yaw_deg\]"),
+        (one(start=[math.nan, 0, 0]), r"robots\[0\].start: expected \[x, y, yaw_deg\]"),
+        (one(start=[0, math.inf, 0]), r"robots\[0\].start: expected \[x, y, yaw_deg\]"),
+        (one(node=0), r"robots\[0\].node: expected an integer 1-15, got 0"),
+        (one(node=True), r"robots\[0\].node: expected an integer 1-15, got True"),
+        (one(name=""), r"robots\[0\].name: expected a robot name, got ''"),
+        ({"emulate": "yes", **one()}, r"emulate: expected true or false, got 'yes'"),
+        ({"robot": one()["robots"]}, r"top level: unknown key\(s\) \['robot'\]; expected robots, emulate"),
         (one(speed=1), r"unknown key\(s\) \['speed'\]"),
         ({"emulate": True, **one(transport="can:socketcan:can0")}, r"robots\[0\].transport: emulate: true needs"),
         (twice, "appears twice"),
@@ -1030,6 +1038,15 @@ def test_robots_file_validation_names_entry_and_key(tmp_path: Path) -> None:
     for data, match in cases:
         with pytest.raises(RobotsFileError, match=match):
             parse_robots(data, "robots.yaml")
+
+
+def test_a_missing_robots_file_is_refused_naming_it_with_an_example(tmp_path: Path) -> None:
+    """A robots path that is no file says so and shows what one looks like, not the bare errno."""
+    from firmware_bridge.robots_file import load_robots
+
+    for path in (tmp_path / "nope.yaml", tmp_path):
+        with pytest.raises(RobotsFileError, match=rf"(?s)^{re.escape(str(path))}: no such robots file.*robots:"):
+            load_robots(path)
 
 
 def test_a_robots_file_with_a_key_given_twice_is_refused_naming_the_file(tmp_path: Path) -> None:
