@@ -42,6 +42,19 @@ def test_busload_counts_worst_case_stuffing(capsys: pytest.CaptureFixture[str]) 
         bus_load(5, math.nan, 100)
 
 
+def test_busload_gives_the_figures_of_the_docs_and_refuses_what_classic_can_has_not() -> None:
+    """docs/bridge.md: 5 robots at 100 Hz + 100 Hz feedback is 2,515 frames/s (5 x 501 + 10 heartbeats) and 33.9 %
+    of 1 Mbit/s; a classic CAN frame carries 0-8 bytes, and a bus has a bit rate above 0."""
+    b = bus_load(5, 100, 100)
+    assert b.frames_per_second == 2515 and round(b.load * 100, 1) == 33.9
+    assert frame_bits(2) == 50 + 12 + 13  # HEARTBEAT: 50 stuffed bits, at most 12 stuff bits, 13 unstuffed
+    for dlc in (-1, 9):
+        with pytest.raises(ValueError, match=rf"dlc {dlc}: expected 0..8"):
+            frame_bits(dlc)
+    with pytest.raises(ValueError, match="bitrate > 0"):
+        bus_load(5, 100, 100, bitrate=0)
+
+
 @pytest.fixture(scope="module")
 def slcan_url():
     """`fwbridge emulate --can slcan-pty` in another process, reached through python-can's slcan."""
@@ -688,6 +701,86 @@ def test_a_log_of_only_29_bit_frames_is_refused_saying_so(tmp_path: Path, capsys
             writer(can.Message(arbitration_id=0x18FF0001, data=bytes(8), is_extended_id=True, timestamp=1.0 + k))
     err, sent = refused_replay(log, "extreplay", capsys)
     assert f"{log}: its 2 frames are all 29-bit or error frames" in err and "silent bus" not in err and sent == []
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    frames=st.lists(
+        st.builds(
+            Frame,
+            st.integers(0, 0x7FF),
+            st.binary(max_size=8),
+            st.floats(0, 4e9, allow_nan=False, allow_infinity=False),
+        ),
+        max_size=5,
+    )
+)
+def test_a_fwlog_reads_back_every_frame_it_was_given(tmp_path_factory, frames: list[Frame]) -> None:
+    """Nothing is lost in a .fwlog: every id, payload (DLC 0 too) and timestamp reads back as written."""
+    from firmware_bridge.recording import FramedLogWriter, read_fwlog
+
+    log = tmp_path_factory.mktemp("roundtrip") / "r.fwlog"
+    writer = FramedLogWriter(log)
+    for frame in frames:
+        writer(frame)
+    writer.stop()
+    assert list(read_fwlog(log)) == frames
+
+
+def test_a_fwlog_record_shorter_than_timestamp_id_and_crc_is_refused(tmp_path: Path) -> None:
+    """A record is at least 8 (timestamp) + 2 (id) + 2 (CRC) bytes: one of 11, CRC right, is damage, not a frame."""
+    from cobs import cobs
+
+    from firmware_bridge.framing import crc16
+    from firmware_bridge.recording import FWLOG_MAGIC, read_fwlog
+
+    raw = bytes(8) + b"\x41"
+    (tmp_path / "short.fwlog").write_bytes(FWLOG_MAGIC + cobs.encode(raw + crc16(raw).to_bytes(2, "big")) + b"\x00")
+    with pytest.raises(ValueError, match=r"record 1 has 11 bytes, expected at least 12"):
+        list(read_fwlog(tmp_path / "short.fwlog"))
+
+
+def test_error_frames_in_a_can_log_are_never_replayed(tmp_path: Path, capsys) -> None:
+    """An error frame is the bus's report, not a frame to send: it is dropped, and a log of only those is refused.
+    A .csv keeps an error frame's 11-bit id (.log and .asc read it back as 29-bit, dropped for that alone)."""
+    import can
+
+    error = can.Message(arbitration_id=0x004, is_error_frame=True, is_extended_id=False, dlc=8, timestamp=1.0)
+    log = tmp_path / "errors.csv"
+    with can.Logger(str(log)) as writer:
+        writer(error)
+        writer(can.Message(arbitration_id=0x041, data=bytes(8), is_extended_id=False, timestamp=1.1))
+    assert read_log(log) == [Frame(0x041, bytes(8), 1.1)]
+    only = tmp_path / "only.csv"
+    with can.Logger(str(only)) as writer:
+        writer(error)
+    err, sent = refused_replay(only, "errreplay", capsys)
+    assert f"{only}: its 1 frames are all 29-bit or error frames" in err and sent == []
+
+
+def test_record_keeps_the_transports_receive_timestamps(tmp_path: Path) -> None:
+    """The log keeps each frame's time of arrival on the bus, as the transport stamped it, so replay keeps the spacing
+    the bus had, not the recorder's polling."""
+    from firmware_bridge.recording import read_fwlog, record
+
+    stamped = [Frame(0x41, bytes(8), 1000.0), Frame(0x51, bytes(8), 1000.25)]
+
+    class Stamped:
+        def recv(self, timeout: float) -> Frame | None:
+            if stamped:
+                return stamped.pop(0)
+            time.sleep(timeout)
+            return None
+
+    assert record(Stamped(), tmp_path / "t.fwlog", 0.2, uart=True) == 2
+    assert [f.timestamp for f in read_fwlog(tmp_path / "t.fwlog")] == [1000.0, 1000.25]
+
+
+def test_replay_of_a_missing_log_or_a_directory_is_bad_input_naming_it(tmp_path: Path, capsys) -> None:
+    """docs/bridge.md, Exit codes: a missing log path is bad input, exit 2, named as a log; a directory too."""
+    for path in (tmp_path / "gone.fwlog", tmp_path):
+        assert main(["replay", "-t", "can:virtual:unused", str(path)]) == 2
+        assert capsys.readouterr().err == f"fwbridge replay: {path}: no such log file\n"
 
 
 @pytest.mark.parametrize("failing", [False, True])
