@@ -27,6 +27,16 @@ def test_url_forms_and_typed_options() -> None:
             parse_url(bad)
 
 
+def test_an_option_without_a_value_is_refused_not_dropped() -> None:
+    """`?bitrate=` was dropped, and the bus opened at the default 1 Mbit/s without a word: bad input, named."""
+    for url, name in (
+        ("can:slcan:/dev/ttyACM0?bitrate=", "bitrate"),
+        ("uart:/dev/ttyUSB0?parity=E&baudrate", "baudrate"),
+    ):
+        with pytest.raises(ValueError, match=rf"option '{name}' has no value; expected NAME=VALUE after '\?'"):
+            parse_url(url)
+
+
 def test_an_unknown_interface_is_bad_input_and_a_missing_port_a_failed_link() -> None:
     with pytest.raises(TransportUrlError, match="cannot open CAN interface 'nosuchbus'"):
         open_transport("can:nosuchbus:0")
@@ -40,9 +50,9 @@ def test_an_option_the_can_interface_refuses_is_bad_input_and_a_missing_port_a_f
     master, slave = os.openpty()
     try:
         tty = os.ttyname(slave)
-        for options in ("bitrate=fast", "sleep_after_open=abc"):
+        for options in ("bitrate=fast", "sleep_after_open=abc", "sleep_after_open=0&tty_baudrate=x"):
             with pytest.raises(TransportUrlError, match=rf"\?{options}: cannot open CAN interface 'slcan'"):
-                open_transport(f"can:slcan:{tty}?{options}")
+                open_transport(f"can:slcan:{tty}?{options}")  # the last, python-can wraps: a ValueError under it
     finally:
         os.close(master)
         os.close(slave)
@@ -128,6 +138,19 @@ def test_virtual_can_round_trip_and_standard_ids_only() -> None:
     finally:
         for x in (a, b):
             x.close()
+        raw.shutdown()
+
+
+def test_a_remote_frame_is_counted_never_taken_for_a_data_frame() -> None:
+    """The wheel protocol has no remote frames: one on a STATUS id is no STATUS (it carries no data) and is counted."""
+    name = bus_name("rtr")
+    t = open_transport(f"can:virtual:{name}")
+    raw = can.Bus(interface="virtual", channel=name)
+    try:
+        raw.send(can.Message(arbitration_id=0x041, is_extended_id=False, is_remote_frame=True, dlc=8))
+        assert t.recv(0.05) is None and t.bad_frames() == 1
+    finally:
+        t.close()
         raw.shutdown()
 
 
@@ -282,3 +305,28 @@ def test_error_frames_of_an_interface_with_its_own_codes_are_only_counted() -> N
         assert t.recv(0.1).arbitration_id == 0x041 and t.bad_frames() == 1
     finally:
         t.close()
+
+
+def test_a_serial_driver_error_on_either_side_is_the_links_transport_error() -> None:
+    """The host stops and reconnects on TransportError: an OSError from a write (an unplugged USB adapter) and the
+    TypeError pyserial raises when its port is closed under a read must both become one, not escape as themselves."""
+    from firmware_bridge.transport.uart import UartTransport
+
+    class Unplugged:
+        timeout = 0.0
+        in_waiting = 0
+
+        def write(self, data: bytes) -> int:
+            raise OSError(5, "Input/output error")
+
+        def read(self, n: int) -> bytes:
+            raise TypeError("'NoneType' object cannot be interpreted as an integer")
+
+        def close(self) -> None:
+            pass
+
+    t = UartTransport(parse_url("uart:/dev/ttyUSB0"), port=Unplugged())
+    with pytest.raises(TransportError, match=r"uart:/dev/ttyUSB0: write failed: \[Errno 5\]"):
+        t.send(Frame(0x091, b""))
+    with pytest.raises(TransportError, match="uart:/dev/ttyUSB0: read failed"):
+        t.recv(0.05)

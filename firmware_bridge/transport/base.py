@@ -46,7 +46,11 @@ def _value(v: str) -> int | float | str:
 def parse_url(url: str) -> TransportUrl:
     """Split a transport URL; options after '?' become typed keyword arguments of the interface."""
     base, _, query = url.partition("?")
-    options = {k: _value(v) for k, v in parse_qsl(query, keep_blank_values=False)}
+    pairs = parse_qsl(query, keep_blank_values=True)
+    blank = [k for k, v in pairs if not v]
+    if blank:  # dropped, `?bitrate=` opened the bus at the default rate and said nothing
+        raise ValueError(f"transport {url!r}: option {blank[0]!r} has no value; expected NAME=VALUE after '?'")
+    options = {k: _value(v) for k, v in pairs}
     scheme, _, rest = base.partition(":")
     if scheme == "can":
         interface, sep, channel = rest.partition(":")
