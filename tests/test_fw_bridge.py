@@ -275,7 +275,7 @@ def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
     assert armed and cleared is None
 
 
-@pytest.mark.parametrize("limit", [100.0, 0.0, math.nan])
+@pytest.mark.parametrize("limit", [100.0, 81.92, 0.0, -1.0, math.nan])
 def test_a_wheel_limit_no_wheel_cmd_can_carry_is_refused(limit) -> None:
     link = HostLink(f"can:virtual:{bus_name('limit')}")
     try:
@@ -283,6 +283,58 @@ def test_a_wheel_limit_no_wheel_cmd_can_carry_is_refused(limit) -> None:
             BridgeRobot("r1", link, 1, GEOM, Pose2D(), limit)
     finally:
         link.close()
+
+
+def test_wheel_setpoints_beyond_the_limit_are_clamped_and_non_finite_ones_refused() -> None:
+    """A controller never sends an out-of-limit or NaN command: command_wheels clamps to max_wheel_speed (20 here),
+    and a NaN (which min/max would pass on as a full-speed wheel) is refused with nothing sent."""
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        spy = Spy(url)
+        r.command_wheels((100.0, -100.0, 3.0, 0.0))
+        for bad in ((math.nan, 0.0, 0.0, 0.0), (0.0, 0.0, -math.inf, 0.0), (1.0, 2.0, 3.0)):
+            with pytest.raises(ValueError, match="expected 4 finite wheel speeds"):
+                r.command_wheels(bad)
+        time.sleep(0.05)
+        sent = [d for d in spy.drain() if d.name == "WHEEL_CMD"]
+        r.stop()
+        r.link.close()
+        spy.close()
+    assert [[d.signals[k] for k in ("WheelFL", "WheelFR", "WheelRL", "WheelRR")] for d in sent] == [[20, -20, 3, 0]]
+
+
+def test_stop_says_it_failed_when_the_zero_setpoints_did_not_go_out() -> None:
+    """stop() reports whether both the zeros and DISARM went out: a DISARM alone leaves the wheels on their last
+    setpoint until the firmware ramps them, so `fwbridge drive` must not say the stop was sent."""
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        send = r.link.send
+        r.link.send = lambda name, node, **signals: name != "WHEEL_CMD" and send(name, node, **signals)
+        stopped = r.stop()
+        r.link.send = send
+        r.stop()
+        r.link.close()
+    assert stopped is False
+
+
+def test_connect_clears_a_timeout_an_earlier_session_left_latched() -> None:
+    """docs/bridge.md, Connect: a TIMEOUT left latched is cleared (an e-stop never is), so the next run arms."""
+    with emulated_bus((1,)) as (url, emu):
+        fw = emu.devices[0].firmware
+        fw.params["WATCHDOG_MS"] = 20
+        link = HostLink(url)
+        first = robot(url, link=link)
+        first.connect()
+        assert link.wait_for(1, lambda v: v.status["Faults"] & 1, 1.0), "no command: the watchdog latched TIMEOUT"
+        fw.params["WATCHDOG_MS"] = 1000
+        second = robot(url, link=link)
+        second.connect()
+        fault = second.read().fault
+        second.stop()
+        link.close()
+    assert fault is None
 
 
 def test_a_wheel_limit_beyond_the_firmwares_is_refused_before_arming() -> None:
