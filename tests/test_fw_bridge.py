@@ -319,6 +319,45 @@ def test_stop_says_it_failed_when_the_zero_setpoints_did_not_go_out() -> None:
     assert stopped is False
 
 
+def test_a_node_disarmed_or_e_stopped_behind_the_hosts_back_is_a_named_fault_and_gets_no_setpoint() -> None:
+    """docs/bridge.md, Link health: a firmware fault or a node that is not armed is reported in RobotState.fault, and
+    no setpoint is sent meanwhile (the node would only answer NOT_ARMED or FAULT_LATCHED)."""
+    idle, estop = choice("STATUS", "State", "IDLE"), choice("STATUS", "State", "ESTOP")
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        faults = []
+        for name, signals, state in (("CONTROL", {"Action": choice("CONTROL", "Action", "DISARM")}, idle),
+                                     ("ESTOP", {"Reason": 0}, estop)):  # fmt: skip
+            r.link.send(name, 1, **signals)  # another host program on the bus
+            assert r.link.wait_for(1, lambda v, state=state: v.status["State"] == state, 1.0)
+            spy = Spy(url)
+            r.command(Twist2D(0.1, 0, 0))
+            time.sleep(0.05)
+            faults.append((r.read().fault, [d.name for d in spy.drain() if d.name == "WHEEL_CMD"]))
+            spy.close()
+        r.link.close()
+    assert faults[0][0].endswith("): node 1 not armed (state IDLE)") and faults[0][1] == []
+    assert faults[1][0].endswith("): firmware fault ESTOP") and faults[1][1] == []
+
+
+def test_a_non_finite_twist_is_refused_and_nothing_is_sent() -> None:
+    """A controller never sends a NaN: command() refuses a twist with NaN or inf in it before any WHEEL_CMD."""
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        spy = Spy(url)
+        for twist in (Twist2D(math.nan, 0, 0), Twist2D(0, math.inf, 0), Twist2D(0, 0, -math.inf)):
+            with pytest.raises(ValueError, match="expected a finite twist"):
+                r.command(twist)
+        time.sleep(0.05)
+        sent = [d.name for d in spy.drain() if d.name == "WHEEL_CMD"]
+        r.stop()
+        r.link.close()
+        spy.close()
+    assert sent == []
+
+
 def test_connect_clears_a_timeout_an_earlier_session_left_latched() -> None:
     """docs/bridge.md, Connect: a TIMEOUT left latched is cleared (an e-stop never is), so the next run arms."""
     with emulated_bus((1,)) as (url, emu):
