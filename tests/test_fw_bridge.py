@@ -1386,6 +1386,28 @@ def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_pat
     assert states == [choice("STATUS", "State", "ARMED")] * 3, "the robots armed first did not time out meanwhile"
 
 
+def test_a_node_that_never_arms_fails_the_connect_naming_it_and_the_others_end_disarmed(tmp_path: Path) -> None:
+    """One robot that does not arm within the connect timeout is an error naming it and its state, and the robots
+    armed meanwhile are stopped and disarmed before the error leaves: none is left armed on its last setpoint."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    arm = choice("CONTROL", "Action", "ARM")
+
+    def deaf_to_arm(devices: list[Device]) -> None:
+        fw = devices[2].firmware
+        real = fw._on_control
+        fw._on_control = lambda frame, d, now: [] if d.signals["Action"] == arm else real(frame, d, now)
+
+    p = tmp_path / "robots.yaml"
+    with emulated_bus((1, 2, 3), prepare=deaf_to_arm) as (url, emu):
+        p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
+        with pytest.raises(RuntimeError, match=r"r3: node 3 did not arm \(state IDLE\)"):
+            create(load_scenario("open-field"), robots=p, connect_timeout=0.5)
+        states = [d.firmware.state for d in emu.devices]
+    assert states == [choice("STATUS", "State", "IDLE")] * 3
+
+
 def test_a_node_left_armed_by_a_host_that_died_is_disarmed_then_armed_with_the_others(tmp_path: Path, monkeypatch):
     """Still armed when checked, it would latch TIMEOUT while the others are, and then refuse the ARM."""
     from csmc.scenario import load_scenario
