@@ -1408,6 +1408,43 @@ def test_a_node_that_never_arms_fails_the_connect_naming_it_and_the_others_end_d
     assert states == [choice("STATUS", "State", "IDLE")] * 3
 
 
+def test_the_backend_closes_at_exit_once_and_takes_the_gui_option_every_backend_gets(tmp_path: Path, monkeypatch):
+    """docs/bridge.md, Exit: an atexit hook stops the robots too, and a second close (that hook, after the runner's)
+    sends nothing and waits for nothing; `csmc run --gui` hands every backend gui=, which has no meaning here."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge import backend as backend_mod
+
+    hooks: list = []
+    monkeypatch.setattr(backend_mod, "atexit", SimpleNamespace(register=hooks.append))  # this module's alone
+    with emulated_bus((1, 2, 3)) as (url, _):
+        p = tmp_path / "robots.yaml"
+        p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
+        backend = backend_mod.create(load_scenario("open-field"), robots=p, gui=True)
+        backend.close()
+        spy = Spy(url)
+        started = time.monotonic()
+        backend.close()
+        took = time.monotonic() - started
+        time.sleep(0.05)
+        sent = [d.name for d in spy.drain() if d.name in ("WHEEL_CMD", "CONTROL", "ESTOP")]
+        spy.close()
+    assert hooks == [backend.close]
+    assert sent == [] and took < 0.05
+
+
+def test_a_late_control_tick_restarts_the_schedule_instead_of_bursting_to_catch_up() -> None:
+    """step() after a stall waits a whole dt again: catching up would send the missed ticks' commands back to back."""
+    from firmware_bridge.backend import BridgeBackend
+
+    b = object.__new__(BridgeBackend)
+    b._deadline = time.monotonic()
+    time.sleep(0.2)  # a stall of ten ticks
+    b.step(0.02)
+    started = time.monotonic()
+    b.step(0.02)
+    assert time.monotonic() - started >= 0.015
+
+
 def test_a_node_left_armed_by_a_host_that_died_is_disarmed_then_armed_with_the_others(tmp_path: Path, monkeypatch):
     """Still armed when checked, it would latch TIMEOUT while the others are, and then refuse the ARM."""
     from csmc.scenario import load_scenario
