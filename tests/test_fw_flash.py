@@ -27,7 +27,16 @@ from firmware_bridge.emulator.an3155 import ACK, NACK, An3155
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.flash import FlashMemory
 from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
-from firmware_bridge.flash import FlashError, FlashResult, request_bootloader
+from firmware_bridge.flash import (
+    FlashError,
+    FlashResult,
+    check_image,
+    check_part,
+    first_mismatch,
+    request_bootloader,
+    verify_failed,
+    wait_version,
+)
 from firmware_bridge.flash.can import An3154Host, flash_can
 from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
 from firmware_bridge.image import (
@@ -41,7 +50,7 @@ from firmware_bridge.image import (
     read_descriptor,
 )
 from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, encode
-from firmware_bridge.transport import Transport, open_transport
+from firmware_bridge.transport import Transport, open_transport, parse_url
 
 IMAGE = build_image((2, 5, 7), size=3000)
 
@@ -503,6 +512,63 @@ def test_a_hex_ends_at_its_end_of_file_record(tmp_path: Path) -> None:
         "\n".join([":020000040800F2", _hex_record(0, 0, b"\x01"), ":00000001FF", _hex_record(0, 1, b"\x02")])
     )
     assert load_image(path) == (FLASH_BASE, b"\x01")
+
+
+def test_an_image_of_exactly_what_the_erase_commands_name_is_flashed_and_one_byte_more_is_not() -> None:
+    """256 pages of the part's page size are allowed, to the byte: before Get ID (2 KiB pages, 512 KiB) and after."""
+    whole = build_image((1, 0, 0), size=MAX_IMAGE)
+    assert check_image(FLASH_BASE, whole).fw_version == (1, 0, 0)
+    with pytest.raises(ImageError, match=rf"image of {MAX_IMAGE + 1} bytes; expected at most {MAX_IMAGE}"):
+        check_image(FLASH_BASE, whole + b"\xff")
+    for product_id, interface, page in ((0x418, "CAN", 2048), (0x410, "USART", 1024)):
+        assert check_part(product_id, 256 * page, interface).page_size == page
+        with pytest.raises(FlashError, match=rf"image of {256 * page + 1} bytes is larger than the {256 * page} bytes"):
+            check_part(product_id, 256 * page + 1, interface)
+
+
+def test_a_read_back_cut_short_is_a_verify_failure_at_the_first_missing_byte() -> None:
+    """A block read back shorter than written fails the verify (exit 1) where its bytes end, never a crash."""
+    assert first_mismatch(b"\x01\x02", b"\x01\x02\x03") == 2
+    assert first_mismatch(b"\x01\x02\x03", b"\x01\x02\x03") is None
+    error = verify_failed(FLASH_BASE, 2, b"\x01\x02", b"\x01\x02\x03")
+    assert str(error).startswith("verify failed at 0x08000002: read nothing, expected 0x03.")
+
+
+class _Answers(Transport):
+    """A bus on which the given frames arrive, one per recv, and then nothing."""
+
+    def __init__(self, frames: list[Frame]) -> None:
+        self.url = parse_url("can:virtual:answers")
+        self.frames = list(frames)
+
+    def send(self, frame: Frame) -> None:
+        pass
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        if self.frames:
+            return self.frames.pop(0)
+        time.sleep(min(timeout or 0.0, 0.01))
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def test_after_go_only_the_targets_fw_version_with_the_images_version_and_hash_counts() -> None:
+    """The flash is done when the node flashed reports the image's version and protocol hash: another node's answer,
+    or one with another hash (an old image of the same version number), is not the new image running, and the error
+    tells them apart by the hash (it said "reports firmware 2.5.7, expected 2.5.7")."""
+    desc = read_descriptor(IMAGE)
+    version = {"ProtoMajor": PROTO_MAJOR, "ProtoMinor": 0, "FwMajor": 2, "FwMinor": 5, "FwPatch": 7}
+    right = encode("FW_VERSION", 1, **version, ProtoHash=PROTOCOL_HASH)
+    assert wait_version(_Answers([right]), 1, desc, timeout=0.3)["FwMinor"] == 5
+    with pytest.raises(FlashError, match="node 1 sent no FW_VERSION within"):
+        wait_version(_Answers([encode("FW_VERSION", 2, **version, ProtoHash=PROTOCOL_HASH)]), 1, desc, timeout=0.3)
+    said = (
+        rf"reports firmware 2.5.7 \(protocol hash 0x{PROTOCOL_HASH ^ 1:06X}\), expected 2.5.7 \(0x{PROTOCOL_HASH:06X}\)"
+    )
+    with pytest.raises(FlashError, match=said):
+        wait_version(_Answers([encode("FW_VERSION", 1, **version, ProtoHash=PROTOCOL_HASH ^ 1)]), 1, desc, timeout=0.3)
 
 
 def test_pty_has_no_modem_lines_so_reset_and_boot0_are_no_ops() -> None:

@@ -204,6 +204,7 @@ def wait_version(transport: Transport, node: int, desc: Descriptor, timeout: flo
             " Power-cycle the robot and run `fwbridge info`; flash again if it stays silent"
         )
     raise FlashError(
-        f"node {node} reports firmware {last['FwMajor']}.{last['FwMinor']}.{last['FwPatch']}, expected"
-        f" {'.'.join(map(str, desc.fw_version))}; the old image is still running. Check the node number and flash again"
+        f"node {node} reports firmware {last['FwMajor']}.{last['FwMinor']}.{last['FwPatch']} (protocol hash"
+        f" 0x{last['ProtoHash']:06X}), expected {'.'.join(map(str, desc.fw_version))} (0x{desc.proto_hash:06X}); the"
+        " old image is still running. Check the node number and flash again"
     )
