@@ -362,6 +362,35 @@ def test_failed_verify_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None
         assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
 
 
+@pytest.mark.parametrize("link", ["can", "uart"])
+def test_the_verify_reads_back_the_images_last_byte_too(monkeypatch: pytest.MonkeyPatch, link: str) -> None:
+    """docs/bridge.md: every block is read back and compared, the last (here a short one, 3000 = 11 x 256 + 184) too."""
+    real = FlashMemory.write
+    last = FLASH_BASE + len(IMAGE) - 1
+
+    def worn(self, address: int, payload: bytes) -> None:
+        if address <= last < address + len(payload):
+            payload = bytearray(payload)
+            payload[last - address] ^= 0x01
+        real(self, address, bytes(payload))
+
+    monkeypatch.setattr(FlashMemory, "write", worn)
+    expected = rf"verify failed at 0x{last:08X}: read 0x{IMAGE[-1] ^ 1:02X}, expected 0x{IMAGE[-1]:02X}"
+    if link == "can":
+        with emulated_bus((1,)) as (url, emu), pytest.raises(FlashError, match=expected):
+            flash_can(url, FLASH_BASE, IMAGE, 1)
+        assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
+        return
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    try:
+        with pytest.raises(FlashError, match=expected):
+            flash_uart(emu.path, FLASH_BASE, IMAGE, 1)
+        assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
+    finally:
+        emu.stop()
+
+
 def test_images_without_descriptor_or_of_another_protocol_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ImageError, match="no valid CSMC descriptor"):
         flash_can("can:virtual:unused", FLASH_BASE, bytes(2048), 1)
