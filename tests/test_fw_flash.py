@@ -117,6 +117,43 @@ def test_an_image_beyond_the_devices_flash_is_refused_before_any_page_is_erased(
         assert dev.flash.erased_pages == erased and bytes(dev.flash.data) == before
 
 
+@pytest.mark.parametrize(("link", "last"), [("can", 1), ("uart", 3)])  # 20 KiB: 0x418's 2 KiB pages, 0x410's 1 KiB
+def test_an_erase_refused_after_later_pages_were_erased_says_the_firmware_is_gone(link: str, last: int) -> None:
+    """Only a refusal of the first erase command leaves the firmware whole; one of a later command (here page 0,
+    write-protected) comes after the image's last pages were erased, and must not say "Nothing was erased"."""
+    from firmware_bridge.emulator.flash import FlashError as Refused
+
+    def protect_page_0(dev: Device) -> None:
+        real = dev.flash.erase_pages
+
+        def erase_pages(pages: list[int]) -> None:
+            if 0 in pages:
+                raise Refused("page 0: write-protected")
+            real(pages)
+
+        dev.flash.erase_pages = erase_pages
+
+    with one_robot(link, protect_page_0) as (flash, dev):
+        with pytest.raises(FlashError, match=rf"refused to erase pages 0-{last} .*after the image's later pages were"):
+            flash(build_image((2, 6, 1), 20 * 1024))
+        assert dev.mode == "bootloader"
+
+
+def test_the_uart_bootloader_port_asks_for_even_parity_first(monkeypatch) -> None:
+    """AN3155: the ROM bootloader speaks 8E1; 8N1 is only the fallback for a port that refuses parity (a pty)."""
+    from firmware_bridge.flash import uart
+
+    asked: list[dict] = []
+
+    def serial_for_url(url: str, **kwargs):
+        asked.append(kwargs)
+        return "port"
+
+    monkeypatch.setattr(uart.serial, "serial_for_url", serial_for_url)
+    assert uart.open_bootloader_port("/dev/ttyUSB0", 115200) == "port"
+    assert asked == [{"baudrate": 115200, "parity": serial.PARITY_EVEN, "timeout": 1.0}]
+
+
 @contextmanager
 def one_robot(
     link: str, prepare: Callable[[Device], None] = lambda dev: None, **device_kw
