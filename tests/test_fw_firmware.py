@@ -6,7 +6,7 @@ import math
 import threading
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.emulator.firmware import Fault, Firmware, State
@@ -396,3 +396,40 @@ def test_an_op_neither_read_nor_write_is_answered_bad_op_and_writes_nothing(op: 
     ((_, read),) = raw_answers(fw, PARAM_REQ_1, bytes([0, watchdog]) + bytes(4))
     assert (ident, len(data), data[0], data[1]) == (PARAM_RESP_1, 6, 3, watchdog)
     assert read[0] == 0 and data[2:] == read[2:] and struct.unpack("<f", read[2:])[0] != 500.0
+
+
+@settings(max_examples=50, deadline=None)
+@given(last=st.integers(0, 255), step=st.integers(0, 255))
+@example(last=0, step=128)
+@example(last=200, step=127)
+@example(last=255, step=1)
+@example(last=9, step=0)
+def test_a_seq_is_accepted_exactly_when_it_is_1_to_127_ahead(last: int, step: int) -> None:
+    """protocol.md, Sequence numbers: after LastSeq, a command is accepted when (Seq - LastSeq) mod 256 is 1..127,
+    anything else (a duplicate, 128 or more ahead, i.e. behind) is STALE_SEQ."""
+    fw = armed()
+    fw.handle(cmd(last), 0.0)  # the first command after ARM is always accepted
+    got = errors(fw.handle(cmd((last + step) % 256), 0.01))
+    assert got == ([] if 1 <= step <= 127 else ["STALE_SEQ"])
+
+
+def test_a_setpoint_exactly_at_max_wheel_speed_is_not_clamped() -> None:
+    """protocol.md, Clamping: only |setpoint| > MAX_WHEEL_SPEED is clamped; one at the limit is applied unchanged."""
+    fw = armed()
+    limit = fw.params["MAX_WHEEL_SPEED"]
+    assert errors(fw.handle(cmd(1, limit, -limit, 0, 0), 0.0)) == []
+    status = next(decode(f) for f in fw.advance(0.02) if decode(f).name == "STATUS")
+    assert not status.signals["Faults"] & Fault.CLAMPED
+
+
+def test_host_seen_is_1_only_within_500_ms_of_a_heartbeat() -> None:
+    """protocol.md, STATUS.HostSeen: 1 while a HEARTBEAT arrived within the last 500 ms, else 0 (none at boot)."""
+
+    def host_seen(fw: Firmware, t: float) -> int:
+        return [decode(f) for f in fw.advance(t) if decode(f).name == "STATUS"][-1].signals["HostSeen"]
+
+    fw = Firmware(1, 0.0)
+    assert host_seen(fw, 0.1) == 0
+    fw.handle(encode("HEARTBEAT", 0, Counter=0, ProtoMajor=1), 0.1)
+    assert host_seen(fw, 0.55) == 1
+    assert host_seen(fw, 0.7) == 0
