@@ -433,3 +433,21 @@ def test_host_seen_is_1_only_within_500_ms_of_a_heartbeat() -> None:
     fw.handle(encode("HEARTBEAT", 0, Counter=0, ProtoMajor=1), 0.1)
     assert host_seen(fw, 0.55) == 1
     assert host_seen(fw, 0.7) == 0
+
+
+def test_fault_latched_names_the_latched_faults_in_its_detail() -> None:
+    """protocol.md, ERROR.Detail: FAULT_LATCHED carries the latched Faults bits (TIMEOUT 1, ESTOP 2), for a
+    WHEEL_CMD and for an ARM alike."""
+    fw = armed()
+    fw.advance(0.3)  # no command: the watchdog latches TIMEOUT
+    assert (error(fw.handle(cmd(1), 0.3))["Detail"], error(fw.handle(control("ARM"), 0.3))["Detail"]) == (1, 1)
+    fw.handle(encode("ESTOP", 1, Reason=0), 0.31)
+    assert error(fw.handle(cmd(2), 0.32))["Detail"] == 3 and error(fw.handle(control("ARM"), 0.32))["Detail"] == 3
+
+
+def test_uptime_counts_milliseconds_past_16_bits() -> None:
+    """protocol.md, STATUS.Uptime: milliseconds since reset in 32 bits, so 70 s of uptime reads 70000-odd."""
+    fw = Firmware(1, 0.0)
+    fw.boot_time = -70.0  # booted 70 s ago
+    status = [decode(f) for f in fw.advance(0.01) if decode(f).name == "STATUS"][-1]
+    assert status.signals["Uptime"] == 70_010
