@@ -661,6 +661,26 @@ def test_an3155_nacks_bad_checksums_and_unknown_commands() -> None:
     assert bl.feed(bytes([0x08, 0, 0, 0, 0x00])) == bytes([NACK])  # address checksum wrong
 
 
+def test_an3155_nacks_a_bad_checksum_or_complement_in_each_commands_payload() -> None:
+    """AN3155: Write Memory's data and Erase's page list end in the XOR of N-1 and the bytes, Read's count comes with
+    its complement, and an address must be in flash; each wrong one is NACKed and the flash left as it was."""
+    flash = FlashMemory(1024)
+    bl = An3155(flash, lambda a: None)
+    base = FLASH_BASE.to_bytes(4, "big") + bytes([0x08])  # 08 00 00 00, XOR 0x08
+    assert bl.feed(b"\x7f") == bytes([ACK])
+    assert bl.feed(bytes([0x31, 0xCE])) == bytes([ACK]) and bl.feed(base) == bytes([ACK])
+    assert bl.feed(bytes([3, 1, 2, 3, 4, 3 ^ 1 ^ 2 ^ 3 ^ 4 ^ 0xFF])) == bytes([NACK])  # Write data checksum
+    assert bl.feed(bytes([0x43, 0xBC])) == bytes([ACK])
+    assert bl.feed(bytes([0, 0, 0x01])) == bytes([NACK])  # Erase of page 0: checksum 0 ^ 0 = 0, not 1
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK]) and bl.feed(base) == bytes([ACK])
+    assert bl.feed(bytes([0x0F, 0x0F])) == bytes([NACK])  # Read count without its complement (0xF0)
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK])
+    assert bl.feed(bytes([0x20, 0, 0, 0, 0x20])) == bytes([NACK])  # 0x20000000: RAM, not flash
+    assert flash.erased_pages == set() and bytes(flash.data) == b"\xff" * len(flash.data)
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK]) and bl.feed(base) == bytes([ACK])
+    assert bl.feed(bytes([0x03, 0xFC])) == bytes([ACK]) + b"\xff" * 4, "the session goes on after each NACK"
+
+
 def test_another_process_flashes_the_emulator_pty_with_stm32loader(tmp_path: Path) -> None:
     """The supported third-party path: stm32loader's Stm32Bootloader over pyserial, reset/boot0 no-ops."""
     proc = subprocess.Popen(
