@@ -383,6 +383,8 @@ def test_a_transport_url_the_interface_refuses_is_bad_input(url: str, capsys: py
         (["emulate", "--can", "virtual:x", "--duration", "0"], "argument --duration: expected a duration"),
         (["emulate", "--can", "virtual:x", "--firmware-version", "1.0"], "argument --firmware-version: expected"),
         (["emulate", "--can", "virtual:x", "--firmware-version", "1.2.300"], "MAJOR.MINOR.PATCH, each 0-255"),
+        (["emulate", "--can", "virtual:x", "--firmware-version", "1.2.256"], "MAJOR.MINOR.PATCH, each 0-255"),
+        (["busload", "--bitrate", "1000001"], "argument --bitrate: expected a classic CAN bit rate 1-1000000"),
     ],
 )
 def test_out_of_range_arguments_are_refused_before_anything_opens(argv, expected, capsys) -> None:
@@ -940,6 +942,25 @@ def test_the_speed_a_refusal_suggests_is_one_the_drive_takes(cap, speed, directi
         most = float(re.search(r"at most (\d+\.\d+) for it", str(refused)).group(1))
         _check_speed(robot, most, "test", twist(most))
         assert most > 0.995 * speed * cap / max(map(abs, robot.geometry.inverse(twist(speed)[0]))) - 1e-3
+
+
+def test_a_speed_that_turns_a_wheel_at_exactly_max_wheel_speed_is_taken() -> None:
+    """protocol.md clamps only a wheel beyond MAX_WHEEL_SPEED, so a drive that reaches it exactly is not refused."""
+    from types import SimpleNamespace
+
+    from firmware_bridge.backend import default_geometry
+    from firmware_bridge.cli import _check_speed
+
+    robot = SimpleNamespace(geometry=default_geometry(), max_wheel_speed=25.0, node=1)
+    _check_speed(robot, 0.2, "wheels", [(25.0, 0.0, 0.0, 0.0)])
+    with pytest.raises(ValueError, match=r"turns a wheel at 25.0 rad/s, beyond node 1's MAX_WHEEL_SPEED 25 rad/s"):
+        _check_speed(robot, 0.2, "wheels", [(0.0, 0.0, 0.0, -25.01)])
+
+
+def test_emulate_refuses_several_nodes_on_a_uart_alone(capsys: pytest.CaptureFixture[str]) -> None:
+    """A UART reaches one robot: `--uart pty` with two --node and no --can is bad input, exit 2, before a pty opens."""
+    assert main(["emulate", "--uart", "pty", "--node", "1", "--node", "2", "--duration", "0.1"]) == 2
+    assert capsys.readouterr().err == "fwbridge emulate: --uart pty emulates one node; give one --node\n"
 
 
 @pytest.mark.parametrize(
