@@ -383,6 +383,22 @@ def test_an3154_emulator_takes_write_data_only_on_id_0x04() -> None:
     assert flash.read(FLASH_BASE, 8) == bytes(range(8))
 
 
+def test_an3154_emulator_nacks_a_malformed_or_out_of_flash_command() -> None:
+    """AN3154: Read and Write take 4 address bytes and N-1, Go 4 address bytes; a frame of another length, or a
+    range outside flash, is NACKed on the command's id and nothing is read, written or started."""
+    flash, went = FlashMemory(1024), []
+    bl = An3154(flash, went.append)
+    nack = {ident: [Frame(ident, bytes([NACK]))] for ident in (0x11, 0x21, 0x31)}
+    assert bl.on_frame(Frame(0x79, b"")) == [Frame(0x79, bytes([ACK]))]
+    base = FLASH_BASE.to_bytes(4, "big")
+    assert bl.on_frame(Frame(0x11, base + bytes([7, 0]))) == nack[0x11]  # 6 bytes
+    assert bl.on_frame(Frame(0x11, (FLASH_BASE + len(flash.data) - 4).to_bytes(4, "big") + bytes([7]))) == nack[0x11]
+    assert bl.on_frame(Frame(0x31, base + bytes([7, 0]))) == nack[0x31]
+    assert bl.on_frame(Frame(0x21, base + b"\x00")) == nack[0x21] and went == []
+    assert bytes(flash.data) == b"\xff" * len(flash.data)
+    assert bl.on_frame(Frame(0x21, base)) == [Frame(0x21, bytes([ACK]))] and went == [FLASH_BASE]
+
+
 def test_failed_verify_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     real = FlashMemory.write
 

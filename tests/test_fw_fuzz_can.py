@@ -81,3 +81,14 @@ def test_slcan_t_lines_give_a_frame_only_when_well_formed(body: str) -> None:
         assert reply == b"z\r" and frames == [Frame(int(line[1:4], 16), bytes.fromhex(line[5:]))]
     else:
         assert reply == b"\a" and frames == [] and dev.bad_lines == 1
+
+
+def test_slcan_sends_nothing_while_the_channel_is_closed() -> None:
+    """Lawicel: a t-line transmits only on an open channel (O); before it, and after C, it is refused with BELL."""
+    dev = SlcanDevice()
+    line = SlcanDevice.encode(Frame(0x021, bytes(8)))
+    assert dev.feed(line) == (b"\a", [])
+    dev.feed(b"O\r")
+    assert dev.feed(line) == (b"z\r", [Frame(0x021, bytes(8))])
+    dev.feed(b"C\r")
+    assert dev.feed(line) == (b"\a", [])
