@@ -275,7 +275,7 @@ def test_a_stale_link_stops_the_robot_and_stays_faulted_until_cleared() -> None:
     assert armed and cleared is None
 
 
-@pytest.mark.parametrize("limit", [100.0, 0.0, math.nan])
+@pytest.mark.parametrize("limit", [100.0, 81.92, 0.0, -1.0, math.nan])
 def test_a_wheel_limit_no_wheel_cmd_can_carry_is_refused(limit) -> None:
     link = HostLink(f"can:virtual:{bus_name('limit')}")
     try:
@@ -283,6 +283,97 @@ def test_a_wheel_limit_no_wheel_cmd_can_carry_is_refused(limit) -> None:
             BridgeRobot("r1", link, 1, GEOM, Pose2D(), limit)
     finally:
         link.close()
+
+
+def test_wheel_setpoints_beyond_the_limit_are_clamped_and_non_finite_ones_refused() -> None:
+    """A controller never sends an out-of-limit or NaN command: command_wheels clamps to max_wheel_speed (20 here),
+    and a NaN (which min/max would pass on as a full-speed wheel) is refused with nothing sent."""
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        spy = Spy(url)
+        r.command_wheels((100.0, -100.0, 3.0, 0.0))
+        for bad in ((math.nan, 0.0, 0.0, 0.0), (0.0, 0.0, -math.inf, 0.0), (1.0, 2.0, 3.0)):
+            with pytest.raises(ValueError, match="expected 4 finite wheel speeds"):
+                r.command_wheels(bad)
+        time.sleep(0.05)
+        sent = [d for d in spy.drain() if d.name == "WHEEL_CMD"]
+        r.stop()
+        r.link.close()
+        spy.close()
+    assert [[d.signals[k] for k in ("WheelFL", "WheelFR", "WheelRL", "WheelRR")] for d in sent] == [[20, -20, 3, 0]]
+
+
+def test_stop_says_it_failed_when_the_zero_setpoints_did_not_go_out() -> None:
+    """stop() reports whether both the zeros and DISARM went out: a DISARM alone leaves the wheels on their last
+    setpoint until the firmware ramps them, so `fwbridge drive` must not say the stop was sent."""
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        send = r.link.send
+        r.link.send = lambda name, node, **signals: name != "WHEEL_CMD" and send(name, node, **signals)
+        stopped = r.stop()
+        r.link.send = send
+        r.stop()
+        r.link.close()
+    assert stopped is False
+
+
+def test_a_node_disarmed_or_e_stopped_behind_the_hosts_back_is_a_named_fault_and_gets_no_setpoint() -> None:
+    """docs/bridge.md, Link health: a firmware fault or a node that is not armed is reported in RobotState.fault, and
+    no setpoint is sent meanwhile (the node would only answer NOT_ARMED or FAULT_LATCHED)."""
+    idle, estop = choice("STATUS", "State", "IDLE"), choice("STATUS", "State", "ESTOP")
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        faults = []
+        for name, signals, state in (("CONTROL", {"Action": choice("CONTROL", "Action", "DISARM")}, idle),
+                                     ("ESTOP", {"Reason": 0}, estop)):  # fmt: skip
+            r.link.send(name, 1, **signals)  # another host program on the bus
+            assert r.link.wait_for(1, lambda v, state=state: v.status["State"] == state, 1.0)
+            spy = Spy(url)
+            r.command(Twist2D(0.1, 0, 0))
+            time.sleep(0.05)
+            faults.append((r.read().fault, [d.name for d in spy.drain() if d.name == "WHEEL_CMD"]))
+            spy.close()
+        r.link.close()
+    assert faults[0][0].endswith("): node 1 not armed (state IDLE)") and faults[0][1] == []
+    assert faults[1][0].endswith("): firmware fault ESTOP") and faults[1][1] == []
+
+
+def test_a_non_finite_twist_is_refused_and_nothing_is_sent() -> None:
+    """A controller never sends a NaN: command() refuses a twist with NaN or inf in it before any WHEEL_CMD."""
+    with emulated_bus((1,)) as (url, _):
+        r = robot(url)
+        r.connect()
+        spy = Spy(url)
+        for twist in (Twist2D(math.nan, 0, 0), Twist2D(0, math.inf, 0), Twist2D(0, 0, -math.inf)):
+            with pytest.raises(ValueError, match="expected a finite twist"):
+                r.command(twist)
+        time.sleep(0.05)
+        sent = [d.name for d in spy.drain() if d.name == "WHEEL_CMD"]
+        r.stop()
+        r.link.close()
+        spy.close()
+    assert sent == []
+
+
+def test_connect_clears_a_timeout_an_earlier_session_left_latched() -> None:
+    """docs/bridge.md, Connect: a TIMEOUT left latched is cleared (an e-stop never is), so the next run arms."""
+    with emulated_bus((1,)) as (url, emu):
+        fw = emu.devices[0].firmware
+        fw.params["WATCHDOG_MS"] = 20
+        link = HostLink(url)
+        first = robot(url, link=link)
+        first.connect()
+        assert link.wait_for(1, lambda v: v.status["Faults"] & 1, 1.0), "no command: the watchdog latched TIMEOUT"
+        fw.params["WATCHDOG_MS"] = 1000
+        second = robot(url, link=link)
+        second.connect()
+        fault = second.read().fault
+        second.stop()
+        link.close()
+    assert fault is None
 
 
 def test_a_wheel_limit_beyond_the_firmwares_is_refused_before_arming() -> None:
@@ -978,6 +1069,14 @@ def test_robots_file_validation_names_entry_and_key(tmp_path: Path) -> None:
         (one(node=16), r"robots\[0\].node: expected an integer 1-15"),
         (one(transport="bogus"), r"robots\[0\].transport: .*expected can:INTERFACE"),
         (one(start=[1, 2]), r"start: expected \[x, y, yaw_deg\]"),
+        (one(start=[1, 2, 3, 4]), r"start: expected \[x, y, yaw_deg\]"),
+        (one(start=[math.nan, 0, 0]), r"robots\[0\].start: expected \[x, y, yaw_deg\]"),
+        (one(start=[0, math.inf, 0]), r"robots\[0\].start: expected \[x, y, yaw_deg\]"),
+        (one(node=0), r"robots\[0\].node: expected an integer 1-15, got 0"),
+        (one(node=True), r"robots\[0\].node: expected an integer 1-15, got True"),
+        (one(name=""), r"robots\[0\].name: expected a robot name, got ''"),
+        ({"emulate": "yes", **one()}, r"emulate: expected true or false, got 'yes'"),
+        ({"robot": one()["robots"]}, r"top level: unknown key\(s\) \['robot'\]; expected robots, emulate"),
         (one(speed=1), r"unknown key\(s\) \['speed'\]"),
         ({"emulate": True, **one(transport="can:socketcan:can0")}, r"robots\[0\].transport: emulate: true needs"),
         (twice, "appears twice"),
@@ -1030,6 +1129,15 @@ def test_robots_file_validation_names_entry_and_key(tmp_path: Path) -> None:
     for data, match in cases:
         with pytest.raises(RobotsFileError, match=match):
             parse_robots(data, "robots.yaml")
+
+
+def test_a_missing_robots_file_is_refused_naming_it_with_an_example(tmp_path: Path) -> None:
+    """A robots path that is no file says so and shows what one looks like, not the bare errno."""
+    from firmware_bridge.robots_file import load_robots
+
+    for path in (tmp_path / "nope.yaml", tmp_path):
+        with pytest.raises(RobotsFileError, match=rf"(?s)^{re.escape(str(path))}: no such robots file.*robots:"):
+            load_robots(path)
 
 
 def test_a_robots_file_with_a_key_given_twice_is_refused_naming_the_file(tmp_path: Path) -> None:
@@ -1276,6 +1384,65 @@ def test_robots_armed_first_are_fed_zero_setpoints_while_a_slow_one_arms(tmp_pat
             backend.close()
     assert took >= hold, "create() waited for the slow node"
     assert states == [choice("STATUS", "State", "ARMED")] * 3, "the robots armed first did not time out meanwhile"
+
+
+def test_a_node_that_never_arms_fails_the_connect_naming_it_and_the_others_end_disarmed(tmp_path: Path) -> None:
+    """One robot that does not arm within the connect timeout is an error naming it and its state, and the robots
+    armed meanwhile are stopped and disarmed before the error leaves: none is left armed on its last setpoint."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge.backend import create
+
+    arm = choice("CONTROL", "Action", "ARM")
+
+    def deaf_to_arm(devices: list[Device]) -> None:
+        fw = devices[2].firmware
+        real = fw._on_control
+        fw._on_control = lambda frame, d, now: [] if d.signals["Action"] == arm else real(frame, d, now)
+
+    p = tmp_path / "robots.yaml"
+    with emulated_bus((1, 2, 3), prepare=deaf_to_arm) as (url, emu):
+        p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
+        with pytest.raises(RuntimeError, match=r"r3: node 3 did not arm \(state IDLE\)"):
+            create(load_scenario("open-field"), robots=p, connect_timeout=0.5)
+        states = [d.firmware.state for d in emu.devices]
+    assert states == [choice("STATUS", "State", "IDLE")] * 3
+
+
+def test_the_backend_closes_at_exit_once_and_takes_the_gui_option_every_backend_gets(tmp_path: Path, monkeypatch):
+    """docs/bridge.md, Exit: an atexit hook stops the robots too, and a second close (that hook, after the runner's)
+    sends nothing and waits for nothing; `csmc run --gui` hands every backend gui=, which has no meaning here."""
+    from csmc.scenario import load_scenario
+    from firmware_bridge import backend as backend_mod
+
+    hooks: list = []
+    monkeypatch.setattr(backend_mod, "atexit", SimpleNamespace(register=hooks.append))  # this module's alone
+    with emulated_bus((1, 2, 3)) as (url, _):
+        p = tmp_path / "robots.yaml"
+        p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
+        backend = backend_mod.create(load_scenario("open-field"), robots=p, gui=True)
+        backend.close()
+        spy = Spy(url)
+        started = time.monotonic()
+        backend.close()
+        took = time.monotonic() - started
+        time.sleep(0.05)
+        sent = [d.name for d in spy.drain() if d.name in ("WHEEL_CMD", "CONTROL", "ESTOP")]
+        spy.close()
+    assert hooks == [backend.close]
+    assert sent == [] and took < 0.05
+
+
+def test_a_late_control_tick_restarts_the_schedule_instead_of_bursting_to_catch_up() -> None:
+    """step() after a stall waits a whole dt again: catching up would send the missed ticks' commands back to back."""
+    from firmware_bridge.backend import BridgeBackend
+
+    b = object.__new__(BridgeBackend)
+    b._deadline = time.monotonic()
+    time.sleep(0.2)  # a stall of ten ticks
+    b.step(0.02)
+    started = time.monotonic()
+    b.step(0.02)
+    assert time.monotonic() - started >= 0.015
 
 
 def test_a_node_left_armed_by_a_host_that_died_is_disarmed_then_armed_with_the_others(tmp_path: Path, monkeypatch):

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -17,6 +18,8 @@ from pathlib import Path
 import pytest
 import serial
 from fw_helpers import emulated_bus, until
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from stm32loader.bootloader import Stm32Bootloader
 
 from firmware_bridge.emulator.an3154 import An3154
@@ -24,12 +27,22 @@ from firmware_bridge.emulator.an3155 import ACK, NACK, An3155
 from firmware_bridge.emulator.device import Device
 from firmware_bridge.emulator.flash import FlashMemory
 from firmware_bridge.emulator.links import CanEmulator, UartPtyEmulator
-from firmware_bridge.flash import FlashError, FlashResult, request_bootloader
+from firmware_bridge.flash import (
+    FlashError,
+    FlashResult,
+    check_image,
+    check_part,
+    first_mismatch,
+    request_bootloader,
+    verify_failed,
+    wait_version,
+)
 from firmware_bridge.flash.can import An3154Host, flash_can
 from firmware_bridge.flash.uart import BootloaderPort, bootloader_port, flash_uart, has_modem_lines
 from firmware_bridge.image import (
     DESCRIPTOR_OFFSET,
     FLASH_BASE,
+    MAX_IMAGE,
     Descriptor,
     ImageError,
     build_image,
@@ -37,7 +50,7 @@ from firmware_bridge.image import (
     read_descriptor,
 )
 from firmware_bridge.protocol import PROTO_MAJOR, PROTOCOL_HASH, Frame, choice, encode
-from firmware_bridge.transport import Transport, open_transport
+from firmware_bridge.transport import Transport, open_transport, parse_url
 
 IMAGE = build_image((2, 5, 7), size=3000)
 
@@ -102,6 +115,43 @@ def test_an_image_beyond_the_devices_flash_is_refused_before_any_page_is_erased(
                            r" this device's flash.*Nothing was erased: reset the robot.*runs the"):  # fmt: skip
             flash_can(url, FLASH_BASE, image, 1) if link == "can" else flash_uart(emu.path, FLASH_BASE, image, 1)
         assert dev.flash.erased_pages == erased and bytes(dev.flash.data) == before
+
+
+@pytest.mark.parametrize(("link", "last"), [("can", 1), ("uart", 3)])  # 20 KiB: 0x418's 2 KiB pages, 0x410's 1 KiB
+def test_an_erase_refused_after_later_pages_were_erased_says_the_firmware_is_gone(link: str, last: int) -> None:
+    """Only a refusal of the first erase command leaves the firmware whole; one of a later command (here page 0,
+    write-protected) comes after the image's last pages were erased, and must not say "Nothing was erased"."""
+    from firmware_bridge.emulator.flash import FlashError as Refused
+
+    def protect_page_0(dev: Device) -> None:
+        real = dev.flash.erase_pages
+
+        def erase_pages(pages: list[int]) -> None:
+            if 0 in pages:
+                raise Refused("page 0: write-protected")
+            real(pages)
+
+        dev.flash.erase_pages = erase_pages
+
+    with one_robot(link, protect_page_0) as (flash, dev):
+        with pytest.raises(FlashError, match=rf"refused to erase pages 0-{last} .*after the image's later pages were"):
+            flash(build_image((2, 6, 1), 20 * 1024))
+        assert dev.mode == "bootloader"
+
+
+def test_the_uart_bootloader_port_asks_for_even_parity_first(monkeypatch) -> None:
+    """AN3155: the ROM bootloader speaks 8E1; 8N1 is only the fallback for a port that refuses parity (a pty)."""
+    from firmware_bridge.flash import uart
+
+    asked: list[dict] = []
+
+    def serial_for_url(url: str, **kwargs):
+        asked.append(kwargs)
+        return "port"
+
+    monkeypatch.setattr(uart.serial, "serial_for_url", serial_for_url)
+    assert uart.open_bootloader_port("/dev/ttyUSB0", 115200) == "port"
+    assert asked == [{"baudrate": 115200, "parity": serial.PARITY_EVEN, "timeout": 1.0}]
 
 
 @contextmanager
@@ -333,6 +383,22 @@ def test_an3154_emulator_takes_write_data_only_on_id_0x04() -> None:
     assert flash.read(FLASH_BASE, 8) == bytes(range(8))
 
 
+def test_an3154_emulator_nacks_a_malformed_or_out_of_flash_command() -> None:
+    """AN3154: Read and Write take 4 address bytes and N-1, Go 4 address bytes; a frame of another length, or a
+    range outside flash, is NACKed on the command's id and nothing is read, written or started."""
+    flash, went = FlashMemory(1024), []
+    bl = An3154(flash, went.append)
+    nack = {ident: [Frame(ident, bytes([NACK]))] for ident in (0x11, 0x21, 0x31)}
+    assert bl.on_frame(Frame(0x79, b"")) == [Frame(0x79, bytes([ACK]))]
+    base = FLASH_BASE.to_bytes(4, "big")
+    assert bl.on_frame(Frame(0x11, base + bytes([7, 0]))) == nack[0x11]  # 6 bytes
+    assert bl.on_frame(Frame(0x11, (FLASH_BASE + len(flash.data) - 4).to_bytes(4, "big") + bytes([7]))) == nack[0x11]
+    assert bl.on_frame(Frame(0x31, base + bytes([7, 0]))) == nack[0x31]
+    assert bl.on_frame(Frame(0x21, base + b"\x00")) == nack[0x21] and went == []
+    assert bytes(flash.data) == b"\xff" * len(flash.data)
+    assert bl.on_frame(Frame(0x21, base)) == [Frame(0x21, bytes([ACK]))] and went == [FLASH_BASE]
+
+
 def test_failed_verify_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     real = FlashMemory.write
 
@@ -347,6 +413,35 @@ def test_failed_verify_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None
         with pytest.raises(FlashError, match=r"verify failed at 0x08000300.*Run the flash again"):
             flash_can(url, FLASH_BASE, IMAGE, 1)
         assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
+
+
+@pytest.mark.parametrize("link", ["can", "uart"])
+def test_the_verify_reads_back_the_images_last_byte_too(monkeypatch: pytest.MonkeyPatch, link: str) -> None:
+    """docs/bridge.md: every block is read back and compared, the last (here a short one, 3000 = 11 x 256 + 184) too."""
+    real = FlashMemory.write
+    last = FLASH_BASE + len(IMAGE) - 1
+
+    def worn(self, address: int, payload: bytes) -> None:
+        if address <= last < address + len(payload):
+            payload = bytearray(payload)
+            payload[last - address] ^= 0x01
+        real(self, address, bytes(payload))
+
+    monkeypatch.setattr(FlashMemory, "write", worn)
+    expected = rf"verify failed at 0x{last:08X}: read 0x{IMAGE[-1] ^ 1:02X}, expected 0x{IMAGE[-1]:02X}"
+    if link == "can":
+        with emulated_bus((1,)) as (url, emu), pytest.raises(FlashError, match=expected):
+            flash_can(url, FLASH_BASE, IMAGE, 1)
+        assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
+        return
+    emu = UartPtyEmulator(Device(1, "uart", time.monotonic()))
+    emu.start()
+    try:
+        with pytest.raises(FlashError, match=expected):
+            flash_uart(emu.path, FLASH_BASE, IMAGE, 1)
+        assert emu.devices[0].mode == "bootloader", "no Go after a failed verify"
+    finally:
+        emu.stop()
 
 
 def test_images_without_descriptor_or_of_another_protocol_are_refused(tmp_path: Path) -> None:
@@ -419,6 +514,145 @@ def test_a_sparse_hex_is_refused_by_its_span_before_the_gap_is_filled(tmp_path: 
         load_image(path)
 
 
+def _hex_record(kind: int, address: int, payload: bytes) -> str:
+    """One Intel HEX record with its checksum (two's complement of the byte sum)."""
+    rec = bytes([len(payload)]) + address.to_bytes(2, "big") + bytes([kind]) + payload
+    return ":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper()
+
+
+@settings(max_examples=50, deadline=None)
+@given(fields=st.lists(st.integers(0, 255), min_size=5, max_size=5), proto_hash=st.integers(0, 0xFFFFFF))
+def test_a_descriptor_laid_out_as_protocol_md_says_reads_back(fields: list[int], proto_hash: int) -> None:
+    """The descriptor table of protocol.md, packed by hand (magic, five bytes, hash LE, CRC-32 LE), is what is read."""
+    body = b"CSMC" + bytes(fields) + proto_hash.to_bytes(3, "little")
+    block = body + zlib.crc32(body).to_bytes(4, "little")
+    image = bytes(DESCRIPTOR_OFFSET) + block
+    expected = Descriptor(fields[0], fields[1], (fields[2], fields[3], fields[4]), proto_hash)
+    assert read_descriptor(image) == expected
+    assert expected.pack() == block
+
+
+@settings(max_examples=50, deadline=None)
+@given(index=st.integers(0, 15), flip=st.integers(1, 255))
+def test_a_descriptor_with_any_byte_changed_is_no_descriptor(index: int, flip: int) -> None:
+    """A corrupt descriptor is refused: the CRC-32 catches any one changed byte of the 16."""
+    image = bytearray(IMAGE)
+    image[DESCRIPTOR_OFFSET + index] ^= flip
+    assert read_descriptor(bytes(image)) is None
+
+
+def test_a_descriptor_without_the_csmc_magic_is_no_descriptor_even_with_its_crc_right() -> None:
+    """The magic is checked on its own: a block whose CRC matches but starts with another word is no descriptor."""
+    body = b"CSMX" + bytes([PROTO_MAJOR, 0, 1, 0, 0]) + PROTOCOL_HASH.to_bytes(3, "little")
+    image = bytes(DESCRIPTOR_OFFSET) + body + zlib.crc32(body).to_bytes(4, "little")
+    assert read_descriptor(image) is None
+
+
+def test_a_hex_record_whose_byte_count_disagrees_with_its_data_is_refused(tmp_path: Path) -> None:
+    """A record's byte count must match its data, even when the checksum is right for the bytes given."""
+    rec = bytes([2, 0, 0, 0, 1, 2, 3])  # says 2 data bytes, carries 3
+    line = ":" + (rec + bytes([(-sum(rec)) & 0xFF])).hex().upper()
+    (tmp_path / "count.hex").write_text(f":020000040800F2\n{line}\n:00000001FF\n")
+    with pytest.raises(ImageError, match=r"count.hex:2: bad record length or checksum"):
+        load_image(tmp_path / "count.hex")
+
+
+def test_a_hex_extended_segment_address_is_the_segment_times_16(tmp_path: Path) -> None:
+    """Intel HEX type 02 gives a segment base of 16 x its value (type 04 gives 65536 x)."""
+    path = tmp_path / "segment.hex"
+    path.write_text("\n".join([_hex_record(2, 0, b"\x12\x34"), _hex_record(0, 0x10, b"\xaa\xbb"), ":00000001FF"]))
+    assert load_image(path) == (0x12340 + 0x10, b"\xaa\xbb")
+
+
+def test_a_hex_spanning_exactly_the_largest_image_loads_with_its_gap_erased(tmp_path: Path) -> None:
+    """MAX_IMAGE bytes are allowed, one more is not; a gap reads as erased flash (0xFF), as a linker leaves it."""
+
+    def write(last: int) -> Path:
+        upper = _hex_record(4, 0, (0x0800 + (last >> 16)).to_bytes(2, "big"))
+        lines = [":020000040800F2", _hex_record(0, 0, b"\x01"), upper, _hex_record(0, last & 0xFFFF, b"\x02")]
+        (path := tmp_path / "span.hex").write_text("\n".join([*lines, ":00000001FF"]))
+        return path
+
+    address, data = load_image(write(MAX_IMAGE - 1))
+    assert (address, len(data), data[0], data[-1]) == (FLASH_BASE, MAX_IMAGE, 1, 2)
+    assert set(data[1:-1]) == {0xFF}
+    with pytest.raises(ImageError, match=rf"\({MAX_IMAGE + 1} bytes\); expected one image of at most {MAX_IMAGE}"):
+        load_image(write(MAX_IMAGE))
+
+
+def test_an_upper_case_suffix_is_the_same_format(tmp_path: Path) -> None:
+    """FW.HEX and FW.BIN, as Windows tools name them, load as .hex and .bin do."""
+    assert load_image(_write_hex(tmp_path / "FW.HEX", IMAGE, ":020000040800F2")) == (FLASH_BASE, IMAGE)
+    (tmp_path / "FW.BIN").write_bytes(IMAGE)
+    assert load_image(tmp_path / "FW.BIN") == (FLASH_BASE, IMAGE)
+
+
+def test_a_hex_ends_at_its_end_of_file_record(tmp_path: Path) -> None:
+    """Intel HEX's EOF record is the last: records after it are not part of the image."""
+    path = tmp_path / "after.hex"
+    path.write_text(
+        "\n".join([":020000040800F2", _hex_record(0, 0, b"\x01"), ":00000001FF", _hex_record(0, 1, b"\x02")])
+    )
+    assert load_image(path) == (FLASH_BASE, b"\x01")
+
+
+def test_an_image_of_exactly_what_the_erase_commands_name_is_flashed_and_one_byte_more_is_not() -> None:
+    """256 pages of the part's page size are allowed, to the byte: before Get ID (2 KiB pages, 512 KiB) and after."""
+    whole = build_image((1, 0, 0), size=MAX_IMAGE)
+    assert check_image(FLASH_BASE, whole).fw_version == (1, 0, 0)
+    with pytest.raises(ImageError, match=rf"image of {MAX_IMAGE + 1} bytes; expected at most {MAX_IMAGE}"):
+        check_image(FLASH_BASE, whole + b"\xff")
+    for product_id, interface, page in ((0x418, "CAN", 2048), (0x410, "USART", 1024)):
+        assert check_part(product_id, 256 * page, interface).page_size == page
+        with pytest.raises(FlashError, match=rf"image of {256 * page + 1} bytes is larger than the {256 * page} bytes"):
+            check_part(product_id, 256 * page + 1, interface)
+
+
+def test_a_read_back_cut_short_is_a_verify_failure_at_the_first_missing_byte() -> None:
+    """A block read back shorter than written fails the verify (exit 1) where its bytes end, never a crash."""
+    assert first_mismatch(b"\x01\x02", b"\x01\x02\x03") == 2
+    assert first_mismatch(b"\x01\x02\x03", b"\x01\x02\x03") is None
+    error = verify_failed(FLASH_BASE, 2, b"\x01\x02", b"\x01\x02\x03")
+    assert str(error).startswith("verify failed at 0x08000002: read nothing, expected 0x03.")
+
+
+class _Answers(Transport):
+    """A bus on which the given frames arrive, one per recv, and then nothing."""
+
+    def __init__(self, frames: list[Frame]) -> None:
+        self.url = parse_url("can:virtual:answers")
+        self.frames = list(frames)
+
+    def send(self, frame: Frame) -> None:
+        pass
+
+    def recv(self, timeout: float | None) -> Frame | None:
+        if self.frames:
+            return self.frames.pop(0)
+        time.sleep(min(timeout or 0.0, 0.01))
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def test_after_go_only_the_targets_fw_version_with_the_images_version_and_hash_counts() -> None:
+    """The flash is done when the node flashed reports the image's version and protocol hash: another node's answer,
+    or one with another hash (an old image of the same version number), is not the new image running, and the error
+    tells them apart by the hash (it said "reports firmware 2.5.7, expected 2.5.7")."""
+    desc = read_descriptor(IMAGE)
+    version = {"ProtoMajor": PROTO_MAJOR, "ProtoMinor": 0, "FwMajor": 2, "FwMinor": 5, "FwPatch": 7}
+    right = encode("FW_VERSION", 1, **version, ProtoHash=PROTOCOL_HASH)
+    assert wait_version(_Answers([right]), 1, desc, timeout=0.3)["FwMinor"] == 5
+    with pytest.raises(FlashError, match="node 1 sent no FW_VERSION within"):
+        wait_version(_Answers([encode("FW_VERSION", 2, **version, ProtoHash=PROTOCOL_HASH)]), 1, desc, timeout=0.3)
+    said = (
+        rf"reports firmware 2.5.7 \(protocol hash 0x{PROTOCOL_HASH ^ 1:06X}\), expected 2.5.7 \(0x{PROTOCOL_HASH:06X}\)"
+    )
+    with pytest.raises(FlashError, match=said):
+        wait_version(_Answers([encode("FW_VERSION", 1, **version, ProtoHash=PROTOCOL_HASH ^ 1)]), 1, desc, timeout=0.3)
+
+
 def test_pty_has_no_modem_lines_so_reset_and_boot0_are_no_ops() -> None:
     master, slave = os.openpty()
     try:
@@ -441,6 +675,26 @@ def test_an3155_nacks_bad_checksums_and_unknown_commands() -> None:
     assert bl.feed(bytes([0x99, 0x66])) == bytes([NACK])  # unknown command
     assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK])
     assert bl.feed(bytes([0x08, 0, 0, 0, 0x00])) == bytes([NACK])  # address checksum wrong
+
+
+def test_an3155_nacks_a_bad_checksum_or_complement_in_each_commands_payload() -> None:
+    """AN3155: Write Memory's data and Erase's page list end in the XOR of N-1 and the bytes, Read's count comes with
+    its complement, and an address must be in flash; each wrong one is NACKed and the flash left as it was."""
+    flash = FlashMemory(1024)
+    bl = An3155(flash, lambda a: None)
+    base = FLASH_BASE.to_bytes(4, "big") + bytes([0x08])  # 08 00 00 00, XOR 0x08
+    assert bl.feed(b"\x7f") == bytes([ACK])
+    assert bl.feed(bytes([0x31, 0xCE])) == bytes([ACK]) and bl.feed(base) == bytes([ACK])
+    assert bl.feed(bytes([3, 1, 2, 3, 4, 3 ^ 1 ^ 2 ^ 3 ^ 4 ^ 0xFF])) == bytes([NACK])  # Write data checksum
+    assert bl.feed(bytes([0x43, 0xBC])) == bytes([ACK])
+    assert bl.feed(bytes([0, 0, 0x01])) == bytes([NACK])  # Erase of page 0: checksum 0 ^ 0 = 0, not 1
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK]) and bl.feed(base) == bytes([ACK])
+    assert bl.feed(bytes([0x0F, 0x0F])) == bytes([NACK])  # Read count without its complement (0xF0)
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK])
+    assert bl.feed(bytes([0x20, 0, 0, 0, 0x20])) == bytes([NACK])  # 0x20000000: RAM, not flash
+    assert flash.erased_pages == set() and bytes(flash.data) == b"\xff" * len(flash.data)
+    assert bl.feed(bytes([0x11, 0xEE])) == bytes([ACK]) and bl.feed(base) == bytes([ACK])
+    assert bl.feed(bytes([0x03, 0xFC])) == bytes([ACK]) + b"\xff" * 4, "the session goes on after each NACK"
 
 
 def test_another_process_flashes_the_emulator_pty_with_stm32loader(tmp_path: Path) -> None:
