@@ -37,6 +37,21 @@ def test_an_option_without_a_value_is_refused_not_dropped() -> None:
             parse_url(url)
 
 
+def test_an_option_given_twice_or_without_a_name_is_refused_not_resolved_silently() -> None:
+    """`?bitrate=500000&bitrate=250000` kept the last without a word, `?=5` passed a nameless keyword to the
+    interface (python-can's virtual bus took it), and a blank value (`%20`, `+`) is no value either."""
+    for url, said in (
+        ("can:slcan:/dev/ttyACM0?bitrate=500000&bitrate=250000", r"option 'bitrate' given twice; expected each once"),
+        ("uart:/dev/ttyUSB0?baudrate=9600&parity=E&baudrate=9600", r"option 'baudrate' given twice"),
+        ("can:virtual:x?=5", r"an option without a name \('=5'\); expected NAME=VALUE after '\?'"),
+        ("can:slcan:/dev/ttyACM0?bitrate=%20", r"option 'bitrate' has no value"),
+        ("can:slcan:/dev/ttyACM0?sleep_after_open=0&bitrate=+", r"option 'bitrate' has no value"),
+    ):
+        with pytest.raises(ValueError, match=said):
+            parse_url(url)
+    assert parse_url("can:slcan:/dev/ttyACM0?bitrate=%35%30%30000").options == {"bitrate": 500000}
+
+
 def test_an_unknown_interface_is_bad_input_and_a_missing_port_a_failed_link() -> None:
     with pytest.raises(TransportUrlError, match="cannot open CAN interface 'nosuchbus'"):
         open_transport("can:nosuchbus:0")

@@ -46,11 +46,15 @@ def _value(v: str) -> int | float | str:
 def parse_url(url: str) -> TransportUrl:
     """Split a transport URL; options after '?' become typed keyword arguments of the interface."""
     base, _, query = url.partition("?")
-    pairs = parse_qsl(query, keep_blank_values=True)
-    blank = [k for k, v in pairs if not v]
-    if blank:  # dropped, `?bitrate=` opened the bus at the default rate and said nothing
-        raise ValueError(f"transport {url!r}: option {blank[0]!r} has no value; expected NAME=VALUE after '?'")
-    options = {k: _value(v) for k, v in pairs}
+    options: dict[str, int | float | str] = {}
+    for k, v in parse_qsl(query, keep_blank_values=True):
+        if not k:  # python-can's virtual bus took a nameless keyword without a word
+            raise ValueError(f"transport {url!r}: an option without a name ('={v}'); expected NAME=VALUE after '?'")
+        if not v.strip():  # dropped, `?bitrate=` opened the bus at the default rate and said nothing
+            raise ValueError(f"transport {url!r}: option {k!r} has no value; expected NAME=VALUE after '?'")
+        if k in options:  # the last one won, and the first was lost without a word
+            raise ValueError(f"transport {url!r}: option {k!r} given twice; expected each once")
+        options[k] = _value(v)
     scheme, _, rest = base.partition(":")
     if scheme == "can":
         interface, sep, channel = rest.partition(":")
