@@ -1421,15 +1421,15 @@ def test_the_backend_closes_at_exit_once_and_takes_the_gui_option_every_backend_
         p.write_text("robots:\n" + "".join(f"  - {{name: r{n}, transport: '{url}', node: {n}}}\n" for n in (1, 2, 3)))
         backend = backend_mod.create(load_scenario("open-field"), robots=p, gui=True)
         backend.close()
-        spy = Spy(url)
-        started = time.monotonic()
+        spy, calls = Spy(url), []
+        for r in backend.robots:  # what a second stop would do: each robot's stop and its wait for the DISARM
+            r.stop = lambda: calls.append("stop")
+            r.link.wait_for = lambda *a, **kw: calls.append("wait_for")
         backend.close()
-        took = time.monotonic() - started
-        time.sleep(0.05)
         sent = [d.name for d in spy.drain() if d.name in ("WHEEL_CMD", "CONTROL", "ESTOP")]
         spy.close()
     assert hooks == [backend.close]
-    assert sent == [] and took < 0.05
+    assert sent == [] and calls == []
 
 
 def test_a_late_control_tick_restarts_the_schedule_instead_of_bursting_to_catch_up() -> None:
@@ -1439,10 +1439,10 @@ def test_a_late_control_tick_restarts_the_schedule_instead_of_bursting_to_catch_
     b = object.__new__(BridgeBackend)
     b._deadline = time.monotonic()
     time.sleep(0.2)  # a stall of ten ticks
+    late = time.monotonic()  # the late tick restarts the schedule no earlier than this
     b.step(0.02)
-    started = time.monotonic()
     b.step(0.02)
-    assert time.monotonic() - started >= 0.015
+    assert time.monotonic() - late >= 0.019  # a lower bound only (1 ms for clock rounding): load only lengthens it
 
 
 def test_a_node_left_armed_by_a_host_that_died_is_disarmed_then_armed_with_the_others(tmp_path: Path, monkeypatch):
