@@ -92,8 +92,10 @@ class PyBulletRobot:
         if min(self.wheel_torque) <= 0:
             raise ValueError(f"{source}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
         # URDF <limit velocity>, rad/s: the motor's no-load speed; 0 is none, so the hubs that have one bound all
-        no_load = [v for v in (info[j][11] for j in self.hubs) if v > 0]
-        self.wheel_cap = min(no_load, default=math.inf)  # no hub target goes beyond it, noise included
+        speeds = [info[j][11] for j in self.hubs]
+        if not all(v >= 0 for v in speeds):  # pybullet keeps a negative one, which "0 is none" would read as none
+            raise ValueError(f"{source}: expected a <limit velocity> >= 0 on the hub joints (0: none), got {speeds}")
+        self.wheel_cap = min((v for v in speeds if v > 0), default=math.inf)  # no hub target beyond it, noise included
         # pybullet reads and places the base by its inertial frame (a non-diagonal <inertia> turns it to the
         # principal axes): only where that frame is base_link's own are poses, twists and yaw base_link's
         local, turn = p.getDynamicsInfo(self.body, -1, physicsClientId=cid)[3:5]

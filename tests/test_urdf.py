@@ -558,6 +558,23 @@ def test_a_hub_motor_without_torque_is_refused_and_one_without_a_speed_limit_is_
         b.close()
 
 
+@pytest.mark.parametrize("velocity", ["-5", "nan"])
+def test_a_hub_speed_limit_below_0_is_refused_not_taken_for_none(tmp_path, velocity):
+    """pybullet passes a negative <limit velocity> on as it is: no motor has one, and read as "no limit" (0) it
+    would leave every hub unclipped without a word; NaN is no speed either."""
+    from sim.backend import PyBulletBackend
+    from tests.test_sim_backend import scenario
+
+    bad = _edited(
+        tmp_path, "negative", ('<limit effort="0.4" velocity="34.5"/>', f'<limit effort="0.4" velocity="{velocity}"/>')
+    )
+    with pytest.raises(
+        ValueError,
+        match=rf"^{re.escape(str(bad))}: expected a <limit velocity> >= 0 on the hub joints \(0: none\), got \[",
+    ):
+        PyBulletBackend(scenario(), urdf=bad)
+
+
 LIDAR_JOINT = (
     '<joint name="lidar_joint" type="fixed">\n    <parent link="base_link"/>\n    <child link="lidar_link"/>\n'
     '    <origin xyz="0 0 0.16" rpy="0 0 0"/>\n  </joint>'
