@@ -364,22 +364,21 @@ def test_base_wraps_the_heading_error_and_reports_the_limited_command_as_u():
     assert all(c.last_command == u.as_tuple() for c, u in zip(ctrls, cmds, strict=True))  # the u_j neighbours see
 
 
+def _first_command(name, topo, world, edit):
+    """Follower 0's first command from fresh controllers, after `edit(inbox, msgs)` changed what reached it."""
+    leader, formation, states = world
+    ctrls = make_controllers(name, topo, WIDE, DT)
+    msgs = [c.observe(s, leader, d) for c, s, d in zip(ctrls, states, formation.desired(leader, 0.0), strict=True)]
+    inbox = Comm(topo).exchange(msgs)[0]
+    edit(inbox, msgs)
+    return ctrls[0].command(inbox)
+
+
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
 def test_an_invalid_neighbour_message_counts_as_no_message(name):
-    topo = build_topology("complete", 3)
-    leader, formation, states = _world(3)
-    results = []
-    for drop in (False, True):
-        ctrls = make_controllers(name, topo, WIDE, DT)
-        desired = formation.desired(leader, 0.0)
-        msgs = [c.observe(s, leader, d) for c, s, d in zip(ctrls, states, desired, strict=True)]
-        inbox = Comm(topo).exchange(msgs)[0]
-        if drop:
-            del inbox[1]
-        else:
-            inbox[1] = replace(inbox[1], valid=False)
-        results.append(ctrls[0].command(inbox))
-    assert results[0] == results[1]
+    topo, world = build_topology("complete", 3), _world(3)
+    invalid = _first_command(name, topo, world, lambda inbox, _: inbox.update({1: replace(inbox[1], valid=False)}))
+    assert invalid == _first_command(name, topo, world, lambda inbox, _: inbox.pop(1))
 
 
 def test_zero_dead_zone_and_zero_heading_gain_are_accepted():
@@ -617,23 +616,14 @@ def test_a_non_finite_component_of_any_control_law_is_a_fault_and_a_zero_twist(u
     assert "non-finite command" in ctrl.fault and ctrl.fault_count == 1
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", ["csmc", "flocking"])  # smc hears no one (N_i empty): nothing to ignore
 def test_a_message_from_a_follower_that_is_not_a_neighbour_is_ignored(name):
     """Decentralised: follower 0 of a chain hears only follower 1, whatever else reaches its inbox."""
-    topo = build_topology("chain", 3)
+    topo, world, heard = build_topology("chain", 3), _world(4), []
     assert topo.neighbours(0) == [1]
-    leader, formation, states = _world(4)
-    results = []
-    for extra in (False, True):
-        ctrls = make_controllers(name, topo, WIDE, DT)
-        desired = formation.desired(leader, 0.0)
-        msgs = [c.observe(s, leader, d) for c, s, d in zip(ctrls, states, desired, strict=True)]
-        inbox = Comm(topo).exchange(msgs)[0]
-        assert set(inbox) == {1}
-        if extra:
-            inbox[2] = msgs[2]
-        results.append(ctrls[0].command(inbox))
-    assert results[0] == results[1]
+    plain = _first_command(name, topo, world, lambda inbox, _: heard.append(set(inbox)))
+    assert plain != _first_command(name, topo, world, lambda inbox, _: inbox.clear()), "follower 1 is heard"
+    assert heard == [{1}] and plain == _first_command(name, topo, world, lambda inbox, msgs: inbox.update({2: msgs[2]}))
 
 
 @pytest.mark.parametrize(

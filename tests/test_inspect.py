@@ -301,16 +301,19 @@ def test_saved_frames_load_back_as_they_were_recorded(tmp_path):
 
 
 def _rank_added(a):
+    """poses with a trailing axis: (T, n, 3, 1), which unpacking by row would misread."""
     return {"poses": a["poses"][..., None]}
 
 
 def _index_from_one(a):
+    """cloud_index starting at 1: the first frame's cloud would lose its first point."""
     index = a["cloud_index"].copy()
     index[0] = 1
     return {"cloud_index": index}
 
 
 def _index_falling(a):
+    """cloud_index at the cloud's end after one frame, then falling: the next frames' slices would run backwards."""
     index = a["cloud_index"].copy()
     index[1] = index[-1]
     return {"cloud_index": index}

@@ -417,6 +417,7 @@ def test_wheel_speed_limit_scales_the_whole_command():
 
 
 def test_stop_zeroes_the_hub_targets_and_the_robot_comes_to_rest():
+    """stop() is the runner's safe end: a robot left on its last targets would drive on after the run."""
     b = PyBulletBackend(scenario(), starts=[Pose2D(0, 0, 0)])
     try:
         r = b.robots[0]

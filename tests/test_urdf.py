@@ -164,6 +164,7 @@ def test_every_inertia_is_its_solids_own(robot):
 
 
 def test_a_total_mass_the_wheels_and_lidar_use_up_is_refused():
+    """A base of zero or negative mass is no body pybullet can move: the generator must say so, not write it."""
     with pytest.raises(ValueError, match=r"total_mass 0.5 kg leaves no mass for the base"):
         _generator().generate(_generator().Dimensions(total_mass=0.5))
 
