@@ -89,8 +89,10 @@ class PyBulletRobot:
         self.lidar_link = links[LIDAR_LINK]
         self.rollers = [i[0] for i in info if i[2] == p.JOINT_REVOLUTE and i[0] not in self.hubs]
         self.wheel_torque = [info[j][10] for j in self.hubs]  # URDF <limit effort>, N m
-        if min(self.wheel_torque) <= 0:
-            raise ValueError(f"{source}: expected a positive <limit effort> on the hub joints, got {self.wheel_torque}")
+        if not all(0 < t < math.inf for t in self.wheel_torque):  # a NaN passed a min() <= 0 test
+            raise ValueError(
+                f"{source}: expected a positive, finite <limit effort> on the hub joints, got {self.wheel_torque}"
+            )
         # URDF <limit velocity>, rad/s: the motor's no-load speed; 0 is none, so the hubs that have one bound all
         speeds = [info[j][11] for j in self.hubs]
         if not all(v >= 0 for v in speeds):  # pybullet keeps a negative one, which "0 is none" would read as none

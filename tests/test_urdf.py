@@ -542,9 +542,10 @@ def test_a_hub_motor_without_torque_is_refused_and_one_without_a_speed_limit_is_
     from tests.test_sim_backend import scenario
 
     limit = '<limit effort="0.4" velocity="34.5"/>'
-    weak = _edited(tmp_path, "weak", (limit, '<limit effort="0" velocity="34.5"/>'))
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(weak))}: expected a positive <limit effort>"):
-        PyBulletBackend(scenario(), urdf=weak)
+    for effort in ("0", "nan", "inf"):
+        weak = _edited(tmp_path, f"weak-{effort}", (limit, f'<limit effort="{effort}" velocity="34.5"/>'))
+        with pytest.raises(ValueError, match=rf"^{re.escape(str(weak))}: expected a positive, finite <limit effort>"):
+            PyBulletBackend(scenario(), urdf=weak)
     free = _edited(tmp_path, "free", *[(limit, '<limit effort="0.4" velocity="0"/>')] * 4)
     b = PyBulletBackend(scenario(), urdf=free)
     try:
