@@ -374,11 +374,14 @@ def _first_command(name, topo, world, edit):
     return ctrls[0].command(inbox)
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", ["csmc", "flocking"])  # smc hears no one (N_i empty): nothing to count
 def test_an_invalid_neighbour_message_counts_as_no_message(name):
+    """A message marked invalid (its sender's inputs were not finite) must not steer follower 0 at all."""
     topo, world = build_topology("complete", 3), _world(3)
     invalid = _first_command(name, topo, world, lambda inbox, _: inbox.update({1: replace(inbox[1], valid=False)}))
-    assert invalid == _first_command(name, topo, world, lambda inbox, _: inbox.pop(1))
+    absent = _first_command(name, topo, world, lambda inbox, _: inbox.pop(1))
+    assert absent != _first_command(name, topo, world, lambda inbox, _: None), "follower 1's message is heard"
+    assert invalid == absent
 
 
 def test_zero_dead_zone_and_zero_heading_gain_are_accepted():
