@@ -448,3 +448,36 @@ def test_a_named_shapes_radius_or_count_given_as_null_takes_the_default():
     given = parse_scenario({**BASE, "formation": {"shape": "triangle", "radius": None, "count": None}})
     assert given.formation == parse_scenario(BASE).formation
     assert (given.formation.radius, given.formation.count) == (0.6, 3)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.integers(0, 999),
+    st.sampled_from(["", ".", ".5"]),
+    st.sampled_from(["e", "E"]),
+    st.sampled_from(["", "-", "+"]),
+    st.integers(0, 30),
+    st.booleans(),
+)
+def test_yaml_reads_an_exponent_without_a_sign_or_a_dot_as_a_float(whole, dot, e, sign, power, lead):
+    """The YAML 1.2 forms the docs name (5e-2, 1.5e3, 1E6, .5e3) are floats, not strings pydantic happens to parse."""
+    import tempfile
+    from pathlib import Path
+
+    from csmc.yamlfile import load_yaml
+
+    text = f"{'' if lead and dot == '.5' else whole}{dot}{e}{sign}{power}"
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "f.yaml"
+        path.write_text(f"v: {text}\n")
+        v = load_yaml(path, "test")["v"]
+    assert isinstance(v, float) and v == float(text), (text, v)
+
+
+def test_keys_of_different_types_with_the_same_text_are_two_keys(tmp_path):
+    """An int key 1 and a string key '1' are different keys in YAML, not one given twice."""
+    from csmc.yamlfile import load_yaml
+
+    path = tmp_path / "k.yaml"
+    path.write_text("1: a\n'1': b\n")
+    assert load_yaml(path, "test") == {1: "a", "1": "b"}
