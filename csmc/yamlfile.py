@@ -8,9 +8,12 @@ from typing import Any
 
 import yaml
 
+MERGE = "tag:yaml.org,2002:merge"
+
 
 class _UniqueKeys(yaml.SafeLoader):
-    """SafeLoader that refuses a mapping with the same key twice; keys brought in by a merge (`<<`) may repeat.
+    """SafeLoader that refuses a mapping with the same key twice; keys brought in by a merge (`<<`) may repeat,
+    but `<<` itself is a key too: given twice, PyYAML would let the second's keys win silently.
 
     The check runs in flatten_mapping, which sees each mapping's own keys first: PyYAML flattens an
     anchored mapping in place when an alias merges it, so its keys read later include the merged ones.
@@ -25,14 +28,16 @@ class _UniqueKeys(yaml.SafeLoader):
             self._checked.add(id(node))
             seen: dict[tuple[str, str], int] = {}
             for key_node, _ in node.value:
-                if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
+                if not isinstance(key_node, yaml.ScalarNode):
                     continue
                 key = (key_node.tag, key_node.value)
                 if key in seen:
+                    merge = "; merge several mappings as <<: [*a, *b]" if key_node.tag == MERGE else ""
                     raise yaml.constructor.ConstructorError(
                         "while reading a mapping",
                         node.start_mark,
-                        f"found key {key_node.value!r} again (first on line {seen[key] + 1}); expected each key once",
+                        f"found key {key_node.value!r} again (first on line {seen[key] + 1}); expected each key once"
+                        f"{merge}",
                         key_node.start_mark,
                     )
                 seen[key] = key_node.start_mark.line

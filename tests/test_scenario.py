@@ -481,3 +481,16 @@ def test_keys_of_different_types_with_the_same_text_are_two_keys(tmp_path):
     path = tmp_path / "k.yaml"
     path.write_text("1: a\n'1': b\n")
     assert load_yaml(path, "test") == {1: "a", "1": "b"}
+
+
+def test_a_merge_key_given_twice_in_one_mapping_is_refused(tmp_path):
+    """Two `<<` in one mapping is a key given twice: PyYAML would let the second's keys win silently."""
+    path = tmp_path / "merge2.yaml"
+    path.write_text("a: &a {goal: [1, 0]}\nb: &b {goal: [2, 0]}\nname: m\nleader: {<<: *a, <<: *b}\n")
+    with pytest.raises(ScenarioError, match=r"(?s)merge2.yaml: .*found key '<<' again \(first on line 4\)") as twice:
+        load_scenario(path)
+    assert "merge several mappings as <<: [*a, *b]" in str(twice.value)
+    path.write_text("a: &a {goal: [1, 0]}\nb: &b {goal: [2, 0]}\nname: m\nleader: {<<: [*a, *b]}\n")
+    with pytest.raises(ScenarioError, match=r"\ba\b") as refused:  # read fine; a and b are not scenario keys
+        load_scenario(path)
+    assert "again" not in str(refused.value)
