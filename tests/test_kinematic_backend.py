@@ -212,3 +212,50 @@ def test_scans_carry_the_scenarios_range_noise():
     inside = np.isfinite(clean) & (clean > 0.5) & (clean < 7.5)  # away from the clip at the range limits
     assert inside.sum() > 300
     assert np.std(noisy[inside] - clean[inside]) == pytest.approx(0.05, rel=0.15)
+
+
+def test_a_backend_registered_at_run_time_is_listed_in_order_and_its_keyword_options_are_checked(monkeypatch):
+    """`csmc backends` and the unknown-backend error list run-time registrations too, sorted; a factory's
+    keyword-only options are options even without a default, and scenario and seed are never named as options."""
+    from csmc import robot
+    from csmc.robot import BackendOptionError, register_backend
+
+    monkeypatch.setattr(robot, "_registered", {})
+    got = {}
+
+    def factory(scenario, *, seed, port, gui=False):
+        got.update(seed=seed, port=port, gui=gui)
+        return create_backend("kinematic", scenario, seed=seed)
+
+    register_backend("aaa-test", factory)
+    register_backend("zzz-test", factory)
+    names = available_backends()
+    assert {"aaa-test", "zzz-test", "kinematic"} <= set(names) and names == sorted(set(names))
+    create_backend("zzz-test", make_scenario(), seed=4, port="p")
+    assert got == {"seed": 4, "port": "p", "gui": False}
+    with pytest.raises(BackendOptionError) as refused:
+        create_backend("zzz-test", make_scenario(), seed=0, port="p", robots="r.yaml")
+    assert refused.value.unknown == ["robots"]
+    expected = str(refused.value).split("expected only: ")[1].split(" (")[0]
+    assert sorted(expected.split(", ")) == ["gui", "port"], str(refused.value)
+
+
+def test_a_factory_whose_signature_cannot_be_read_gets_its_options_unchecked(monkeypatch):
+    """The option check reads the factory's signature; without one it must pass the options on, not fail."""
+    from csmc import robot
+    from csmc.robot import register_backend
+
+    class Opaque:
+        @property
+        def __signature__(self):
+            raise ValueError("no signature")
+
+        def __call__(self, scenario, **options):
+            self.options = options
+            return create_backend("kinematic", scenario, seed=options.pop("seed"))
+
+    monkeypatch.setattr(robot, "_registered", {})
+    factory = Opaque()
+    register_backend("opaque-test", factory)
+    create_backend("opaque-test", make_scenario(), seed=1, anything=2)
+    assert factory.options == {"anything": 2}
