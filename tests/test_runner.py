@@ -541,3 +541,19 @@ def test_trajectory_times_keep_every_tick_apart_at_a_fast_control_rate(tmp_path)
     result = run(scenario, "kinematic", tmp_path)
     assert len(result.log.t) == 5
     np.testing.assert_allclose(read_trajectory(tmp_path / "trajectory.csv")["t"], result.log.t, atol=1e-6)
+
+
+def test_a_run_file_is_replaced_whole_or_not_at_all_and_no_part_file_stays(tmp_path):
+    """csmc.atomic: a write that fails leaves the earlier file as it was, and neither outcome leaves a part file."""
+    from csmc.atomic import replaced
+
+    path = tmp_path / "metrics.json"
+    path.write_text("earlier")
+    with pytest.raises(OSError, match="disk full"), replaced(path) as part:
+        part.write_text("torn")
+        raise OSError("disk full")
+    assert path.read_text() == "earlier" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
+    with replaced(path) as part:
+        part.write_text("whole")
+        assert path.read_text() == "earlier", "the file is replaced only once the write is done"
+    assert path.read_text() == "whole" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
