@@ -1,13 +1,17 @@
 """The `csmc` command: run files as DESIGN.md specifies, metrics of a trajectory, scenarios, bad input."""
 
+import argparse
 import csv
 import json
 import subprocess
 import sys
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from csmc.cli import main
+from csmc.argtypes import bounded
+from csmc.cli import _parser, main
 from sim.window import WindowClosed
 
 REQUIRED_METRICS = {
@@ -156,6 +160,11 @@ def test_scenarios_lists_builtins(capsys):
         (["run", "open-field", "--duration", "inf"], "expected a positive number, got 'inf'"),
         (["run", "open-field", "--duration", "0"], "expected a positive number, got '0'"),
         (["run", "open-field", "--seed", "1.5"], "expected a whole number from 0 to 2**63 - 1, got '1.5'"),
+        (
+            ["run", "open-field", "--seed", str(2**63)],
+            "expected a whole number from 0 to 2**63 - 1, got '9223372036854775808'",
+        ),
+        (["inspect-scan", "r", "--show", "--time", "-0.5"], "expected a time >= 0 in s, got '-0.5'"),
         (["run", "open-field", "--controller", "pid"], "invalid choice: 'pid'"),
     ],
 )
@@ -509,6 +518,7 @@ def test_out_refuses_an_empty_name_which_would_be_the_current_directory(tmp_path
             ["run", "open-field", "--sed", "3", "--quiett"],
             "unrecognized arguments: --sed 3 --quiett; did you mean --seed (for --sed), --quiet (for --quiett)?",
         ),
+        (["run", "open-field", "--durration=5"], "unrecognized arguments: --durration=5; did you mean --duration?"),
         (["run", "open-field", "--xyzzy"], "unrecognized arguments: --xyzzy\n"),
         (
             ["metrics", "t.csv", "--robot-radios=0.2"],
@@ -528,3 +538,50 @@ def test_an_error_before_the_first_tick_is_the_only_output_without_quiet(tmp_pat
     assert main(["run", "open-field", "--backend", "warp", "--out", str(tmp_path / "w")]) == 2
     out, err = capsys.readouterr()
     assert out == "" and err.startswith("csmc run: error: unknown backend 'warp'")
+
+
+def test_the_bounds_the_usage_names_are_taken():
+    """--seed 0 and 2**63 - 1 and --time 0 are inside "from 0 to 2**63 - 1" and ">= 0", so parse as given."""
+    for seed in (0, 2**63 - 1):
+        assert _parser().parse_args(["run", "open-field", "--seed", str(seed)]).seed == seed
+    assert _parser().parse_args(["inspect-scan", "r", "--show", "--time", "0"]).time == 0.0
+
+
+@given(st.integers(-50, 50), st.integers(0, 50), st.integers(-120, 120), st.booleans())
+def test_a_bounded_int_takes_exactly_the_values_in_its_range(low, width, value, above):
+    """argtypes.bounded, shared with fwbridge: [low, high], or (low, high] when `above`; the rest named as expected."""
+    parse = bounded(int, low, low + width, "a test range", above=above)
+    inside = (low < value if above else low <= value) and value <= low + width
+    try:
+        assert parse(str(value)) == value and inside
+    except argparse.ArgumentTypeError as refused:
+        assert not inside and str(refused) == f"expected a test range, got '{value}'"
+
+
+def test_metrics_counts_collisions_with_the_robot_radius_given(tmp_path, capsys):
+    """--robot-radius overrides the footprint: two robots 0.5 m apart overlap at 0.3 m and not at the default 0.15."""
+    traj = tmp_path / "t.csv"
+    traj.write_text(
+        HEADER + "0,0,0,0,0,0,0,0,1\n0,1,0.5,0,0,0.5,0,0,1\n0.02,0,0,0,0,0,0,0,1\n0.02,1,0.5,0,0,0.5,0,0,1\n"
+    )
+    counts = []
+    for extra in ([], ["--robot-radius", "0.3"]):
+        assert main(["metrics", str(traj), *extra]) == 0
+        counts.append(json.loads(capsys.readouterr().out)["collisions"])
+    assert counts == [0, 1]
+
+
+def test_metrics_refuses_a_scenario_given_that_does_not_exist(tmp_path, capsys):
+    """--scenario FILE is the map asked for: a missing one is bad input, not a run measured without a map."""
+    traj = tmp_path / "t.csv"
+    traj.write_text(HEADER + "0,0,0,0,0,0,0,0,1\n")
+    assert main(["metrics", str(traj), "--scenario", str(tmp_path / "nope.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "nope.yaml" in err and "no map" not in err
+
+
+def test_inspect_scan_with_show_alone_is_asked_for_enough(tmp_path, capsys):
+    """--show is one of the outputs inspect-scan needs: alone it goes on to the run (here a missing one, named)."""
+    assert main(["inspect-scan", str(tmp_path / "nowhere"), "--show"]) == 2
+    err = capsys.readouterr().err
+    assert "nowhere" in err and "expected at least one of" not in err
