@@ -3,6 +3,7 @@
 import argparse
 import csv
 import json
+import os
 import subprocess
 import sys
 
@@ -190,10 +191,15 @@ def test_console_script_is_installed():
     assert "open-field" in out.stdout
 
 
-def test_output_into_a_closed_pipe_ends_quietly():
-    """`csmc scenarios | head -0`: the reader left, which is no bad input (exit 2) and no error to print."""
+@pytest.mark.parametrize("unbuffered", [False, True])
+def test_output_into_a_closed_pipe_ends_quietly(unbuffered):
+    """`csmc scenarios | head -0`: the reader left, which is no bad input (exit 2) and no error to print; also with
+    stdout block-buffered (no PYTHONUNBUFFERED), where the pipe breaks only when the output is flushed."""
     cmd = [sys.executable, "-m", "csmc.cli", "scenarios"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    if unbuffered:
+        env["PYTHONUNBUFFERED"] = "1"
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     proc.stdout.close()
     _, err = proc.communicate(timeout=60)
     assert err == b"", err.decode()
@@ -518,7 +524,10 @@ def test_out_refuses_an_empty_name_which_would_be_the_current_directory(tmp_path
             ["run", "open-field", "--sed", "3", "--quiett"],
             "unrecognized arguments: --sed 3 --quiett; did you mean --seed (for --sed), --quiet (for --quiett)?",
         ),
-        (["run", "open-field", "--durration=5"], "unrecognized arguments: --durration=5; did you mean --duration?"),
+        (
+            ["run", "open-field", "--outt=runs/corridor-ablation"],
+            "unrecognized arguments: --outt=runs/corridor-ablation; did you mean --out?",
+        ),
         (["run", "open-field", "--xyzzy"], "unrecognized arguments: --xyzzy\n"),
         (
             ["metrics", "t.csv", "--robot-radios=0.2"],
