@@ -3,6 +3,8 @@
 import numpy as np
 import open3d as o3d
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from csmc.cli import main
 from csmc.perception import inspect as insp
@@ -332,3 +334,99 @@ def test_a_scans_file_whose_arrays_do_not_fit_together_is_refused_naming_the_arr
     np.savez(tmp_path / "scans.npz", **{**arrays, **edit(arrays)})
     with pytest.raises(ValueError, match=expect):
         load_frames(tmp_path)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.integers(1, 6),
+    st.floats(0.0, 10.0),
+    st.floats(0.05, 1.0),
+    st.floats(-2.0, 2.0),
+)
+def test_time_picks_the_nearest_scan_within_a_scan_period_of_the_recording(n, first, period, where):
+    """--time T takes the scan nearest T, before or after it, and refuses a T more than a scan period outside the
+    recorded span (docs/perception.md)."""
+    from types import SimpleNamespace
+
+    frames = [SimpleNamespace(stamp=first + k * period, scale=1.0) for k in range(n)]
+    last = frames[-1].stamp
+    t = first + where * (last - first + period)
+    step = period if n > 1 else 0.0
+    assume(abs(t - (last + step)) > 1e-9 and abs(t - (first - step)) > 1e-9)
+    if first - step <= t <= last + step:
+        got = insp.pick_frame(frames, t)
+        assert abs(got.stamp - t) == pytest.approx(min(abs(f.stamp - t) for f in frames))
+    else:
+        with pytest.raises(ValueError, match=r"the run's scans span"):
+            insp.pick_frame(frames, t)
+
+
+def test_the_robots_are_placed_in_the_leader_frame_of_a_turned_leader(tmp_path):
+    """x ahead of the leader and y to its left: with the leader facing +y, a robot at +y is ahead, one at -x left."""
+    from csmc.scanlog import ScanFrame, ScanRecorder
+    from csmc.types import LaserScan, Pose2D
+
+    ranges = np.full(4, 2.0)
+    recorder = ScanRecorder(Pose2D(0.0, 0.0, 0.0))
+    recorder.add(
+        ScanFrame(
+            0.0,
+            1.0,
+            Pose2D(1.0, 2.0, np.pi / 2),
+            [Pose2D(1.0, 3.0, 0.0), Pose2D(0.0, 2.0, 0.0)],
+            [LaserScan(0.0, f"robot{i}", -3.0, 1.5, 0.12, 8.0, ranges) for i in range(2)],
+            LaserScan(0.0, "leader", -3.0, 1.5, 0.12, 8.0, ranges),
+            np.zeros((1, 2)),
+        )
+    )
+    recorder.save(tmp_path)
+    np.testing.assert_allclose(insp.scene(tmp_path).robots, [[1.0, 0.0], [0.0, 1.0]], atol=1e-12)
+
+
+def test_an_unreadable_scenario_json_falls_back_to_the_directory_name_and_default_footprint(tmp_path):
+    """The record only names the picture and sizes the circles: a broken one must not stop the inspection."""
+    for text in ("{", '{"name": "x", "robot": {"footprint_radius": "wide"}}'):
+        (tmp_path / "scenario.json").write_text(text)
+        assert insp._run_record(tmp_path) == (tmp_path.name, insp.FOOTPRINT)
+
+
+def test_show_opens_its_window_on_a_wayland_display_alone(monkeypatch):
+    """A display is DISPLAY or WAYLAND_DISPLAY, as the refusal without one says."""
+    opened = []
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.setenv("WAYLAND_DISPLAY", "wayland-0")
+    monkeypatch.setattr(o3d.visualization, "draw_geometries", lambda g, **kw: opened.append(len(g)))
+    insp.show(_two_robot_scene())
+    assert opened and opened[0] > 0
+
+
+def test_the_view_has_the_images_aspect_and_holds_everything_drawn():
+    """open3d's render is placed on the view with equal metre axes: another aspect would stretch its pixels."""
+    sc = _two_robot_scene()
+    for size in (insp.IMAGE_SIZE, (400, 100)):  # landscape, as every picture drawn is
+        left, right, bottom, top = insp.view(sc, size)
+        assert (left - right) / (top - bottom) == pytest.approx(size[0] / size[1])
+        pts = np.vstack([*sc.robot_points, sc.fused_points, sc.robots])
+        assert (pts[:, 1] <= left).all() and (pts[:, 1] >= right).all()
+        assert (pts[:, 0] >= bottom).all() and (pts[:, 0] <= top).all()
+
+
+def test_an_output_name_with_an_upper_case_suffix_is_taken(tmp_path):
+    """OUT.PNG and OUT.PLY are PNG and PLY names to matplotlib and open3d alike."""
+    sc = _two_robot_scene()
+    png, ply = tmp_path / "OUT.PNG", tmp_path / "OUT.PLY"
+    insp._check_output(png, ".png")
+    insp._check_output(ply, ".ply")
+    insp.write_png(sc, png)
+    insp.write_ply(sc, ply)
+    assert png.read_bytes()[:4] == b"\x89PNG" and len(o3d.io.read_point_cloud(str(ply)).points) == 1
+
+
+def _two_robot_scene():
+    return insp.SceneCloud(
+        1.0,
+        0.8,
+        [np.array([[1.0, 0.85], [1.2, -0.85]]), np.array([[-0.5, 2.0]])],
+        np.array([[1.1, 0.85]]),
+        np.array([[0.5, 0.3], [-0.4, -0.6]]),
+    )
