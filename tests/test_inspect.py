@@ -386,6 +386,22 @@ def test_the_robots_are_placed_in_the_leader_frame_of_a_turned_leader(tmp_path):
     np.testing.assert_allclose(insp.scene(tmp_path).robots, [[1.0, 0.0], [0.0, 1.0]], atol=1e-12)
 
 
+def test_a_frame_whose_filter_kept_no_point_shows_the_fused_scans_returns(tmp_path):
+    """open3d's outlier removal drops every point of a perfectly regular cloud: the picture then shows the fused
+    scan's returns unfiltered (docs/perception.md), not an empty frame; each is its range along its beam."""
+    from csmc.scanlog import ScanFrame, ScanRecorder
+    from csmc.types import LaserScan, Pose2D
+
+    ranges = np.array([2.0, 1.0, 3.0, np.inf])
+    scan = LaserScan(0.0, "leader", -3.0, 1.5, 0.12, 8.0, ranges)
+    recorder = ScanRecorder(Pose2D(0.0, 0.0, 0.0))
+    recorder.add(ScanFrame(0.0, 1.0, Pose2D(0.5, -1.0, 0.7), [Pose2D(0.0, 0.0, 0.0)], [scan], scan, np.zeros((0, 2))))
+    recorder.save(tmp_path)
+    a = np.array([-3.0, -1.5, 0.0])
+    returns = ranges[:3, None] * np.column_stack((np.cos(a), np.sin(a)))  # the fused scan is in the leader frame
+    np.testing.assert_allclose(insp.scene(tmp_path).fused_points, returns)
+
+
 def test_an_unreadable_scenario_json_falls_back_to_the_directory_name_and_default_footprint(tmp_path):
     """The record only names the picture and sizes the circles: a broken one must not stop the inspection."""
     for text in ("{", '{"name": "x", "robot": {"footprint_radius": "wide"}}'):
