@@ -86,11 +86,9 @@ def can_log_formats() -> list[str]:
 
 def check_can_log_name(path: Path) -> None:
     """Refuse, before the bus opens, a name under which `record` cannot make a CAN log `replay` reads back."""
-    fmt = log_format(path)
-    if fmt not in can_log_formats():
-        raise ValueError(
-            f"{path}: {_unrecordable(fmt)}; expected a CAN recording named *{', *'.join(can_log_formats())}"
-        )
+    fmt, formats = log_format(path), can_log_formats()
+    if fmt not in formats:
+        raise ValueError(f"{path}: {_unrecordable(fmt)}; expected a CAN recording named *{', *'.join(formats)}")
 
 
 def _unrecordable(fmt: str) -> str:

@@ -89,7 +89,7 @@ class PyBulletRobot:
         self.lidar_link = links[LIDAR_LINK]
         self.rollers = [i[0] for i in info if i[2] == p.JOINT_REVOLUTE and i[0] not in self.hubs]
         self.wheel_torque = [info[j][10] for j in self.hubs]  # URDF <limit effort>, N m
-        if not all(0 < t < math.inf for t in self.wheel_torque):  # a NaN passed a min() <= 0 test
+        if not all(0 < t < math.inf for t in self.wheel_torque):  # NaN fails every comparison, so it is refused too
             raise ValueError(
                 f"{source}: expected a positive, finite <limit effort> on the hub joints, got {self.wheel_torque}"
             )
