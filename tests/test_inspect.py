@@ -449,3 +449,38 @@ def _two_robot_scene():
         np.array([[1.1, 0.85]]),
         np.array([[0.5, 0.3], [-0.4, -0.6]]),
     )
+
+
+def test_robots_past_the_sixth_start_the_palette_again_alike_in_render_circles_and_legend():
+    """Eight robots: robot 7 is robot 1's blue and robot 8 robot 2's green (docs/perception.md), and each robot's
+    colour is the same in open3d's clouds and markers, the figure's circles and its legend."""
+    n = 8
+    sc = insp.SceneCloud(
+        1.0,
+        1.0,
+        [np.array([[2.0, 0.1 * i]]) for i in range(n)],
+        np.empty((0, 2)),
+        np.column_stack((np.zeros(n), np.linspace(-1.4, 1.4, n))),
+    )
+    palette = [tuple(c) for c in insp.ROBOT_COLOURS]
+    assert len(set(palette)) == 6
+    want = [palette[i % 6] for i in range(n)]
+    assert want[6] == palette[0] and want[7] == palette[1]
+    drawn = dict(insp.geometries(sc))
+    for i in range(n):
+        cloud = np.asarray(drawn[f"robot{i + 1}"].colors)
+        ring = np.asarray(drawn[f"robot{i + 1}_body"].colors)
+        np.testing.assert_allclose(cloud, np.tile(want[i], (len(cloud), 1)))
+        np.testing.assert_allclose(ring, np.tile(want[i], (len(ring), 1)))
+    fig = insp.figure(sc)
+    try:
+        ax = fig.axes[0]
+        circles = sorted((p for p in ax.patches if p.get_radius() == sc.footprint), key=lambda p: p.center[0])
+        np.testing.assert_allclose([c.get_edgecolor()[:3] for c in circles], want)  # y ascending: robot order
+        box = ax.get_legend()
+        legend = {t.get_text(): h for t, h in zip(box.get_texts(), box.legend_handles, strict=True)}
+        assert [tuple(legend[f"robot {i + 1}"].get_color()) for i in range(n)] == want
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)

@@ -18,7 +18,7 @@ from csmc.termination import import_held
 
 o3d = import_held("open3d")  # its import turned a Ctrl-C into an ImportError
 
-# Fig. 2: robot 1 blue, robot 2 green, robot 3 red; more robots continue the palette.
+# Fig. 2: robot 1 blue, robot 2 green, robot 3 red; robots 4-6 orange, purple, cyan; then again from blue
 ROBOT_COLOURS = (
     (0.15, 0.35, 1.0),
     (0.1, 0.85, 0.2),
@@ -32,6 +32,11 @@ LEADER_COLOUR = (0.6, 0.6, 0.6)
 BACKGROUND = (0.0, 0.0, 0.0, 1.0)
 FOOTPRINT = RobotSpec.model_fields["footprint_radius"].default  # m, for a run whose scenario.json is not beside it
 IMAGE_SIZE = (1280, 960)  # pixels of the PNG's plot area, open3d's render of it
+
+
+def robot_colour(i: int) -> tuple[float, float, float]:
+    """Robot i's colour (0-based): the render, the figure's circles and its legend all take it from here."""
+    return ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,7 +109,7 @@ def geometries(sc: SceneCloud) -> list[tuple[str, o3d.geometry.Geometry]]:
     """Robots' returns below the fused cloud: drawn larger, their colours ring the white fused points."""
     out: list[tuple[str, o3d.geometry.Geometry]] = []
     for i, pts in enumerate(sc.robot_points):
-        colour = ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
+        colour = robot_colour(i)
         out.append((f"robot{i + 1}", _cloud(pts, colour, -0.01)))
         if sc.placed[i]:
             out.append((f"robot{i + 1}_body", _marker(sc.robots[i], colour, sc.footprint)))
@@ -177,7 +182,7 @@ def figure(sc: SceneCloud, image: np.ndarray | None = None):
     fig.patch.set_facecolor("black")
     ax.set_facecolor("black")
     extent = view(sc)
-    colours = [ROBOT_COLOURS[i % len(ROBOT_COLOURS)] for i in range(len(sc.robot_points))]
+    colours = [robot_colour(i) for i in range(len(sc.robot_points))]
     if image is not None:
         ax.imshow(image, extent=extent, interpolation="nearest")
     else:
