@@ -802,6 +802,31 @@ def test_a_corner_first_approach_is_seen_at_the_physics_step_the_contact_begins(
         assert every_step.count == 1 and not any(behind), x0
 
 
+def test_no_point_of_the_body_outruns_the_contact_horizons_speed_when_a_full_speed_drive_turns_to_a_spin():
+    """The horizon divides the slack by the fastest any point of the body can move. Switched at the motors' no-load
+    speed from a full-speed drive to a full-speed spin, the body carries its momentum while the spin builds: its
+    fastest point, |v| + |omega| reach (an upper bound), runs past what the wheels' IK alone gives,
+    r w max(1, reach / k) (1.41 times it here), and must stay within the horizon's speed, TRANSIENT (1.5) times
+    that (docs/sim.md)."""
+    b = PyBulletBackend(scenario(robot={"max_wheel_speed": 34.5, "max_speed": 5, "max_omega": 50}))
+    cid, r, g = b._cid, b.robots[0], b.geometry
+    kinematic = g.wheel_radius * r.wheel_cap * max(1.0, b._reach / (g.lx + g.ly))
+    peak = 0.0
+    try:
+        assert r.wheel_cap == 34.5  # the shipped hubs' no-load speed, which the scenario lets the IK reach
+        for drive in (Twist2D(5, 0, 0), Twist2D(-5, 0, 0), Twist2D(0, 5, 0), Twist2D(0, -5, 0)):
+            for spin in (Twist2D(0, 0, 50), Twist2D(0, 0, -50)):
+                for twist in (Twist2D(), drive, spin):
+                    r.command(twist)
+                    for _ in range(120 if twist == Twist2D() else 240):
+                        p.stepSimulation(physicsClientId=cid)
+                        lin, ang = p.getBaseVelocity(r.body, physicsClientId=cid)
+                        peak = max(peak, math.hypot(lin[0], lin[1]) + abs(ang[2]) * b._reach)
+    finally:
+        b.close()
+    assert 1.1 * kinematic < peak <= b._contact_speed, (peak, kinematic, b._contact_speed)
+
+
 def _scripted_counter(monkeypatch, steps):
     """A ContactCounter of robot 1, wall 7 and ground 0 over scripted contact points, one list per physics step
     (tuples as getContactPoints gives them: a, b, link a, link b, ..., distance); the gap query finds nothing."""
