@@ -222,12 +222,19 @@ def _remove_made(chain: list[Path], before: set[Path]) -> None:
 
 def _metrics(args: argparse.Namespace) -> int:
     from csmc.metrics import compute
-    from csmc.runner import footprint_clearance, read_trajectory
+    from csmc.runner import JOURNAL, footprint_clearance, read_trajectory
     from csmc.scenario import RobotSpec, load_scenario
 
     given = args.trajectory
     if given.is_dir():  # a run directory, as inspect-scan takes
         args.trajectory = given / "trajectory.csv"
+        if not args.trajectory.is_file() and (given / JOURNAL).is_file():
+            args.trajectory = given / JOURNAL
+            print(
+                f"{given} holds no trajectory.csv: reading {JOURNAL}, the rows of a run killed before it could write"
+                " its run files",
+                file=sys.stderr,
+            )
     if not args.trajectory.is_file():
         held = f"{given} holds no trajectory.csv" if given.is_dir() else f"{given}: no such file or directory"
         raise ValueError(f"{held}; expected a trajectory.csv that `csmc run` wrote, or its run directory")

@@ -39,6 +39,9 @@ COLUMNS = (
 ARRAY_SERIES = ("t", "poses", "targets", "scale", "commands", "twists", "faults")
 LOG_SERIES = (*ARRAY_SERIES, "robot_faults")
 RUN_FILES = ("metrics.json", "trajectory.csv", "scenario.json", SCANS_FILE)  # metrics.json goes last
+# trajectory.csv's rows as the run goes, removed once the run files are written: what a run killed outright leaves
+JOURNAL = "trajectory.partial.csv"
+JOURNAL_BUFFER = 1 << 20  # bytes: a tick's rows reach the file in one write, however many robots
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -177,6 +180,7 @@ def _run(
     reason = ""  # what interrupted, if not Ctrl-C
     interrupt: KeyboardInterrupt | None = None  # the interrupt itself, the cause of RunInterrupted
     failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
+    journal: Journal | None = None
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -223,6 +227,9 @@ def _run(
             log.twists.append([s.twist.as_tuple() for s in states])
             log.faults.append([int(c.fault is not None) for c in controllers])
             log.robot_faults.append([s.fault for s in states])
+            if out is not None:
+                journal = journal or Journal(out, scenario)  # from the first whole tick: a run that fails before
+                journal.add(log, k)  # it leaves an earlier run in `out` as it was
             if on_tick is not None:
                 on_tick(t, scenario.duration)
             if leader.reached and _settled(states, desired, scenario.leader.goal_tolerance * 2):
@@ -251,6 +258,9 @@ def _run(
             if failed is None:
                 raise
             _note(failed, f"stopping the robots or closing the backend failed too: {exc!r}")
+        finally:
+            if journal is not None:
+                journal.close()
     try:
         result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
         faults = sum(c.fault_count for c in controllers)
@@ -269,10 +279,14 @@ def _run(
                 _stopped_by(interrupted, failed, reason),
                 scans,
             )
+            if journal is not None:
+                journal.path.unlink()
     except Exception as exc:
+        kept = f"; they are in {journal.path}" if journal is not None and journal.path.is_file() else ""
         if failed is None:
+            _note(exc, f"the run files could not be written{kept}")
             raise
-        _note(failed, f"the {len(log.t)} ticks before it could not be written either: {exc!r}")
+        _note(failed, f"the {len(log.t)} ticks before it could not be written either: {exc!r}{kept}")
         raise failed from None
     if failed is not None:
         _note(failed, f"the {len(log.t)} ticks before it (to t = {interrupted:.2f} s) are in {out}, as interrupted")
@@ -362,34 +376,14 @@ def write_run(
     --out replaces such a directory; one holding other files it refuses). stopped_by names what cut the run short
     (Ctrl-C, a closed window, an error); None for a finished run."""
     out.mkdir(parents=True, exist_ok=True)
-    with replaced(out / "scenario.json") as part:
-        part.write_text(scenario.model_dump_json(indent=2, by_alias=True) + "\n")
+    _write_scenario(out, scenario)
     if scans is not None:
         scans.save(out)
     with replaced(out / "trajectory.csv") as part, part.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(COLUMNS)
-        for k, t in enumerate(log.t):
-            for i, (pose, tgt, u, v, flt, robot_flt) in enumerate(
-                zip(
-                    log.poses[k],
-                    log.targets[k],
-                    log.commands[k],
-                    log.twists[k],
-                    log.faults[k],
-                    log.robot_faults[k],
-                    strict=True,
-                )
-            ):
-                w.writerow(
-                    [
-                        f"{t:.6f}",
-                        i,
-                        *(f"{x:.6f}" for x in (*pose, *tgt, log.scale[k], *u, *v)),
-                        flt,
-                        int(robot_flt is not None),
-                    ]
-                )
+        for k in range(len(log.t)):
+            w.writerows(_tick_rows(log, k))
     info = {
         **m.to_dict(),
         "scenario": scenario.name,
@@ -405,6 +399,50 @@ def write_run(
     }
     with replaced(out / "metrics.json") as part:
         part.write_text(json.dumps(info, indent=2, allow_nan=False) + "\n")
+
+
+def _write_scenario(out: Path, scenario: Scenario) -> None:
+    with replaced(out / "scenario.json") as part:
+        part.write_text(scenario.model_dump_json(indent=2, by_alias=True) + "\n")
+
+
+def _tick_rows(log: RunLog, k: int) -> Iterator[list[Any]]:
+    """trajectory.csv's rows of tick k, one per robot."""
+    t, scale = f"{log.t[k]:.6f}", log.scale[k]
+    for i, (pose, tgt, u, v, flt, robot_flt) in enumerate(
+        zip(
+            log.poses[k],
+            log.targets[k],
+            log.commands[k],
+            log.twists[k],
+            log.faults[k],
+            log.robot_faults[k],
+            strict=True,
+        )
+    ):
+        yield [t, i, *(f"{x:.6f}" for x in (*pose, *tgt, scale, *u, *v)), flt, int(robot_flt is not None)]
+
+
+class Journal:
+    """JOURNAL: trajectory.csv's rows, a whole tick per write, as the run goes. A run killed outright (SIGKILL, the
+    OOM killer, a crash) cannot write its run files; it leaves these rows beside its scenario.json, and no earlier
+    run's files, for `csmc metrics` to read."""
+
+    def __init__(self, out: Path, scenario: Scenario) -> None:
+        for name in RUN_FILES:  # an earlier run's file must not pass for this run's
+            (out / name).unlink(missing_ok=True)
+        _write_scenario(out, scenario)  # names the directory a run (csmc run's --out rule)
+        self.path = out / JOURNAL
+        self._file = self.path.open("w", newline="", buffering=JOURNAL_BUFFER)
+        self._csv = csv.writer(self._file)
+        self._csv.writerow(COLUMNS)
+
+    def add(self, log: RunLog, k: int) -> None:
+        self._csv.writerows(_tick_rows(log, k))
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def _trajectory_rows(path: Path) -> tuple[tuple[str, ...], dict[tuple[float, int], tuple[int, list[float]]]]:

@@ -2,6 +2,7 @@
 
 import csv
 import gc
+import json
 
 import numpy as np
 import pytest
@@ -557,3 +558,67 @@ def test_a_run_file_is_replaced_whole_or_not_at_all_and_no_part_file_stays(tmp_p
         part.write_text("whole")
         assert path.read_text() == "earlier", "the file is replaced only once the write is done"
     assert path.read_text() == "whole" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
+
+
+KILLED_RUN = """
+import json, os, signal, sys
+from csmc.kinematic_backend import KinematicBackend
+from csmc.runner import run
+from csmc.scenario import parse_scenario
+
+scenario = parse_scenario(json.loads(open(sys.argv[1]).read()))
+world = KinematicBackend(scenario, seed=scenario.seed)
+step = world.step
+
+
+def killed_step(dt):
+    if world.now() >= float(sys.argv[3]) - 1e-9:
+        os.kill(os.getpid(), signal.SIGKILL)  # no handler, no finally: as the OOM killer or a crash ends a run
+    step(dt)
+
+
+world.step = killed_step
+run(scenario, world, sys.argv[2])
+"""
+
+
+def test_a_run_killed_outright_leaves_its_rows_so_far_and_no_earlier_runs_files(tmp_path, capsys):
+    """SIGKILL cannot be caught: the run files are never written. The journal holds every whole tick up to the
+    kill, row for row as the finished run's trajectory.csv has them, beside this run's scenario.json; the earlier
+    finished run in the same directory is gone, not left to pass for this one; `csmc metrics` reads the journal."""
+    import subprocess
+    import sys
+
+    from csmc.cli import main
+    from csmc.runner import JOURNAL
+
+    scenario = make_scenario(duration=4)
+    out = tmp_path / "run"
+    run(scenario, "kinematic", out)
+    assert not (out / JOURNAL).exists()  # a finished run removes it
+    finished = (out / "trajectory.csv").read_text().splitlines()
+    spec = tmp_path / "scenario.json"
+    spec.write_text(scenario.model_dump_json(by_alias=True))
+    child = subprocess.run([sys.executable, "-c", KILLED_RUN, str(spec), str(out), "1.0"], capture_output=True)
+    assert child.returncode == -9, child.stderr.decode()
+    assert sorted(p.name for p in out.iterdir()) == ["scenario.json", JOURNAL]
+    journal = (out / JOURNAL).read_text().splitlines()
+    assert journal == finished[: 1 + 51 * 3]  # the header and ticks 0-50 (t = 0 .. 1.00 s), 3 robots each
+    assert main(["metrics", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert f"reading {JOURNAL}" in captured.err
+    assert json.loads(captured.out)["rmse_dist"] > 0
+
+
+def test_run_files_that_cannot_be_written_leave_the_journal_and_the_error_says_where(tmp_path, monkeypatch):
+    """A full disk at the end of a run: the rows are still in the journal, and the error's note names it."""
+    import csmc.runner as runner
+
+    def full(*_a, **_kw):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(runner, "write_run", full)
+    with pytest.raises(OSError, match="No space") as failed:
+        run(make_scenario(duration=1), "kinematic", tmp_path)
+    assert failed.value.__notes__ == [f"the run files could not be written; they are in {tmp_path / runner.JOURNAL}"]
+    assert read_trajectory(tmp_path / runner.JOURNAL)["poses"].shape == (50, 3, 3)
