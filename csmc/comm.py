@@ -41,9 +41,9 @@ class Comm:
         delay = _per_link(delay_ticks, n, "delay_ticks")
         drop = _per_link(drop_prob, n, "drop_prob")
         if np.any(delay < 0) or np.any(delay != np.round(delay)):
-            raise ValueError("comm delay_ticks: expected whole numbers of control ticks >= 0")
+            raise ValueError(f"comm delay_ticks: expected whole numbers of control ticks >= 0, got {delay_ticks!r}")
         if np.any(drop < 0) or np.any(drop > 1):
-            raise ValueError("comm drop_prob: expected probabilities in [0, 1]")
+            raise ValueError(f"comm drop_prob: expected probabilities in [0, 1], got {drop_prob!r}")
         self._links = [[(j, int(delay[i, j]), float(drop[i, j])) for j in topology.neighbours(i)] for i in range(n)]
         self._queues: dict[tuple[int, int], deque[tuple[int, NeighbourMessage]]] = {
             (i, j): deque() for i in range(n) for j, _, _ in self._links[i]

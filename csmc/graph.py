@@ -31,15 +31,17 @@ class Topology:
         if a.ndim != 2 or a.shape != (n, n) or n == 0:
             raise TopologyError(f"adjacency: expected a square n x n matrix, n >= 1; got shape {a.shape}")
         if not np.all(np.isfinite(a)) or np.any(a < 0):
-            raise TopologyError("adjacency: expected finite, non-negative weights")
+            raise TopologyError(f"adjacency: expected finite, non-negative weights, got {a.tolist()}")
         if np.any(np.diag(a) != 0):
-            raise TopologyError("adjacency: expected a zero diagonal (a_ii = 0, no self-loops)")
+            raise TopologyError(
+                f"adjacency: expected a zero diagonal (a_ii = 0, no self-loops), got {np.diag(a).tolist()}"
+            )
         b = np.asarray(self.leader_links, dtype=float)
         if b.shape not in ((), (n,)):
             raise TopologyError(f"leader links: expected one weight or {n} values (one per follower), got {b.tolist()}")
         b = np.broadcast_to(b, (n,)).copy()
         if not np.all(np.isfinite(b)) or np.any(b < 0):
-            raise TopologyError("leader links: expected finite, non-negative weights")
+            raise TopologyError(f"leader links: expected finite, non-negative weights, got {b.tolist()}")
         object.__setattr__(self, "adjacency", a)
         object.__setattr__(self, "leader_links", b)
         unreached = self._unreached_from_leader()

@@ -76,3 +76,30 @@ def test_a_drop_does_not_hold_up_a_delayed_message_already_on_its_way():
     for k, m in enumerate(held):
         due = [s for s in delivered if s <= k - 2]
         assert (None if m is None else m.stamp) == (max(due) if due else None)
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_each_link_delivers_its_own_senders_message(delay):
+    """Follower i's inbox holds under key j what j broadcast, never its own or another's."""
+    comm = Comm(build_topology("complete", 3), delay_ticks=delay)
+    for k in range(3):
+        inbox = comm.exchange(_msgs(k))
+    assert {(i, j): m.sender for i, box in enumerate(inbox) for j, m in box.items()} == {
+        (i, j): j for i in range(3) for j in range(3) if i != j
+    }
+
+
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"drop_prob": float("nan")}, r"drop_prob: expected a number or a finite 3 x 3 matrix, got nan"),
+        ({"delay_ticks": float("inf")}, r"delay_ticks: expected a number or a finite 3 x 3 matrix, got inf"),
+        ({"drop_prob": -0.1}, r"drop_prob: expected probabilities in \[0, 1\], got -0.1"),
+        ({"drop_prob": [[0, 1, 2], [0, 0, 0], [0, 0, 0]]}, r"in \[0, 1\], got \[\[0, 1, 2\]"),
+        ({"delay_ticks": -1}, r"delay_ticks: expected whole numbers of control ticks >= 0, got -1"),
+        ({"delay_ticks": 1.5}, r"whole numbers of control ticks >= 0, got 1.5"),
+    ],
+)
+def test_bad_comm_parameters_are_named(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        Comm(build_topology("complete", 3), **kw)

@@ -68,3 +68,34 @@ def test_leader_links_of_the_wrong_length_are_refused(links):
 def test_unknown_name():
     with pytest.raises(TopologyError, match="expected one of complete, ring, chain, star"):
         build_topology("mesh", 3)
+
+
+def test_a_directed_weighted_graph_by_hand():
+    """leader -> 2 -> 1 -> 0 with a_01 = 2, a_12 = 0.5, b_2 = 1 (a_ij: i receives from j): Eq. 1 worked out by hand."""
+    topo = build_topology([[0, 2, 0], [0, 0, 0.5], [0, 0, 0]], 3, leader_links=[0, 0, 1])
+    l_ff = np.array([[2, -2, 0], [0, 0.5, -0.5], [0, 0, 1]])  # D - A + diag(b), D the row sums (in-degrees)
+    np.testing.assert_array_equal(topo.l_ff, l_ff)
+    np.testing.assert_array_equal(topo.l_bar, [[0, 0, 0, 0], [0, *l_ff[0]], [0, *l_ff[1]], [-1, *l_ff[2]]])
+    np.testing.assert_array_equal(topo.in_degree, [2, 0.5, 1])
+    assert [topo.neighbours(i) for i in range(3)] == [[1], [2], []]
+    assert [topo.weights(i) for i in range(3)] == [{1: 2.0}, {2: 0.5}, {}]
+
+
+@pytest.mark.parametrize(
+    ("adjacency", "links", "message"),
+    [
+        ([[0, np.nan], [1, 0]], 1.0, r"adjacency: expected finite, non-negative weights, got \[\[0.0, nan\]"),
+        ([[0, np.inf], [1, 0]], 1.0, r"adjacency: expected finite, non-negative weights, got \[\[0.0, inf\]"),
+        ([[0, 1], [1, 0]], [1, -1], r"leader links: expected finite, non-negative weights, got \[1.0, -1.0\]"),
+        ([[0, 1], [1, 0]], [np.nan, 1], r"leader links: expected finite, non-negative weights, got \[nan, 1.0\]"),
+        ([[0, 1], [1, 0.5]], 1.0, r"expected a zero diagonal \(a_ii = 0, no self-loops\), got \[0.0, 0.5\]"),
+    ],
+)
+def test_non_finite_or_negative_weights_are_refused_naming_them(adjacency, links, message):
+    with pytest.raises(TopologyError, match=message):
+        build_topology(adjacency, 2, leader_links=links)
+
+
+def test_no_followers_is_refused():
+    with pytest.raises(TopologyError, match="topology 'ring': expected at least one follower, got 0"):
+        build_topology("ring", 0)
