@@ -1,7 +1,10 @@
 """Eq. 30-36 on analytic trajectories, computed independently of csmc.metrics."""
 
+import json
 import math
+import re
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +13,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from csmc.metrics import collision_events, compute, series
+from csmc.scenario import RobotSpec
 
 T = 50
 TRI = np.array([[0.6, 0.0], [-0.3, 0.5196152422706632], [-0.3, -0.5196152422706632]])
@@ -246,3 +250,101 @@ def test_a_rigid_motion_of_the_world_leaves_every_metric_unchanged(run, phi, tx,
         compute(poses, targets, commands, robot_radius=CONTACT, clearance=clearance),
         compute(moved(poses), moved(targets), commands, robot_radius=CONTACT, clearance=clearance),
     )
+
+
+def test_chattering_adds_the_change_of_every_component_and_effort_the_squares():
+    """sum_k |u_k(t) - u_k(t-1)| is an L1 sum over (vx, vy, omega), not the length of the change; by hand."""
+    poses = np.zeros((3, 2, 3))
+    poses[:, 1, 0] = 1.0
+    cmds = np.zeros((3, 2, 3))
+    cmds[1, 0], cmds[2, 0] = [0.3, -0.4, 0.0], [0.3, -0.4, 1.0]  # changes of 0.3 + 0.4, then 1.0
+    cmds[:, 1] = 1.0  # robot 1 steady
+    m = compute(poses, poses, cmds)
+    assert m.chattering == pytest.approx((0.7 + 1.0) / 4)  # 2 changes x 2 robots
+    assert m.control_effort == pytest.approx((0.0 + 0.25 + 1.25 + 3 * 3.0) / 6)  # 3 ticks x 2 robots
+
+
+def test_a_single_tick_has_no_change_to_chatter():
+    """One command has no previous one: chattering is 0, without numpy's mean-of-nothing warning."""
+    poses = np.zeros((1, 2, 3))
+    poses[:, 1, 0] = 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = compute(poses, poses, np.ones((1, 2, 3)))
+    assert m.chattering == 0.0 and m.control_effort == pytest.approx(3.0)
+
+
+def test_a_run_without_ticks_gives_no_error_metric():
+    """No sample, no RMSE: the error metrics are NaN (null in metrics.json), not a perfect 0."""
+    m = compute(np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+    d = m.to_dict()
+    for key in ("rmse_dist", "rmse_rad", "rmse_sigma_scale", "rmse_sigma_circ", "j_track", "j_cons", "j_overall"):
+        assert math.isnan(getattr(m, key)) and d[key] is None, key
+    assert m.collisions == 0 and m.min_robot_distance is None
+
+
+def test_the_backends_own_count_replaces_the_footprint_count():
+    """collisions= is the backend's measured count, 0 included: the disc overlaps are then not counted."""
+    poses = np.zeros((3, 2, 3))
+    poses[:, 1, 0] = 0.1  # discs of 0.15 m overlapping all run
+    clearance = np.full((3, 2), -0.05)  # and both inside a wall
+    assert compute(poses, poses, clearance=clearance).collisions == 3
+    assert compute(poses, poses, clearance=clearance, collisions=0).collisions == 0
+    assert compute(poses, poses, clearance=clearance, collisions=5).collisions == 5
+
+
+@pytest.mark.parametrize(
+    ("poses", "targets"),
+    [(np.zeros((3, 2, 2)), np.zeros((3, 2, 2))), (np.zeros((3, 2)), np.zeros((3, 2))), (np.zeros((3, 2, 3)), None)],
+)
+def test_poses_without_a_heading_or_of_another_shape_are_refused_naming_both_shapes(poses, targets):
+    targets = np.zeros((4, 2, 3)) if targets is None else targets
+    shapes = re.escape(f"got {poses.shape}, {targets.shape}")
+    with pytest.raises(ValueError, match=r"one shape \(T, N, 3\), " + shapes):
+        compute(poses, targets)
+
+
+def test_metrics_json_values_are_strict_json_whatever_is_not_finite():
+    """to_dict maps any non-finite value (an infinity too, not only NaN) to null: metrics.json is strict JSON."""
+    tg = _targets()
+    m = replace(compute(tg, tg), rmse_dist=math.inf, min_clearance=-math.inf, chattering=math.nan)
+    d = m.to_dict()
+    assert d["rmse_dist"] is None and d["min_clearance"] is None and d["chattering"] is None
+    json.dumps(d, allow_nan=False)
+
+
+def test_clearances_of_a_world_without_obstacles_give_no_minimum():
+    """WorldMap.distance is +inf with no obstacle: min_clearance is null there, as without a map, and no contact."""
+    tg = _targets()
+    m = compute(tg, tg, clearance=np.full((T, 3), np.inf))
+    assert m.min_clearance is None and m.collisions == 0
+    clearance = np.full((T, 3), np.inf)
+    clearance[7, 1] = 0.4  # one robot comes within range of one obstacle
+    assert compute(tg, tg, clearance=clearance).min_clearance == pytest.approx(0.4)
+
+
+def test_the_default_footprint_is_the_robots_default():
+    """Without robot_radius, overlaps are those of the default footprint (robot.footprint_radius, 0.15 m)."""
+    assert RobotSpec().footprint_radius == 0.15
+    poses = np.zeros((3, 2, 3))
+    poses[:, 1, 0] = [0.29, 0.31, 0.29]  # in, out, in again for 2 x 0.15 m
+    assert compute(poses, poses).collisions == 2
+
+
+@given(st.floats(-math.pi, math.pi), st.integers(2, 7))
+def test_robots_facing_one_way_have_no_circular_spread(theta, n):
+    """R = 1 exactly in theory, and a rounding error either side in floats: sigma_circ is 0, never NaN."""
+    poses = np.zeros((1, n, 3))
+    poses[0, :, 0], poses[0, :, 2] = np.arange(n), theta
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert series(poses, poses).sigma_circ[0] == pytest.approx(0.0, abs=1e-7)
+
+
+def test_a_pose_lost_from_the_start_is_no_contact_before_it_is_measured():
+    """With no known state yet, the lost samples count as apart: one contact, the one measured at the end."""
+    poses = np.zeros((8, 2, 3))
+    poses[:, 1, 0] = [np.nan, np.nan, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1]  # lost, apart, then overlapping to the end
+    assert compute(poses, poses).collisions == 1
+    clearance = np.array([[np.nan, 1.0], [np.nan, 1.0], [0.5, 1.0], [-0.1, 1.0]])
+    assert collision_events(clearance < 0, ~np.isnan(clearance)) == 1
