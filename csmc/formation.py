@@ -59,9 +59,17 @@ def make_shape(name: str, n: int = 3, radius: float = 0.6, followers: Sequence[t
     if name == "custom":
         if not followers:
             raise FormationError("custom formation: expected a list of followers (radius, angle)")
-        r, phi = np.array(followers, dtype=float).reshape(-1, 2).T
-        if np.any(r < 0) or not np.all(np.isfinite(r)) or not np.all(np.isfinite(phi)):
-            raise FormationError("custom formation: expected finite radii >= 0 and finite angles")
+        slots = np.array(followers, dtype=float)
+        if slots.ndim != 2 or slots.shape[1] != 2:  # reshape(-1, 2) read two (r, phi, x) triples as three slots
+            raise FormationError(f"custom formation: expected (radius, angle) pairs, got {followers!r}")
+        r, phi = slots.T
+        bad = ~(np.isfinite(r) & np.isfinite(phi) & (r >= 0))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise FormationError(
+                f"custom formation: expected finite radii >= 0 and finite angles, got follower {i} at radius "
+                f"{float(r[i])!r}, angle {float(phi[i])!r} rad"
+            )
         return Shape(r, phi)
     if not (math.isfinite(radius) and radius > 0):
         raise FormationError(f"formation radius: expected a positive number of m, got {radius!r}")
@@ -120,7 +128,9 @@ class Formation:
             raise FormationError(
                 f"formation switch: expected {self.shape.n} followers in the target shape, got {self.target.n}"
             )
-        if self.switch_duration < 0:
+        if math.isnan(self.switch_at):  # NaN fails every comparison: offsets(t) would blend to NaN
+            raise FormationError(f"formation switch time: expected a number of s, got {self.switch_at}")
+        if not self.switch_duration >= 0:
             raise FormationError(f"formation switch duration: expected >= 0 s, got {self.switch_duration}")
         if self.target is not None:
             object.__setattr__(self, "target", _assigned(self.shape, self.target))

@@ -161,3 +161,45 @@ def test_a_switch_starts_at_the_shape_and_is_halfway_at_mid_time():
     np.testing.assert_allclose(f.offsets(5.0)[0], (a.offsets + b.offsets) / 2)
     np.testing.assert_allclose(f.offsets(5.0)[1], 30 / 16 / 2.0 * (b.offsets - a.offsets))  # 30 u^2 (1 - u)^2 / T
     np.testing.assert_allclose(f.offsets(6.0 - 1e-9)[0], b.offsets, atol=1e-8)
+
+
+@pytest.mark.parametrize(("name", "n"), [("polygon", 3), ("line", 1), ("v", 2)])
+def test_a_named_shape_of_radius_zero_is_refused_for_its_radius(name, n):
+    """R = 0 puts every slot at the leader (Eq. 28 divides by R): the error names the radius, not the slots."""
+    with pytest.raises(FormationError, match=r"formation radius: expected a positive number of m, got 0\.0"):
+        make_shape(name, n, 0.0)
+
+
+@pytest.mark.parametrize("name", ["polygon", "line", "column", "v"])
+def test_a_named_shape_without_followers_is_refused(name):
+    with pytest.raises(FormationError, match=rf"formation '{name}': expected at least one follower, got 0"):
+        make_shape(name, 0, 0.6)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"switch_at": math.nan, "switch_duration": 2.0}, r"switch time: expected a number of s, got nan"),
+        ({"switch_at": 1.0, "switch_duration": math.nan}, r"switch duration: expected >= 0 s, got nan"),
+        ({"switch_at": 1.0, "switch_duration": -1.0}, r"switch duration: expected >= 0 s, got -1\.0"),
+    ],
+)
+def test_a_switch_time_or_duration_that_is_not_a_number_is_refused(options, message):
+    """NaN fails every comparison: it passed the `< 0` check and every offset after the switch read NaN."""
+    with pytest.raises(FormationError, match=message):
+        Formation(make_shape("triangle"), make_shape("line", 3), **options)
+
+
+@pytest.mark.parametrize(
+    ("followers", "message"),
+    [
+        ([(0.6, 0.0, 1.0), (0.6, 2.0, 3.0)], r"expected \(radius, angle\) pairs, got \[\(0\.6, 0\.0, 1\.0\)"),
+        ([(0.6, 0.0), (-0.5, 1.0)], r"got follower 1 at radius -0\.5, angle 1\.0 rad"),
+        ([(0.6, 0.0), (0.6, 2.0), (math.inf, 0.0)], r"got follower 2 at radius inf, angle 0\.0 rad"),
+        ([(0.6, math.nan)], r"got follower 0 at radius 0\.6, angle nan rad"),
+    ],
+)
+def test_bad_custom_slots_are_refused_naming_the_follower(followers, message):
+    """Two (r, phi, extra) triples read as three slots before; a bad radius or angle is named with its follower."""
+    with pytest.raises(FormationError, match=rf"custom formation: .*{message}"):
+        make_shape("custom", followers=followers)
