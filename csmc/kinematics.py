@@ -55,6 +55,8 @@ class MecanumGeometry:
         """Scale all four wheels together so none exceeds the limit; the direction is kept."""
         if not twist.is_finite():
             raise ValueError(f"limit: expected a finite twist, got {twist}")
+        if not (math.isfinite(max_wheel_speed) and max_wheel_speed > 0):  # below 0 it reversed the twist
+            raise ValueError(f"limit: expected a wheel speed limit > 0 rad/s, got {max_wheel_speed!r}")
         wheels = self.inverse(twist)
         overflow = not all(map(math.isfinite, wheels))
         if overflow:  # a finite twist so large that its IK overflows: scale its direction instead
@@ -73,6 +75,8 @@ def encoder_twist(
 ) -> Twist2D:
     """Wheel odometry's twist: each wheel's speed plus seeded Gaussian noise of std `noise` m/s at
     the rim (noise / r rad/s), then FK; both simulated backends' odometry model."""
+    if not (math.isfinite(noise) and noise >= 0):  # NaN gave a NaN twist, a negative numpy's "scale < 0"
+        raise ValueError(f"encoder_twist: expected a noise std >= 0 m/s, got {noise!r}")
     if noise:
         wheels = tuple((np.asarray(wheels) + rng.normal(0.0, noise / geometry.wheel_radius, 4)).tolist())
     return geometry.forward(wheels)

@@ -97,3 +97,45 @@ def test_integrate_twist_is_accurate_for_tiny_yaw_rates(vx, vy, w, dt):
         c, s = math.cos(th + w * dt / n / 2), math.sin(th + w * dt / n / 2)
         x, y, th = x + (c * vx - s * vy) * dt / n, y + (s * vx + c * vy) * dt / n, th + w * dt / n
     assert integrate_twist(0, 0, 0, vx, vy, w, dt) == pytest.approx((x, y, th), abs=1e-9)
+
+
+@given(speed, speed, speed, st.floats(1.0, 30.0))
+def test_the_limited_twist_is_the_one_its_wheels_give(vx, vy, w, limit):
+    """The twist a controller sends and the wheels the backend drives agree (IK); a twist beyond the limit is scaled
+    until its fastest wheel is exactly at it."""
+    twist, wheels = G.limit(Twist2D(vx, vy, w), limit)
+    assert G.inverse(twist) == pytest.approx(wheels, rel=1e-12, abs=1e-12)
+    if max(map(abs, G.inverse(Twist2D(vx, vy, w)))) > limit:
+        assert max(map(abs, wheels)) == pytest.approx(limit, rel=1e-12)
+
+
+@pytest.mark.parametrize("limit", [0.0, -20.0, math.nan, math.inf])
+def test_a_wheel_speed_limit_not_above_zero_or_not_finite_is_refused(limit):
+    """A negative limit turned the twist round (f < 0), NaN gave a NaN twist, and 0 with a zero twist divided by 0."""
+    for twist in (Twist2D(0.3, 0.0, 0.0), Twist2D()):
+        with pytest.raises(ValueError, match=rf"limit: expected a wheel speed limit > 0 rad/s, got {limit!r}"):
+            G.limit(twist, limit)
+
+
+@pytest.mark.parametrize("noise", [-0.01, math.nan, math.inf])
+def test_encoder_noise_that_is_negative_or_not_finite_is_refused(noise):
+    with pytest.raises(ValueError, match=rf"encoder_twist: expected a noise std >= 0 m/s, got {noise!r}"):
+        encoder_twist(G, (1.0, 1.0, 1.0, 1.0), noise, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("key", ["wheel_radius", "lx", "ly"])
+@pytest.mark.parametrize("value", [0.0, -0.1, math.nan, math.inf])
+def test_every_length_of_the_geometry_must_be_positive_and_finite(key, value):
+    """lx + ly = k divides omega in the FK: a non-positive half track (ly = -lx gives k = 0) is refused by name."""
+    with pytest.raises(ValueError, match=rf"MecanumGeometry\.{key}: expected a positive length in m, got {value!r}"):
+        MecanumGeometry(**{key: value})
+
+
+@given(speed, speed, speed, st.floats(-math.pi, math.pi), st.floats(-5, 5), st.floats(-5, 5), st.floats(0.01, 2.0))
+def test_integrate_twist_is_the_same_motion_from_any_start_pose(vx, vy, w, th0, x0, y0, dt):
+    """Left invariance of the exponential map: from (x0, y0, th0) the motion is the one from the origin, turned by
+    th0 and moved by (x0, y0), since the twist is in the body frame."""
+    bx, by, bth = integrate_twist(0.0, 0.0, 0.0, vx, vy, w, dt)
+    c, s = math.cos(th0), math.sin(th0)
+    got = integrate_twist(x0, y0, th0, vx, vy, w, dt)
+    assert got == pytest.approx((x0 + c * bx - s * by, y0 + s * bx + c * by, th0 + bth), abs=1e-9)
