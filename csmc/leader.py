@@ -41,6 +41,10 @@ class PathLeader:
         lookahead: float,
         goal_tolerance: float,
     ) -> None:
+        limits = (max_speed, max_turn_rate, lookahead, goal_tolerance)
+        for key, value in zip(("max_speed", "max_turn_rate", "lookahead", "goal_tolerance"), limits, strict=True):
+            if not (math.isfinite(value) and value > 0):  # lookahead 0 divided by zero, NaN gave a NaN velocity
+                raise ValueError(f"leader {key}: expected a finite number > 0, got {value!r}")
         pts = np.asarray(path, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ValueError(f"leader path: expected at least two (x, y) points, got {path!r}")
@@ -74,18 +78,20 @@ class PathLeader:
         """Arc length of the closest path point within 2 lookaheads ahead of the last one (no backtracking)."""
         x, y = self.pose.x, self.pose.y
         cum = self._cum
-        k0 = min(max(bisect_right(cum, self.progress) - 1, 0), len(cum) - 2)  # at the path's end: its last segment
-        k1 = min(bisect_right(cum, self.progress + 2 * self.lookahead), len(cum) - 1)
-        best_s, best_d = self.progress, math.inf
+        lo, hi = self.progress, self.progress + 2 * self.lookahead
+        k0 = min(max(bisect_right(cum, lo) - 1, 0), len(cum) - 2)  # at the path's end: its last segment
+        k1 = min(bisect_right(cum, hi), len(cum) - 1)
+        best_s, best_d = lo, math.inf
         for k in range(k0, max(k1, k0 + 1)):
             (ax, ay), (bx, by) = self.path[k], self.path[k + 1]
             dx, dy = bx - ax, by - ay
             u = min(max(((x - ax) * dx + (y - ay) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
             s = cum[k] + u * (cum[k + 1] - cum[k])
-            if s < self.progress - 1e-9:
-                s, u = self.progress, (self.progress - cum[k]) / (cum[k + 1] - cum[k])
+            if s < lo - 1e-9 or s > hi:  # the window's end, not its start: a leader far along stays ahead
+                s = min(max(s, lo), hi)
+                u = (s - cum[k]) / (cum[k + 1] - cum[k])
             d = math.hypot(ax + u * dx - x, ay + u * dy - y)
-            if d < best_d and s <= self.progress + 2 * self.lookahead:
+            if d < best_d:
                 best_s, best_d = float(s), d
         return best_s
 

@@ -231,3 +231,89 @@ def test_the_leader_moves_with_the_corrected_velocity_it_broadcast():
     leader.advance(0.02)
     assert leader.nav.pose.x == pytest.approx(lead.velocity.vx * 0.02)
     assert leader.nav.pose.y == pytest.approx(lead.velocity.vy * 0.02)
+
+
+@pytest.mark.parametrize("path", [[(0.0, 0.0), (4.0, 0.0)], [(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (4.0, 0.0)]])
+def test_a_leader_moved_beyond_the_window_is_found_at_its_end_and_drives_on(path):
+    """Moved 1.0 m along its path in one update (lookahead 0.4 m): progress is the window's end, 0.8 m, also where
+    no segment ends there. On one 4 m segment the projection (1.0 m) was dropped for lying beyond the window and
+    progress stayed at 0 (0.5 m on 0.5 m segments): the target fell behind the leader and it turned round."""
+    nav = PathLeader(path, Pose2D(0.0, 0.0, 0.0), 0.3, 0.785, 0.4, 0.1)
+    nav.advance(1.0, Twist2D(1.0, 0.0, 0.0))
+    assert nav.progress == pytest.approx(0.8)
+    assert nav.velocity.omega == pytest.approx(0.0, abs=1e-12) and nav.velocity.vx == pytest.approx(0.3)
+
+
+def test_a_leader_that_has_reached_its_goal_stays_there_when_pushed():
+    """Reaching the goal is final (the run ends on it): a push afterwards does not set the leader moving again."""
+    nav = PathLeader([(0.0, 0.0), (0.5, 0.0)], Pose2D(0.0, 0.0, 0.0), 0.3, 0.785, 0.4, 0.1)
+    assert _run_to_goal(nav, 200)[-1][3]
+    nav.advance(1.0, Twist2D(0.0, 0.5, 0.0))  # 0.5 m aside, beyond the 0.1 m goal tolerance
+    assert nav.reached and nav.velocity == Twist2D()
+
+
+@pytest.mark.parametrize("key", ["max_speed", "max_turn_rate", "lookahead", "goal_tolerance"])
+@pytest.mark.parametrize("value", [0.0, -0.4, math.nan, math.inf])
+def test_a_path_follower_limit_that_is_not_a_positive_number_is_refused(key, value):
+    """A lookahead of 0 divided by zero in the speed law and NaN gave a NaN velocity; each is named."""
+    limits = {"max_speed": 0.3, "max_turn_rate": 0.785, "lookahead": 0.4, "goal_tolerance": 0.1, key: value}
+    with pytest.raises(ValueError, match=rf"leader {key}: expected a finite number > 0, got {value!r}"):
+        PathLeader([(0.0, 0.0), (4.0, 0.0)], Pose2D(0.0, 0.0, 0.0), **limits)
+
+
+def test_the_apf_correction_is_scaled_by_s():
+    """Delta v = s f_r (IV-C.3): at s = 0.5 the wall's push is half the push at s = 1. Near the goal (v_nav 0.2175
+    m/s) v_nav + Delta v stays below the 0.3 m/s limit, so the broadcast minus v_nav is Delta v itself."""
+    pushes = []
+    for s in (0.5, 1.0):
+        sc = parse_scenario(
+            {
+                "name": "apf-s",
+                "scaling": {"s_min": s, "s_max": s},
+                "leader": {"start": [0, 0, 0], "waypoints": [[0.5, 0]]},
+            }
+        )
+        leader = VirtualLeader(sc, sc.build_formation(), leader_path(sc))
+        lead = leader.update(0.0, _one_robot_at(leader.nav.pose, 0.0, _wall_on_the_left(0.0)), 0.02)
+        assert lead.scale == s and math.hypot(lead.velocity.vx, lead.velocity.vy) < 0.3
+        pushes.append(np.subtract(lead.velocity.as_tuple(), leader.nav.velocity.as_tuple()))
+    assert pushes[1][1] < -0.05  # away from the wall on the left
+    np.testing.assert_allclose(pushes[0], 0.5 * pushes[1], atol=1e-15)
+
+
+def test_the_corrected_velocity_keeps_the_leaders_speed_limit():
+    """corrected_navigation keeps leader.max_speed (0.3 m/s here), not the followers' robot.max_speed (0.6 m/s)."""
+    leader = _leader(start=[0, 0, 0], waypoints=[[4, 0]])
+    lead = leader.update(0.0, _one_robot_at(leader.nav.pose, 0.0, _wall_on_the_left(0.0)), 0.02)
+    assert leader.nav.velocity.vx == pytest.approx(0.3) and lead.velocity.vy < -0.05
+    assert math.hypot(lead.velocity.vx, lead.velocity.vy) == pytest.approx(0.3)
+
+
+def test_sector_scaling_uses_the_slots_of_the_time_and_holds_its_target_between_scans():
+    """Sector mode (Eq. 28 over the followers' directions): a column of two (slots ahead and behind, sectors of
+    asin(0.15 / (0.6 x 0.6)) = 24.6 deg, no margin) sees a wall 0.7 m to the left no nearer than 0.7 / sin(24.6 deg)
+    = 1.68 m: s = (1.68 - 0.25 - 0.15) / 0.6 > 1, so s_max. Switched at t = 1 to a line of two, the slot on the left
+    sees it at 0.7 m: s = 0.5, so s_min 0.6. Between LiDAR ticks the target is held, whatever the slots do."""
+    sc = parse_scenario(
+        {
+            "name": "sector-switch",
+            "formation": {
+                "shape": "column",
+                "count": 2,
+                "radius": 0.6,
+                "switch": {"to": {"shape": "line", "count": 2, "radius": 0.6}, "at": 1.0, "duration": 0.0},
+            },
+            "scaling": {"s_min": 0.6, "s_max": 1.0, "mode": "sector", "sector_margin_deg": 0.0},
+            "leader": {"start": [0, 0, 0], "waypoints": [[4, 0]]},
+        },
+        "<leader>",
+    )
+    leader = VirtualLeader(sc, sc.build_formation(), leader_path(sc))
+    pose = leader.nav.pose
+    scan = _wall_on_the_left(0.5, 0.7)
+    leader.update(0.5, _one_robot_at(pose, 0.5, scan), 0.02)
+    assert leader.fresh and leader.scaling.target == 1.0  # the column's sectors miss the wall
+    leader.update(1.5, _one_robot_at(pose, 1.5, scan), 0.02)  # the line's slots now, but no new scan
+    assert not leader.fresh and leader.scaling.target == 1.0
+    leader.update(1.6, _one_robot_at(pose, 1.6, _wall_on_the_left(1.6, 0.7)), 0.02)
+    assert leader.fresh and leader.scaling.target == 0.6  # the line's left slot faces the wall
