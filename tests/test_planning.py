@@ -19,6 +19,7 @@ from csmc.planning import (
     path_clearance,
     plan_for_scenario,
     plan_path,
+    shortcut,
 )
 from csmc.scenario import MapSpec, parse_scenario
 from csmc.types import Pose2D
@@ -244,3 +245,85 @@ def test_a_wall_cost_that_is_negative_or_not_a_number_is_refused(options):
     """Below -1 the edge costs were negative and Dijkstra never returned; NaN said the goal could not be reached."""
     with pytest.raises(PlanningError, match="expected a wall weight >= 0 and a finite soft margin"):
         plan_path(BIG, (0.0, 0.0), (13.0, -3.0), INFLATION, **options)
+
+
+@pytest.mark.parametrize(
+    ("start", "goal", "length"),
+    [
+        ((8.0, 4.0), (0.0, 0.0), 4 + 4 * math.sqrt(2)),  # down and left
+        ((0.0, 4.0), (8.0, 0.0), 4 + 4 * math.sqrt(2)),  # down and right
+        ((8.0, 0.0), (0.0, 4.0), 4 + 4 * math.sqrt(2)),  # up and left
+        ((8.0, 2.0), (0.0, 2.0), 8.0),  # left
+        ((4.0, 4.0), (4.0, 0.0), 4.0),  # down
+    ],
+)
+def test_a_grid_path_in_the_open_is_a_shortest_one_in_every_direction(start, goal, length):
+    """All eight moves: the octile distance whichever way the goal lies (the test above only goes up and right)."""
+    grid, bounds = _grid([[5.0] * 9] * 5)
+    path = grid_path(grid, start, goal, bounds, soft=1.0, weight=1.0)
+    assert np.hypot(*np.diff(path, axis=0).T).sum() == pytest.approx(length)
+
+
+def test_a_diagonal_step_never_cuts_the_corner_on_either_side():
+    """The mirror of the test above: the occupied cell beside the diagonal at (1, 0) instead of (0, 1)."""
+    grid, bounds = _grid([[2.0, -1.0], [2.0, 2.0]])
+    path = grid_path(grid, (0.0, 0.0), (1.0, 1.0), bounds, soft=1.0, weight=0.0)
+    assert path.tolist() == [[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]]
+
+
+def test_an_edge_costs_the_mean_of_its_two_cells_so_a_path_reversed_is_the_path_back():
+    """Cells cost 1 + w closeness (w = 2, closeness 1 at the 0.5 m inflation, 0 from 1.5 m): X at (1, 1) costs 3,
+    Y at (1, 0) 2.9, the rest 1. From (0, 0) to (2, 1), by X (diagonal, then straight) costs sqrt(2) (1 + 3) / 2
+    + (3 + 1) / 2 = 4.83, by Y (straight, then diagonal) (1 + 2.9) / 2 + sqrt(2) (2.9 + 1) / 2 = 4.71, three
+    straight steps 5: the path goes by Y, both ways. Costing an edge by the cell it leaves went by X one way (4.41)
+    and by Y the other."""
+    grid, bounds = _grid([[2.0, 0.55, 2.0], [2.0, 0.5, 2.0]])
+    there = grid_path(grid, (0.0, 0.0), (2.0, 1.0), bounds, soft=1.5, weight=2.0)
+    back = grid_path(grid, (2.0, 1.0), (0.0, 0.0), bounds, soft=1.5, weight=2.0)
+    assert there.tolist() == [[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]]
+    assert back.tolist() == there[::-1].tolist()
+
+
+def test_a_point_belongs_to_the_cell_of_the_nearest_centre():
+    """Centres at origin + (col, row) x resolution: a point 0.4 cell past a centre is in that cell, 0.6 past in the
+    next, on both axes."""
+    grid = OccupancyGrid((-2.0, -4.0), 0.05, np.zeros((161, 481)), 0.0)
+    assert grid.cell((-2.0 + 3.4 * 0.05, -4.0 + 7.6 * 0.05)) == (8, 3)
+    assert grid.cell((-2.0 + 3.6 * 0.05, -4.0 + 7.4 * 0.05)) == (7, 4)
+
+
+def test_a_shortcut_is_checked_finely_enough_not_to_jump_an_occupied_cell():
+    """(0, 0) to (2, 0) passes through the occupied cell (1, 0) between its end points: the corner stays."""
+    grid, _ = _grid([[2.0, -1.0, 2.0], [2.0, 2.0, 2.0]])
+    path = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    assert shortcut(grid, path, soft=1.0).tolist() == path.tolist()
+
+
+def test_a_shortcut_never_lowers_the_clearance_of_the_stretch_it_replaces():
+    """The stretch by (1, 1) keeps 2 m from walls (capped at the 2 m soft distance); the shortcut by (1, 0) would
+    pass at 0.8 m, free (inflation 0.5 m) but nearer the wall by more than half a cell: not taken."""
+    grid, _ = _grid([[2.0, 0.8, 2.0], [2.0, 2.0, 2.0]])
+    path = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    assert shortcut(grid, path, soft=2.0).tolist() == path.tolist()
+    assert shortcut(grid, path, soft=1.0).tolist() == [[0.0, 0.0], [2.0, 0.0]]  # capped at 1 m: 0.8 is near enough
+
+
+def test_path_clearance_includes_the_last_point():
+    """The path ends 0.5 m from a post's edge, the nearest it comes: the last sample is that end point."""
+    posts = spec(cylinders=[{"center": [2.0, 0.0], "radius": 0.5}])
+    assert path_clearance(posts, [(0.0, 0.0), (1.0, 0.0)]) == pytest.approx(0.5, abs=1e-12)
+    assert path_clearance(posts, [(1.0, 0.0), (0.0, 0.0)]) == pytest.approx(0.5, abs=1e-12)
+
+
+@pytest.mark.parametrize("inflation", [-0.1, math.nan, math.inf])
+def test_an_inflation_that_is_negative_or_not_finite_is_refused(inflation):
+    with pytest.raises(PlanningError, match=rf"expected an inflation radius >= 0 m, got {inflation!r}"):
+        plan_path(spec(), (0.0, 0.0), (1.0, 0.0), inflation)
+
+
+def test_an_end_point_just_inside_an_obstacle_is_said_to_be_inside_it():
+    """3 cm into a box (its edge at x = 7.02, less than a cell): inside (signed distance -0.030 m), not merely too
+    near it."""
+    box = spec(boxes=[{"center": [8.02, 0.0], "size": [2.0, 2.0]}])
+    with pytest.raises(PlanningError, match=r"goal \[7.05, 0.0\] lies inside an obstacle \(signed distance -0.030 m\)"):
+        plan_path(box, (0.0, 0.0), (7.05, 0.0), INFLATION)
