@@ -108,6 +108,17 @@ def test_a_switch_assigns_target_slots_so_no_two_followers_meet():
     assert _closest_pass(f, np.linspace(1.0, 3.0, 2001)) > 0.5  # the slots stay well apart
 
 
+def test_a_triangle_switched_to_itself_turned_half_a_turn_keeps_its_slots_apart():
+    """docs/core.md's case: in the listed order each slot goes through the leader, all three there halfway. Assigned,
+    each goes 60 degrees round along a chord; the three stay an equilateral triangle about the leader, smallest
+    halfway, at radius R cos 30 deg: sides 1.5 R."""
+    a = make_shape("triangle", 3, 0.6)
+    turned = make_shape("custom", followers=[(0.6, phi + math.pi) for phi in a.angle])
+    np.testing.assert_allclose((a.offsets + turned.offsets) / 2, 0.0, atol=1e-12)  # the listed order: all meet
+    f = Formation(a, turned, switch_at=1.0, switch_duration=2.0)
+    assert _closest_pass(f, np.linspace(1.0, 3.0, 2001)) == pytest.approx(1.5 * 0.6)
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     st.integers(2, 6).flatmap(
