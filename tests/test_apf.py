@@ -250,3 +250,85 @@ def test_the_default_field_is_silent_between_triangle_neighbours_at_s_min():
         ranges[int(round((bearing + math.pi) / INC)) % N] = side - c.body_radius  # their footprints' near edge
     assert side - 2 * c.body_radius > c.d_safe
     assert repulsion(scan_of(ranges), c) == (0.0, 0.0)
+
+
+def test_the_leader_field_is_the_documented_one():
+    """LEADER_APF: d_safe 1.0 m from the leader's centre, gain 0.02, max_force 0.1 m/s (docs/perception.md)."""
+    for d, push in ((0.5, 0.02 * (1 / 0.25 - 1)), (0.9, 0.02 * (1 / 0.81 - 1)), (0.2, 0.1), (1.0, 0.0)):
+        dv = leader_correction(scan_of(single(0.0, d).ranges, "leader"), 1.0)
+        assert dv.vx == pytest.approx(-push) and dv.vy == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_default_follower_field_is_the_documented_one():
+    """RepulsionConfig(): a 0.15 m body, d_safe 0.3, gain 0.003, max_force 0.6, read off the raw ranges."""
+    c = RepulsionConfig()
+    for r, push in ((0.25, 0.003 * (1 / 0.1**2 - 1 / 0.3**2)), (0.44, 0.003 * (1 / 0.29**2 - 1 / 0.3**2))):
+        fx, _ = repulsion(single(0.0, r), c)
+        assert -fx == pytest.approx(push)
+    assert repulsion(single(0.0, 0.45), c) == (0.0, 0.0)
+    assert repulsion(single(0.0, 0.15), c)[0] == pytest.approx(-0.6)  # contact: the cap
+
+
+def test_a_minus_inf_beam_pushes_as_a_return_at_range_min():
+    """REP-117: -inf is a surface nearer than range_min, so it pushes as hard as a return there; +inf pushes nothing."""
+    ranges = np.full(N, np.inf)
+    ranges[N // 2] = -np.inf  # straight ahead
+    scan = scan_of(ranges)
+    assert repulsion(scan, CFG) == pytest.approx(repulsion(single(0.0, scan.range_min), CFG))
+    assert repulsion(scan, CFG)[0] < 0
+
+
+@pytest.mark.parametrize("limit", [math.inf, math.nan, 0.0, -0.3])
+def test_a_speed_limit_that_is_not_a_positive_finite_speed_is_refused(limit):
+    with pytest.raises(ValueError, match="expected a positive max speed in m/s"):
+        adjust_follower(Twist2D(0.1, 0.0, 0.0), single(0.0, 0.2), 1.0, limit, CFG)
+    with pytest.raises(ValueError, match="expected a positive max speed in m/s"):
+        corrected_navigation(Twist2D(0.1, 0.0, 0.0), Twist2D(), limit)
+
+
+@pytest.mark.parametrize("s", [math.inf, math.nan, -0.1])
+def test_a_bad_scale_is_refused_by_the_follower_and_the_leader_alike(s):
+    """An infinite s times a zero force is NaN; a negative one would pull towards the walls."""
+    with pytest.raises(ValueError, match=r"expected a formation scale s >= 0, got"):
+        adjust_follower(Twist2D(), single(0.0, 0.2), s, 0.6, CFG)
+    with pytest.raises(ValueError, match=r"expected a formation scale s >= 0, got"):
+        leader_correction(scan_of(single(0.0, 0.5).ranges, "leader"), s)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("d_floor", 0.0), ("d_floor", math.nan), ("gain", math.inf), ("body_radius", math.nan), ("body_radius", -0.1)],
+)
+def test_a_bad_field_parameter_is_refused_naming_it(key, value):
+    """d_floor 0 lets 1/d^2 reach inf on contact, NaN makes every force NaN or silently zero."""
+    with pytest.raises(ValueError, match=rf"RepulsionConfig\.{key}: expected .* got {value!r}"):
+        RepulsionConfig(**{key: value})
+
+
+def test_the_cache_gives_no_force_for_no_scan_even_after_a_scan_as_adjust_follower_does():
+    from csmc.perception import RepulsionCache
+
+    cache = RepulsionCache(CFG)
+    assert cache.force(single(0.0, 0.2))[0] < 0
+    assert cache.force(None) == repulsion(None, CFG) == (0.0, 0.0)
+
+
+def test_corrected_navigation_keeps_the_navigation_yaw_rate_whatever_delta_v_carries():
+    """Delta v is a translation (IV-C.3); omega is navigation's, as the docstring says."""
+    v = corrected_navigation(Twist2D(0.1, 0.0, 0.2), Twist2D(0.0, 0.05, 0.5), 0.3)
+    assert v == Twist2D(0.1, 0.05, 0.2)
+
+
+def test_the_names_docs_perception_imports_are_the_packages_public_api():
+    """The import block at the top of docs/perception.md works, and each name is in csmc.perception.__all__."""
+    import pathlib
+    import re
+
+    import csmc.perception
+
+    doc = (pathlib.Path(__file__).parents[1] / "docs" / "perception.md").read_text()
+    block = re.search(r"from csmc\.perception import \(([^)]*)\)", doc)
+    names = re.findall(r"\w+", block.group(1))
+    assert len(names) >= 8
+    for name in names:
+        assert name in csmc.perception.__all__ and callable(getattr(csmc.perception, name))

@@ -358,3 +358,75 @@ def test_a_boxs_yaw_is_in_degrees_and_its_signed_distance_exact():
     )
     scan = synthetic_scan(world, Pose2D(1.0, 0.0, 0.0), spec=LidarSpec(4))  # beams at -180, -90, 0, 90 degrees
     assert scan.ranges[0] == pytest.approx(0.9)  # behind: the box's face at x = 0.1
+
+
+def test_a_minus_inf_beam_is_a_return_at_range_min_in_the_leader_frame():
+    """REP-117: -inf is a surface too close to measure, so no farther than range_min; +inf and NaN are nothing."""
+    scan = LaserScan(0.0, "lidar", 0.0, math.pi / 2, 0.05, 8.0, np.array([-np.inf, np.inf, np.nan, 2.0]))
+    pts = project_scans([scan], [Pose2D(1.0, 2.0, math.pi / 2)], Pose2D(1.0, 0.0, 0.0))[0]
+    # the robot sits 2 m left of the leader facing left: beam 0 (its ahead) is the leader's +y, beam 3 its right
+    np.testing.assert_allclose(pts, [[0.0, 2.05], [2.0, 2.0]], atol=1e-12)
+
+
+def test_the_fused_scan_counts_a_return_next_to_the_leader():
+    """The fused scan's range_min is 0 (docs/perception.md): the virtual leader has no body that blinds it."""
+    scan = synthesize_scan(np.array([[0.03, 0.0], [0.0, -0.01]]), 0.0, 4, 8.0)
+    keep, r = scan.returns()
+    assert scan.range_min == 0.0
+    assert keep.sum() == 2 and sorted(r[keep]) == pytest.approx([0.01, 0.03])
+
+
+def test_the_fused_scan_reaches_max_range_beyond_the_default_lidar_range():
+    """range_max = max_range: with max_range 12 m a return 10 m out is kept in the cloud and in its bin."""
+    scan = LaserScan(0.0, "lidar", 0.0, math.pi, 0.05, 12.0, np.array([10.0, 11.9]))
+    fused = fuse_scans([scan], [Pose2D()], Pose2D(), 0.0, FusionConfig(max_range=12.0, outlier_neighbors=0))
+    assert fused.scan.range_max == 12.0
+    keep, r = fused.scan.returns()
+    assert sorted(r[keep]) == pytest.approx([10.0, 11.9])
+
+
+def test_outlier_neighbours_count_the_point_itself_as_open3d_does():
+    """k = 2 means a point and its nearest other: an isolated tight pair survives at 2 and goes at 3, a lone
+    return goes at 2; z-scores computed here with the docstring's rule (mean of the k nearest, itself first)."""
+    wall = np.column_stack((np.linspace(-1.0, 1.0, 41), np.full(41, 0.75)))
+    pair = np.array([[0.0, -1.0], [0.01, -1.0]])  # 1.75 m off the wall, 0.01 m apart
+
+    def z(cloud: np.ndarray, k: int) -> np.ndarray:
+        nearest = np.sort(np.hypot(*(cloud[:, None] - cloud[None]).transpose(2, 0, 1)), axis=1)[:, :k]
+        mean = nearest.mean(axis=1)
+        return (mean - mean.mean()) / mean.std(ddof=1)
+
+    def kept(cloud: np.ndarray, k: int, p: np.ndarray) -> bool:
+        return bool(np.all(filter_cloud([cloud], FusionConfig(outlier_neighbors=k)) == p, axis=1).any())
+
+    with_pair = np.vstack((wall, pair))
+    assert z(with_pair, 2)[-1] < 3 < z(with_pair, 3)[-1]
+    assert kept(with_pair, 2, pair[0]) and not kept(with_pair, 3, pair[0])
+    lone = np.array([[0.0, -1.0]])
+    with_lone = np.vstack((wall, lone))
+    assert z(with_lone, 2)[-1] > 3
+    assert not kept(with_lone, 2, lone[0])
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("outlier_neighbors", -1),
+        ("outlier_std_ratio", math.nan),
+        ("outlier_std_ratio", -1.0),
+        ("voxel_size", 0.0),
+        ("voxel_size", math.nan),
+        ("voxel_size", math.inf),
+        ("max_range", math.inf),
+        ("self_margin", -0.01),
+    ],
+)
+def test_a_bad_fusion_parameter_is_refused_naming_it_and_its_value(key, value):
+    with pytest.raises(ValueError, match=rf"FusionConfig\.{key}: expected .* got {value!r}"):
+        FusionConfig(**{key: value})
+
+
+def test_a_scan_pose_mismatch_names_both_counts():
+    scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
+    with pytest.raises(ValueError, match="got 2 scans and 3 poses"):
+        fuse_scans([scan, scan], [Pose2D()] * 3, Pose2D(), 0.0)

@@ -253,3 +253,61 @@ def test_the_scenarios_sector_margin_is_in_degrees():
         r = np.full(N, np.inf)
         r[np.abs(ANGLES - math.radians(pole_deg)) < math.radians(2)] = 0.6
         assert raw_scale(fused(r), R, cfg, TRIANGLE) == s
+
+
+def test_a_minus_inf_bin_is_an_obstacle_too_close_to_measure_and_puts_s_at_s_min():
+    """REP-117: -inf is a surface nearer than range_min, the opposite of +inf (nothing), so s falls to s_min."""
+    r = np.full(N, np.inf)
+    r[90] = -np.inf
+    cfg = ScalingConfig(s_min=0.6, s_max=1.0)
+    assert raw_scale(fused(r), R, cfg) == 0.6
+    assert compare_modes(fused(r), R, TRIANGLE, cfg)["all"] == 0.6
+
+
+def test_from_scenario_takes_the_smoothing_and_every_other_scaling_key():
+    """Every key of the scenario's scaling block reaches ScalingConfig, none falls back to its default."""
+    block = {
+        "s_min": 0.5,
+        "s_max": 1.2,
+        "d_safety": 0.3,
+        "time_constant": 0.7,
+        "max_rate": 0.9,
+        "mode": "sector",
+        "sector_margin_deg": 30,
+    }
+    scenario = parse_scenario(
+        {"name": "t", "leader": {"goal": [1, 0]}, "scaling": block, "robot": {"footprint_radius": 0.2}}
+    )
+    cfg = ScalingConfig.from_scenario(scenario)
+    assert (cfg.s_min, cfg.s_max, cfg.d_safety, cfg.time_constant, cfg.max_rate, cfg.mode) == (
+        0.5,
+        1.2,
+        0.3,
+        0.7,
+        0.9,
+        "sector",
+    )
+    assert cfg.sector_margin == pytest.approx(math.pi / 6) and cfg.footprint_radius == 0.2
+    assert ScalingConfig.from_scenario(scenario, max_rate=0.1).max_rate == 0.1  # overrides win
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"s_min": 0.0}, "0 < s_min"),  # s = 0 would put every follower on the leader
+        ({"s_max": math.inf}, "s_max=inf"),  # an unbounded scale in open space
+        ({"sector_margin": math.nan}, r"sector_margin: expected a finite number >= 0, got nan"),
+        ({"time_constant": -0.1}, r"time_constant: expected a finite number >= 0, got -0.1"),
+        ({"mode": "both"}, "expected 'all' or 'sector'"),
+    ],
+)
+def test_a_bad_scaling_parameter_is_refused_with_what_was_expected(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ScalingConfig(**kwargs)
+
+
+@pytest.mark.parametrize("dt", [math.inf, math.nan, -0.02])
+def test_a_period_that_is_not_a_positive_finite_time_is_refused(dt):
+    """An infinite dt would give s_dot = step / inf = 0 while s jumps."""
+    with pytest.raises(ValueError, match=r"expected a period dt > 0 s, got"):
+        ScaleFilter(ScalingConfig()).update(0.8, dt)
