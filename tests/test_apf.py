@@ -332,3 +332,9 @@ def test_the_names_docs_perception_imports_are_the_packages_public_api():
     assert len(names) >= 8
     for name in names:
         assert name in csmc.perception.__all__ and callable(getattr(csmc.perception, name))
+
+
+def test_a_sensor_offset_that_is_not_finite_is_refused():
+    """A NaN LiDAR mount would make every return NaN and the field silent next to a wall."""
+    with pytest.raises(ValueError, match=r"RepulsionConfig\.sensor_offset: expected a finite pose, got Pose2D\("):
+        RepulsionConfig(sensor_offset=Pose2D(0.0, math.nan, 0.0))

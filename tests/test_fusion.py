@@ -430,3 +430,17 @@ def test_a_scan_pose_mismatch_names_both_counts():
     scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
     with pytest.raises(ValueError, match="got 2 scans and 3 poses"):
         fuse_scans([scan, scan], [Pose2D()] * 3, Pose2D(), 0.0)
+
+
+@pytest.mark.parametrize("leader", [Pose2D(math.nan, 0.0, 0.0), Pose2D(0.0, 0.0, math.inf)])
+def test_a_leader_pose_that_is_not_finite_is_refused_not_fused_into_open_space(leader):
+    """Every return would be NaN in its frame and dropped: an empty fused scan, s_max, as if nothing were near."""
+    scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([0.5]))
+    with pytest.raises(ValueError, match=r"fusion: expected a finite leader pose, got Pose2D\("):
+        fuse_scans([scan], [Pose2D()], leader, 0.0)
+
+
+def test_a_sensor_offset_that_is_not_finite_is_refused():
+    """A NaN LiDAR mount would place every return at NaN, so fusion would see nothing."""
+    with pytest.raises(ValueError, match=r"FusionConfig\.sensor_offset: expected a finite pose, got Pose2D\(x=nan"):
+        FusionConfig(sensor_offset=Pose2D(math.nan, 0.0, 0.0))

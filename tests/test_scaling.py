@@ -311,3 +311,11 @@ def test_a_period_that_is_not_a_positive_finite_time_is_refused(dt):
     """An infinite dt would give s_dot = step / inf = 0 while s jumps."""
     with pytest.raises(ValueError, match=r"expected a period dt > 0 s, got"):
         ScaleFilter(ScalingConfig()).update(0.8, dt)
+
+
+def test_a_nan_initial_scale_is_refused_rather_than_making_s_nan_for_good():
+    """The clamp min(max(nan, s_min), s_max) keeps NaN: the filter, s and s_dot would be NaN from the start."""
+    with pytest.raises(ValueError, match="initial s, got nan"):
+        ScaleFilter(ScalingConfig(), math.nan)
+    with pytest.raises(ValueError, match="initial s, got nan"):
+        AdaptiveScaling(ScalingConfig(), R, math.nan)

@@ -36,6 +36,8 @@ class RepulsionConfig:
             raise ValueError(f"{type(self).__name__}.body_radius: expected a length >= 0 m, got {self.body_radius!r}")
         if self.d_floor >= self.d_safe:
             raise ValueError(f"{type(self).__name__}: expected d_floor < d_safe, got {self.d_floor} >= {self.d_safe}")
+        if not self.sensor_offset.is_finite():
+            raise ValueError(f"{type(self).__name__}.sensor_offset: expected a finite pose, got {self.sensor_offset}")
 
 
 LEADER_APF = RepulsionConfig(d_safe=1.0, gain=0.02, body_radius=0.0, d_floor=0.05, max_force=0.1)

@@ -51,6 +51,8 @@ class FusionConfig:
             )
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
             raise ValueError(f"FusionConfig.voxel_size: expected None or a positive length, got {self.voxel_size!r}")
+        if not self.sensor_offset.is_finite():
+            raise ValueError(f"FusionConfig.sensor_offset: expected a finite pose, got {self.sensor_offset}")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -106,9 +108,12 @@ def project_scans(
 
     A robot whose pose is not finite (its localisation lost, a blown-up simulation) cannot place
     its returns: it contributes none, and the others' still fuse.
+    A leader pose that is not finite is refused: every return would drop out, and the scan would read open space.
     """
     if len(scans) != len(poses):
         raise ValueError(f"fusion: expected one pose per scan, got {len(scans)} scans and {len(poses)} poses")
+    if not leader.is_finite():
+        raise ValueError(f"fusion: expected a finite leader pose, got {leader}")
     out = []
     for scan, pose in zip(scans, poses, strict=True):
         if scan is None or not pose.is_finite():

@@ -104,6 +104,8 @@ class ScaleFilter:
 
     def __init__(self, config: ScalingConfig, initial: float | None = None) -> None:
         self.config = config
+        if initial is not None and math.isnan(initial):
+            raise ValueError("scale filter: expected a number for the initial s, got nan")  # the clamp keeps NaN
         s0 = config.s_max if initial is None else min(max(initial, config.s_min), config.s_max)
         self.filtered = s0
         self.s = s0
