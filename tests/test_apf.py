@@ -297,10 +297,18 @@ def test_a_bad_scale_is_refused_by_the_follower_and_the_leader_alike(s):
 
 @pytest.mark.parametrize(
     ("key", "value"),
-    [("d_floor", 0.0), ("d_floor", math.nan), ("gain", math.inf), ("body_radius", math.nan), ("body_radius", -0.1)],
+    [
+        ("d_floor", 0.0),
+        ("d_floor", math.nan),
+        ("gain", math.inf),
+        ("body_radius", math.nan),
+        ("body_radius", math.inf),
+        ("body_radius", -0.1),
+    ],
 )
 def test_a_bad_field_parameter_is_refused_naming_it(key, value):
-    """d_floor 0 lets 1/d^2 reach inf on contact, NaN makes every force NaN or silently zero."""
+    """d_floor 0 lets 1/d^2 reach inf on contact, NaN makes every force NaN or silently zero, an infinite body
+    puts every return in contact."""
     with pytest.raises(ValueError, match=rf"RepulsionConfig\.{key}: expected .* got {value!r}"):
         RepulsionConfig(**{key: value})
 

@@ -444,3 +444,18 @@ def test_a_sensor_offset_that_is_not_finite_is_refused():
     """A NaN LiDAR mount would place every return at NaN, so fusion would see nothing."""
     with pytest.raises(ValueError, match=r"FusionConfig\.sensor_offset: expected a finite pose, got Pose2D\(x=nan"):
         FusionConfig(sensor_offset=Pose2D(math.nan, 0.0, 0.0))
+
+
+def test_a_robot_is_removed_around_its_centre_not_around_its_lidar_mount():
+    """The self filter is centred on each robot's position (base_link), wherever sensor_offset puts the LiDAR."""
+    mount = Pose2D(0.15, 0.0, 0.0)
+    behind = np.array([0.81, 0.0])  # 0.19 m behind robot B's centre (inside 0.2 m), 0.34 m from its mount
+    ahead = np.array([1.0 + 0.3 * math.cos(0.35), 0.3 * math.sin(0.35)])  # 0.3 m from B's centre, 0.17 from its mount
+    assert np.hypot(*(ahead - (1.15, 0.0))) < 0.2 < np.hypot(*(behind - (1.15, 0.0)))
+    rays = [p - (mount.x, mount.y) for p in (behind, ahead)]  # robot A at the leader, heading 0: from its mount
+    inc = math.atan2(rays[1][1], rays[1][0])
+    scan = LaserScan(0.0, "lidar", 0.0, inc, 0.05, 8.0, np.array([np.hypot(*rays[0]), np.hypot(*rays[1])]))
+    cfg = FusionConfig(outlier_neighbors=0, sensor_offset=mount)
+    fused = fuse_scans([scan, None], [Pose2D(), Pose2D(1.0, 0.0, 0.0)], Pose2D(), 0.0, cfg)
+    np.testing.assert_allclose(fused.robot_points[0], [behind, ahead], atol=1e-12)
+    np.testing.assert_allclose(fused.points, [ahead], atol=1e-12)
