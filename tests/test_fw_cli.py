@@ -121,23 +121,32 @@ def test_drive_wheels_turns_each_wheel_forward_in_order() -> None:
 
 
 def test_drive_ends_with_the_fault_when_the_node_falls_silent(capsys: pytest.CaptureFixture[str]) -> None:
+    """The node goes silent 0.3 s into the wheels pattern (FL, FR, RL, RR, a second each): the drive stops on the
+    stale link, so it never commands RR, 2.7 s later. Counted from the silence, not from the call, whose connect
+    and handshake a starved CI host can stretch by seconds (4.9 s for the whole call was seen)."""
     with emulated_bus((1,), tag="silent-drive") as (url, emu):
+        spy = Spy(url)
         fw = emu.devices[0].firmware
+        silenced: list[float] = []
 
         def fall_silent_once_driving() -> None:
             until(lambda: fw.state == choice("STATUS", "State", "ARMED"), 5.0)
             time.sleep(0.3)
             fw._feedback = lambda t: []
+            silenced.append(time.monotonic())
 
         threading.Thread(target=fall_silent_once_driving).start()
-        start = time.monotonic()
         code = main(["drive", "-t", url, "-n", "1", "--pattern", "wheels", "--speed", "0.2"])
-        took = time.monotonic() - start
+        took = time.monotonic() - silenced[0]
         armed = fw.state == choice("STATUS", "State", "ARMED")
+        commands = [d.signals for d in spy.drain() if d.name == "WHEEL_CMD"]
+        spy.close()
     err = capsys.readouterr().err
     assert code == 1 and f"fwbridge drive: node1 (node 1, {url}): link stale: no STATUS from node 1" in err, err
     assert "; the stop (zero setpoints, DISARM) was sent, and the drive ends" in err, err
-    assert took < 3.0, f"the 4 s pattern went on for {took:.1f} s without feedback"
+    assert any(c["WheelFL"] > 1.0 for c in commands), "the pattern had begun"
+    assert not any(c["WheelRR"] != 0.0 for c in commands), f"the pattern went on {took:.1f} s without feedback"
+    assert commands[-1] == {"WheelFL": 0.0, "WheelFR": 0.0, "WheelRL": 0.0, "WheelRR": 0.0, "Seq": commands[-1]["Seq"]}
     assert not armed, "the silent node was disarmed"
 
 
