@@ -304,3 +304,73 @@ def test_the_documented_examples_are_the_signal_tables_bit_layout() -> None:
         assert _pack(_doc_rows(f"### {name} ("), values, len(expected)) == expected, name
         f = encode(name, 1, **{k: int(v) if v.is_integer() else v for k, v in values.items()})
         assert f == Frame(int(base, 16) | 1, expected) and f.arbitration_id == int(ident, 16), name
+
+
+def test_lookups_of_unknown_names_list_the_known_ones() -> None:
+    """An unknown message or choice name is refused naming it and listing what the DBC has."""
+    names = [m.name for m in protocol.database().messages]
+    with pytest.raises(ProtocolError, match="unknown message 'STAT'; expected one of ") as exc:
+        protocol.message("STAT")
+    assert all(n in str(exc.value) for n in names)
+    with pytest.raises(ProtocolError, match="STATUS.State: no choice 'RUNNING'; expected one of") as exc:
+        protocol.choice("STATUS", "State", "RUNNING")
+    assert all(s in str(exc.value) for s in ("BOOT", "IDLE", "ARMED", "FAULT", "ESTOP"))  # the state machine's states
+    assert protocol.choice("STATUS", "State", "ESTOP") == 4
+
+
+def test_a_value_without_a_name_is_labelled_with_its_number() -> None:
+    """protocol.md: ERROR Code 6 is reserved (no name) and Faults is a bit field without a table."""
+    assert protocol.label("ERROR", "Code", 4) == "STALE_SEQ"
+    assert protocol.label("ERROR", "Code", 6) == "6"
+    assert protocol.label("STATUS", "Faults", 5) == "5"
+
+
+def test_a_negative_identifier_is_refused_as_not_11_bit() -> None:
+    with pytest.raises(ProtocolError, match="expected an 11-bit identifier"):
+        decode(Frame(-1, b""))
+    with pytest.raises(ProtocolError, match="expected an 11-bit identifier"):
+        decode(Frame(0x040 - 0x800, bytes(8)))  # STATUS's code, one 11-bit range below
+
+
+def _reversed_dbc(text: str) -> str:
+    """The DBC with its messages, each message's signals and each value table written in the opposite order."""
+    head, rest = text.split("\nBO_ ", 1)
+    blocks, tail = ("BO_ " + rest).split("\n\n\nCM_ ", 1)
+    messages = [b.splitlines() for b in blocks.split("\n\n")]
+    blocks = "\n\n".join("\n".join([m[0], *reversed(m[1:])]) for m in reversed(messages))
+
+    def reverse_table(match: re.Match) -> str:
+        pairs = re.findall(r'\d+ "[^"]*"', match.group(2))
+        return f"{match.group(1)} {' '.join(reversed(pairs))} ;"
+
+    tail = re.sub(r"^(VAL_ \d+ \w+) (.*) ;$", reverse_table, tail, flags=re.M)
+    return f"{head}\n{blocks}\n\n\nCM_ {tail}"
+
+
+def test_the_hash_does_not_depend_on_the_order_the_dbc_lists_things_in(monkeypatch) -> None:
+    """A DBC editor may write messages and named values in another order: the same protocol, the same hash (signals
+    cantools sorts by start bit itself)."""
+    import cantools
+
+    original = protocol.canonical_table()
+    text = (Path(protocol.__file__).parent / "wheel.dbc").read_text()
+    edited = cantools.database.load_string(_reversed_dbc(text), database_format="dbc")
+    shipped = protocol.database()
+    assert [m.name for m in edited.messages] == [m.name for m in reversed(shipped.messages)]
+    status = edited.get_message_by_name("STATUS")
+    assert list(status.get_signal_by_name("State").choices) == [4, 3, 2, 1, 0]
+    monkeypatch.setattr(protocol, "database", lambda: edited)
+    assert protocol.canonical_table() == original
+
+
+def test_the_docs_command_prints_the_document_and_writes_it_only_when_asked(tmp_path, monkeypatch, capsys) -> None:
+    """`python -m firmware_bridge.protocol.docs` prints docs/protocol.md; `--write` writes it and prints nothing."""
+    from firmware_bridge.protocol import docs
+
+    shipped = DOC_PATH.read_text()
+    target = tmp_path / "protocol.md"
+    monkeypatch.setattr(docs, "DOC_PATH", target)
+    assert docs.main([]) == 0
+    assert capsys.readouterr().out == shipped and not target.exists()
+    assert docs.main(["--write"]) == 0
+    assert target.read_text() == shipped and capsys.readouterr().out == ""

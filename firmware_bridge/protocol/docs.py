@@ -244,11 +244,13 @@ differs from its own. A firmware build embeds the constant 0x{hash:06X}.
 
 The table has a line per message (id in hex, `std` or `ext` for an 11- or 29-bit id, name, length,
 senders), a line per signal (name, start bit, length, byte order `le`/`be`, kind `u`/`s`/`f`, scale,
-offset, minimum, maximum, unit or `-`) and a line per named value. Numbers are written as their exact
-value whatever their spelling in the DBC (`1`, `1.0` and `1E+000` alike). So a firmware built from a
-DBC that differs in any of these, a byte order or a sender included, fails the handshake, and one
-re-saved by a DBC editor does not. (Until 2026-12-22 the table left out the id's kind, byte order,
-senders and units and rounded the numbers to six digits; its hash was 0x452EDF.)
+offset, minimum, maximum, unit or `-`) and a line per named value: messages in order of id, signals
+in order of start bit, named values in order of value, whatever order the DBC lists them in. Numbers
+are written as their exact value whatever their spelling in the DBC (`1`, `1.0` and `1E+000` alike).
+So a firmware built from a DBC that differs in any of these, a byte order or a sender included, fails
+the handshake, and one re-saved by a DBC editor does not. (Until 2026-12-22 the table left out the
+id's kind, byte order, senders and units and rounded the numbers to six digits; its hash was
+0x452EDF.)
 
 ```
 """
