@@ -1621,3 +1621,168 @@ def test_the_robots_files_start_poses_are_checked_against_the_map_before_any_lin
         assert [r.read().pose.as_tuple()[:2] for r in world.robots][1] == (-1.0, 0.8)
     finally:
         world.close()
+
+
+# ---- host.py and odometry.py: behaviour hand-made mutants survived ---------------------------------
+
+
+def test_a_failed_handshake_names_the_nodes_heard_not_the_nodes_asked_about() -> None:
+    """A node asked about before (its handshake failed) has a view but sent nothing: it does not "answer on it"."""
+    t = ScriptedTransport()
+    link = scripted_link(t)
+    try:
+        t.inbox.put(status_frame(2))
+        assert link.wait_for(2, lambda v: v.frames > 0, 1.0)
+        for asked in (5, 7):
+            with pytest.raises(
+                HandshakeError, match=rf"node {asked}: no FW_VERSION within 0.1 s; node 2 answers on it:"
+            ):
+                link.handshake(asked, timeout=0.1)
+    finally:
+        link.close()
+
+
+def _float32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def test_a_write_outside_the_range_is_judged_by_the_float32_the_node_gets() -> None:
+    """RAMP_MS=1000.00001 goes out as the float32 1000.0, which is in range (1..1000): OK 1000.0 answers it, a refusal
+    does not (protocol.md, Parameters: a write is taken exactly as received, the float32 of PARAM_REQ)."""
+    ok, out = (choice("PARAM_RESP", "Result", r) for r in ("OK", "OUT_OF_RANGE"))
+    ramp = param("RAMP_MS")
+    value = 1000.00001
+    assert value > ramp.maximum and _float32(value) == 1000.0
+    assert answers(ramp, value, {"Result": ok, "ParamId": ramp.id, "Value": 1000.0})
+    assert not answers(ramp, value, {"Result": out, "ParamId": ramp.id, "Value": 30.0})
+
+
+def param_node(defaults: dict[int, float]):
+    """A scripted node's reply: every write taken as received, every PARAM_REQ answered OK with the value in force."""
+    values = dict(defaults)
+
+    def reply(frame: Frame) -> list[Frame]:
+        d = decode(frame)
+        if d.name != "PARAM_REQ":
+            return []
+        s = d.signals
+        if s["Op"] == choice("PARAM_REQ", "Op", "WRITE"):
+            values[s["ParamId"]] = s["Value"]
+        ok = choice("PARAM_RESP", "Result", "OK")
+        return [encode("PARAM_RESP", 1, Result=ok, ParamId=s["ParamId"], Value=values[s["ParamId"]])]
+
+    return reply
+
+
+def test_a_write_returns_the_value_the_node_reports_in_force() -> None:
+    """PARAM_RESP carries the value now in force: the float32 of 0.1, not the 0.1 asked for."""
+    kd = param("PID_KD")
+    link = scripted_link(ScriptedTransport(param_node({kd.id: kd.default})))
+    try:
+        assert link.read_param(1, "PID_KD", timeout=1.0) == kd.default
+        got = link.write_param(1, "PID_KD", 0.1, timeout=1.0)
+        assert got == _float32(0.1) and got != 0.1
+        assert link.read_param(1, "PID_KD", timeout=1.0) == _float32(0.1)
+    finally:
+        link.close()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e39])
+def test_a_write_no_float32_carries_is_refused_naming_the_range_and_not_sent(bad) -> None:
+    """cantools' range check lets NaN through (as a float32 NaN): the host's own check keeps it off the bus."""
+    t = ScriptedTransport()
+    link = scripted_link(t)
+    try:
+        with pytest.raises(
+            ValueError, match=re.escape(f"PID_KD={bad}: expected a finite number, 0..10 V s/rad on this node")
+        ):
+            link.write_param(1, "PID_KD", bad, timeout=0.2)
+        assert t.sent == []
+    finally:
+        link.close()
+
+
+def test_a_refused_write_names_the_range_the_node_takes() -> None:
+    """PARAM_RESP OUT_OF_RANGE to a write outside the parameter's range: the error gives the range it takes."""
+
+    def refuse(frame: Frame) -> list[Frame]:
+        d = decode(frame)
+        if d.name != "PARAM_REQ":
+            return []
+        out = choice("PARAM_RESP", "Result", "OUT_OF_RANGE")
+        return [encode("PARAM_RESP", 1, Result=out, ParamId=d.signals["ParamId"], Value=30.0)]
+
+    link = scripted_link(ScriptedTransport(refuse))
+    try:
+        with pytest.raises(ValueError, match=r"node 1 refused RAMP_MS=5000.0: OUT_OF_RANGE \(expected 1\.\.1000 ms\)"):
+            link.write_param(1, "RAMP_MS", 5000.0, timeout=1.0)
+    finally:
+        link.close()
+
+
+def test_reads_and_handshakes_ask_every_250_ms_within_their_timeout_and_a_write_once(monkeypatch) -> None:
+    """docs/bridge.md, Connect: FW_VERSION_REQ and PARAM reads are asked again every 250 ms within their timeouts; a
+    PARAM write is sent once. On a node that never answers, with a clock that moves only while the host waits."""
+    clock = [100.0]
+    monkeypatch.setattr(host, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    t = ScriptedTransport()
+    link = scripted_link(t)
+    waits = []
+
+    def wait_for(node, predicate, timeout):
+        waits.append(timeout)
+        clock[0] += timeout
+        return False
+
+    link.wait_for = wait_for
+    try:
+        with pytest.raises(HandshakeError, match="no FW_VERSION within 1.0 s"):
+            link.handshake(1, timeout=1.0)
+        assert waits == [0.25] * 4 and [decode(f).name for f in t.sent] == ["FW_VERSION_REQ"] * 4
+        for timeout, asked in ((0.6, [0.25, 0.25, 0.1]), (0.2, [0.2])):
+            waits.clear()
+            t.sent.clear()
+            with pytest.raises(TimeoutError, match="no PARAM_RESP for RAMP_MS"):
+                link.read_param(1, "RAMP_MS", timeout=timeout)
+            assert waits == pytest.approx(asked) and len(t.sent) == len(asked)
+        waits.clear()
+        t.sent.clear()
+        with pytest.raises(TimeoutError, match="no PARAM_RESP for RAMP_MS"):
+            link.write_param(1, "RAMP_MS", 50.0, timeout=1.0)
+        assert waits == [1.0] and len(t.sent) == 1
+    finally:
+        link.close()
+
+
+def test_undecodable_frames_are_counted_and_the_reader_goes_on() -> None:
+    """An unknown identifier or a wrong length is dropped and counted; the link stays up and hears the next STATUS."""
+    t = ScriptedTransport()
+    link = scripted_link(t, stale_after=10.0)
+    try:
+        t.inbox.put(Frame(0x7F1, b""))  # no message has code 0x7f
+        t.inbox.put(Frame(0x041, b"\x00\x01"))  # STATUS is 8 bytes
+        t.inbox.put(status_frame(1))
+        assert link.wait_for(1, lambda v: v.status is not None, 1.0) and link.link_up(1)
+        assert link.decode_errors == 2 and link.view(1).frames == 1 and link.fault is None
+    finally:
+        link.close()
+
+
+def test_the_gyro_gives_98_percent_of_the_yaw_by_default() -> None:
+    """docs/bridge.md, read(): the yaw increment is taken 98% from the IMU gyro and 2% from the wheels."""
+    n, gyro = 10, 0.3  # the wheels turn the robot at about 0.95 rad/s, the gyro says 0.3 rad/s
+    wheels = GEOM.wheel_radius * n * RAD_PER_COUNT / GEOM.k / 0.01
+    odo = Odometry(GEOM, Pose2D())
+    _feed(odo, (-n, n, -n, n), 50, gyro)  # 0.5 s
+    assert odo.encoders.theta == pytest.approx(wheels * 0.5, rel=1e-9)
+    assert odo.fused.theta == pytest.approx((0.98 * gyro + 0.02 * wheels) * 0.5, rel=1e-9)
+
+
+def test_a_gap_is_more_than_100_ms_between_feedback_groups() -> None:
+    """docs/bridge.md, read(): 100 ms between groups is integrated, 101 ms starts afresh."""
+    step = COUNTS_PER_TURN // 10
+    odo = Odometry(GEOM, Pose2D())
+    odo.update((0,) * 4, 0, 0.0)
+    assert odo.update((step,) * 4, 100, 0.0) and odo.gaps == 0
+    assert not odo.update((2 * step,) * 4, 201, 0.0) and odo.gaps == 1
+    assert odo.fused.x == pytest.approx(GEOM.wheel_radius * math.tau / 10, rel=1e-9), "one tenth of a turn"

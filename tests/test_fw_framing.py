@@ -237,3 +237,15 @@ def test_a_crc_over_the_data_alone_or_the_header_alone_is_a_crc_error() -> None:
         d = FrameDecoder()
         assert d.feed(cobs.encode(header + data + crc.to_bytes(2, "big")) + b"\x00") == []
         assert (d.stats.bad_crc, d.stats.bad) == (1, 1)
+
+
+def test_frames_carry_the_timestamp_of_the_read_that_completed_them() -> None:
+    """The UART transport passes each read's time (the record command logs it): a frame split over two reads has the
+    second's, and every frame one read completes has that read's."""
+    a, b, c = Frame(0x021, b"\x01"), Frame(0x041, bytes(8)), Frame(0x051, b"")
+    wire_b = encode_frame(b)
+    d = FrameDecoder()
+    first = d.feed(encode_frame(a) + wire_b[:5], timestamp=10.0)
+    second = d.feed(wire_b[5:] + encode_frame(c), timestamp=11.5)
+    assert first + second == [a, b, c]
+    assert [f.timestamp for f in first + second] == [10.0, 11.5, 11.5]
