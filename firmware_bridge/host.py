@@ -233,9 +233,15 @@ class HostLink:
                 " (`fwbridge info`)"
             )
         resp = v.params[spec.id]
-        if resp["Result"] != RESULT["OK"]:
+        if resp["Result"] == RESULT["UNKNOWN_PARAM"]:  # a range would mislead: the firmware has no such parameter
             raise ValueError(
-                f"node {node} refused {name}={value}: {label('PARAM_RESP', 'Result', resp['Result'])}"
+                f"node {node} refused the {'read' if value is None else 'write'} of {name}: UNKNOWN_PARAM (its "
+                f"firmware has no parameter {spec.id}; expected firmware of this protocol, see `fwbridge info`)"
+            )
+        if resp["Result"] != RESULT["OK"]:
+            asked = f"the read of {name}" if value is None else f"{name}={value}"
+            raise ValueError(
+                f"node {node} refused {asked}: {label('PARAM_RESP', 'Result', resp['Result'])}"
                 f" (expected {spec.minimum:g}..{spec.maximum:g} {spec.unit})"
             )
         return float(resp["Value"])

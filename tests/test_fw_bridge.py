@@ -1032,10 +1032,12 @@ def test_a_parameter_the_node_does_not_know_is_refused_not_returned() -> None:
 
     link = scripted_link(ScriptedTransport(unknown))
     try:
-        with pytest.raises(ValueError, match="node 1 refused PID_KD=0.5: UNKNOWN_PARAM"):
+        no_such = r": UNKNOWN_PARAM \(its firmware has no parameter \d+; expected firmware of this protocol"
+        with pytest.raises(ValueError, match="node 1 refused the write of PID_KD" + no_such) as write:
             link.write_param(1, "PID_KD", 0.5, timeout=1.0)
-        with pytest.raises(ValueError, match="node 1 refused PID_KD=None: UNKNOWN_PARAM"):
+        with pytest.raises(ValueError, match="node 1 refused the read of PID_KD" + no_such) as read:
             link.read_param(1, "PID_KD", timeout=1.0)
+        assert "None" not in str(read.value) and ".." not in str(write.value)  # no value read, no range to keep to
     finally:
         link.close()
 
