@@ -145,6 +145,14 @@ def test_scenario_plan_inflates_for_the_formation_at_s_min_and_drives_the_leader
     assert leader.reached and math.hypot(leader.pose.x - 10.0, leader.pose.y) < 0.1
 
 
+def test_both_arms_of_the_obstacle_aware_ablation_plan_the_one_path():
+    """docs/perception.md: the planner inflates by s_min R + footprint with the layer off too, so the ablation's two
+    runs differ only in the layer; the inflation follows s_min, which a different path shows."""
+    on, off = scenario(), scenario(obstacle_aware=False)
+    assert plan_for_scenario(off) == plan_for_scenario(on)
+    assert plan_for_scenario(scenario(scaling={"s_min": 1.0})) != plan_for_scenario(on)
+
+
 def test_a_scenario_without_a_goal_or_map_is_refused():
     with pytest.raises(PlanningError, match="expected a map"):
         plan_for_scenario(scenario(map=None))
