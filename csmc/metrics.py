@@ -120,6 +120,10 @@ def compute(
     (clearance < 0) are counted as onsets.
     """
     s = series(poses, targets)
+    shape = np.shape(poses)
+    for name, given, want in (("commands", commands, shape), ("clearance", clearance, shape[:2])):
+        if given is not None and np.shape(given) != want:  # a column too many would count as a robot of its own
+            raise ValueError(f"metrics: expected {name} of shape {want}, as the poses give, got {np.shape(given)}")
     rd, rr, rs, rc = rmse(s.mae_dist), rmse(s.mae_rad), rmse(s.sigma_scale), rmse(s.sigma_circ)
     j_track = TRACK_WEIGHTS[0] * rd + TRACK_WEIGHTS[1] * rr
     j_cons = CONS_WEIGHTS[0] * rs + CONS_WEIGHTS[1] * rc

@@ -348,3 +348,21 @@ def test_a_pose_lost_from_the_start_is_no_contact_before_it_is_measured():
     assert compute(poses, poses).collisions == 1
     clearance = np.array([[np.nan, 1.0], [np.nan, 1.0], [0.5, 1.0], [-0.1, 1.0]])
     assert collision_events(clearance < 0, ~np.isnan(clearance)) == 1
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "want"),
+    [
+        ("commands", np.zeros((3, 2, 3)), (3, 3, 3)),
+        ("commands", np.zeros((2, 3, 3)), (3, 3, 3)),
+        ("clearance", np.ones((3, 4)), (3, 3)),  # a column too many read as a fourth robot before
+        ("clearance", np.ones(3), (3, 3)),
+    ],
+)
+def test_commands_or_clearances_that_do_not_fit_the_poses_are_refused_naming_the_shapes(key, value, want):
+    poses = np.zeros((3, 3, 3))
+    poses[:, :, 0] = [0.0, 1.0, 2.0]
+    with pytest.raises(ValueError, match=re.escape(f"expected {key} of shape {want}, as the poses give, got")):
+        compute(poses, poses, **{key: value})
+    fit = np.zeros(want) if key == "commands" else np.ones(want)
+    assert compute(poses, poses, **{key: fit}).collisions == 0
