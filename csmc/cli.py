@@ -231,8 +231,8 @@ def _metrics(args: argparse.Namespace) -> int:
         if not args.trajectory.is_file() and (given / JOURNAL).is_file():
             args.trajectory = given / JOURNAL
             print(
-                f"{given} holds no trajectory.csv: reading {JOURNAL}, the rows of a run killed before it could write"
-                " its run files",
+                f"{given} holds no trajectory.csv: reading {JOURNAL}, the rows of a run that did not write its run"
+                " files (killed outright, or its disk full)",
                 file=sys.stderr,
             )
     if not args.trajectory.is_file():

@@ -59,7 +59,10 @@ def make_shape(name: str, n: int = 3, radius: float = 0.6, followers: Sequence[t
     if name == "custom":
         if not followers:
             raise FormationError("custom formation: expected a list of followers (radius, angle)")
-        slots = np.array(followers, dtype=float)
+        try:
+            slots = np.array(followers, dtype=float)
+        except (TypeError, ValueError):  # ragged, or not numbers
+            slots = np.empty(0)
         if slots.ndim != 2 or slots.shape[1] != 2:  # reshape(-1, 2) read two (r, phi, x) triples as three slots
             raise FormationError(f"custom formation: expected (radius, angle) pairs, got {followers!r}")
         r, phi = slots.T

@@ -75,7 +75,7 @@ def encoder_twist(
 ) -> Twist2D:
     """Wheel odometry's twist: each wheel's speed plus seeded Gaussian noise of std `noise` m/s at
     the rim (noise / r rad/s), then FK; both simulated backends' odometry model."""
-    if not (math.isfinite(noise) and noise >= 0):  # NaN gave a NaN twist, a negative numpy's "scale < 0"
+    if not (math.isfinite(noise) and noise >= 0):  # NaN gave a NaN twist; a negative one, numpy's bare "scale < 0"
         raise ValueError(f"encoder_twist: expected a noise std >= 0 m/s, got {noise!r}")
     if noise:
         wheels = tuple((np.asarray(wheels) + rng.normal(0.0, noise / geometry.wheel_radius, 4)).tolist())

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -180,7 +180,7 @@ def _run(
     reason = ""  # what interrupted, if not Ctrl-C
     interrupt: KeyboardInterrupt | None = None  # the interrupt itself, the cause of RunInterrupted
     failed: Exception | None = None  # what failed mid-run, raised again once the ticks before it are written
-    journal: Journal | None = None
+    journal = Journal(out, scenario) if out is not None else None
     try:  # from here on the backend holds a simulator or the hardware links: close it whatever fails
         if len(robots) != formation.n:
             raise ValueError(f"backend {backend_name!r} has {len(robots)} robots; the formation expects {formation.n}")
@@ -227,9 +227,8 @@ def _run(
             log.twists.append([s.twist.as_tuple() for s in states])
             log.faults.append([int(c.fault is not None) for c in controllers])
             log.robot_faults.append([s.fault for s in states])
-            if out is not None:
-                journal = journal or Journal(out, scenario)  # from the first whole tick: a run that fails before
-                journal.add(log, k)  # it leaves an earlier run in `out` as it was
+            if journal is not None:
+                journal.add(log, k)
             if on_tick is not None:
                 on_tick(t, scenario.duration)
             if leader.reached and _settled(states, desired, scenario.leader.goal_tolerance * 2):
@@ -261,13 +260,14 @@ def _run(
         finally:
             if journal is not None:
                 journal.close()
+    writing = False
     try:
         result_metrics = _metrics(scenario, log, success, getattr(world, "collisions", None))
         faults = sum(c.fault_count for c in controllers)
         robot_faults = log.fault_episodes()
         if out is not None:
-            for name in RUN_FILES:  # an earlier run's file must not pass for this run's
-                (out / name).unlink(missing_ok=True)
+            writing = True
+            _clear_earlier_run(out)  # done at the first tick already, unless the journal could not start
             write_run(
                 out,
                 scenario,
@@ -279,12 +279,12 @@ def _run(
                 _stopped_by(interrupted, failed, reason),
                 scans,
             )
-            if journal is not None:
-                journal.path.unlink()
+            (out / JOURNAL).unlink(missing_ok=True)  # by path: an interrupt can fall between its open and its use
     except Exception as exc:
-        kept = f"; they are in {journal.path}" if journal is not None and journal.path.is_file() else ""
+        kept = f"; the rows are in {out / JOURNAL}" if writing and (out / JOURNAL).is_file() else ""
         if failed is None:
-            _note(exc, f"the run files could not be written{kept}")
+            if writing:
+                _note(exc, f"the run files could not be written{kept}")
             raise
         _note(failed, f"the {len(log.t)} ticks before it could not be written either: {exc!r}{kept}")
         raise failed from None
@@ -401,7 +401,16 @@ def write_run(
         part.write_text(json.dumps(info, indent=2, allow_nan=False) + "\n")
 
 
+def _clear_earlier_run(out: Path) -> None:
+    """Remove an earlier run's files, so none passes for this run's; scenario.json is replaced whole instead, so the
+    directory stays known as a run's (csmc run's --out rule) whenever a write fails."""
+    for name in RUN_FILES:
+        if name != "scenario.json":
+            (out / name).unlink(missing_ok=True)
+
+
 def _write_scenario(out: Path, scenario: Scenario) -> None:
+    """scenario.json, the validated scenario: the file that names a directory a run."""
     with replaced(out / "scenario.json") as part:
         part.write_text(scenario.model_dump_json(indent=2, by_alias=True) + "\n")
 
@@ -426,23 +435,41 @@ def _tick_rows(log: RunLog, k: int) -> Iterator[list[Any]]:
 class Journal:
     """JOURNAL: trajectory.csv's rows, a whole tick per write, as the run goes. A run killed outright (SIGKILL, the
     OOM killer, a crash) cannot write its run files; it leaves these rows beside its scenario.json, and no earlier
-    run's files, for `csmc metrics` to read."""
+    run's files, for `csmc metrics` to read. A safety net only: a disk that fails it ends the journal, not the run,
+    whose run files at its end hold every tick."""
 
     def __init__(self, out: Path, scenario: Scenario) -> None:
-        for name in RUN_FILES:  # an earlier run's file must not pass for this run's
-            (out / name).unlink(missing_ok=True)
-        _write_scenario(out, scenario)  # names the directory a run (csmc run's --out rule)
+        self.out, self.scenario = out, scenario
         self.path = out / JOURNAL
-        self._file = self.path.open("w", newline="", buffering=JOURNAL_BUFFER)
-        self._csv = csv.writer(self._file)
-        self._csv.writerow(COLUMNS)
+        self.error: OSError | None = None  # what ended the journal early, if anything did
+        self._file: TextIO | None = None
+        self._csv: Any = None
 
     def add(self, log: RunLog, k: int) -> None:
-        self._csv.writerows(_tick_rows(log, k))
-        self._file.flush()
+        """Tick k's rows; the first tick also clears an earlier run and writes scenario.json, so a run that fails
+        before it leaves an earlier run in `out` as it was."""
+        if self.error is not None:
+            return
+        try:
+            if self._file is None:
+                _clear_earlier_run(self.out)
+                _write_scenario(self.out, self.scenario)
+                self._file = self.path.open("w", newline="", buffering=JOURNAL_BUFFER)
+                self._csv = csv.writer(self._file)
+                self._csv.writerow(COLUMNS)
+            self._csv.writerows(_tick_rows(log, k))
+            self._file.flush()
+        except OSError as exc:
+            self.error = exc
+            self.close()
 
     def close(self) -> None:
-        self._file.close()
+        file, self._file = self._file, None
+        if file is not None:
+            try:
+                file.close()
+            except OSError as exc:  # the buffer a failed write left flushes again, and fails again
+                self.error = self.error or exc
 
 
 def _trajectory_rows(path: Path) -> tuple[tuple[str, ...], dict[tuple[float, int], tuple[int, list[float]]]]:

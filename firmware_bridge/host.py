@@ -213,9 +213,15 @@ class HostLink:
             v.params.pop(spec.id, None)
         op = choice("PARAM_REQ", "Op", "READ" if value is None else "WRITE")
         signals = {"Op": op, "ParamId": spec.id, "Value": 0.0 if value is None else float(value)}
+        asked = f"read of {name}" if value is None else f"write of {name}={value}"
+        accepted: list[dict[str, Any]] = []  # the answer judged, not one a later frame puts in its place
 
         def answered(n: NodeView) -> bool:
-            return spec.id in n.params and answers(spec, value, n.params[spec.id])
+            resp = n.params.get(spec.id)
+            if resp is None or not answers(spec, value, resp):
+                return False
+            accepted.append(resp)
+            return True
 
         if not self._ask(node, "PARAM_REQ", answered, timeout, value is None, **signals):
             heard = v.params.get(spec.id)
@@ -224,7 +230,6 @@ class HostLink:
                     f"{self.url} node {node}: no PARAM_RESP for {name} within {timeout} s; expected one answer per"
                     " PARAM_REQ. Check the node number and that the firmware runs (`fwbridge monitor`)"
                 )
-            asked = f"read of {name}" if value is None else f"write of {name}={value}"
             raise TimeoutError(
                 f"{self.url} node {node}: no PARAM_RESP within {timeout} s answers this {asked}; the one"
                 f" heard ({label('PARAM_RESP', 'Result', heard['Result'])}, {name}={heard['Value']:g}) is not one it"
@@ -232,16 +237,15 @@ class HostLink:
                 " does not say which it answers). The node may not have had this request: read the parameter again"
                 " (`fwbridge info`)"
             )
-        resp = v.params[spec.id]
+        resp = accepted[-1]
         if resp["Result"] == RESULT["UNKNOWN_PARAM"]:  # a range would mislead: the firmware has no such parameter
             raise ValueError(
-                f"node {node} refused the {'read' if value is None else 'write'} of {name}: UNKNOWN_PARAM (its "
-                f"firmware has no parameter {spec.id}; expected firmware of this protocol, see `fwbridge info`)"
+                f"node {node} refused the {asked}: UNKNOWN_PARAM (its firmware has no parameter {spec.id}; expected"
+                " firmware of this protocol, see `fwbridge info`)"
             )
-        if resp["Result"] != RESULT["OK"]:
-            asked = f"the read of {name}" if value is None else f"{name}={value}"
+        if resp["Result"] != RESULT["OK"]:  # OUT_OF_RANGE, which only a write draws (answers)
             raise ValueError(
-                f"node {node} refused {asked}: {label('PARAM_RESP', 'Result', resp['Result'])}"
+                f"node {node} refused the {asked}: {label('PARAM_RESP', 'Result', resp['Result'])}"
                 f" (expected {spec.minimum:g}..{spec.maximum:g} {spec.unit})"
             )
         return float(resp["Value"])

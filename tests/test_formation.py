@@ -205,6 +205,8 @@ def test_a_switch_time_or_duration_that_is_not_a_number_is_refused(options, mess
     ("followers", "message"),
     [
         ([(0.6, 0.0, 1.0), (0.6, 2.0, 3.0)], r"expected \(radius, angle\) pairs, got \[\(0\.6, 0\.0, 1\.0\)"),
+        ([(0.6, 0.0), (0.6, 1.0, 2.0)], r"pairs, got \[\(0\.6, 0\.0\), \(0\.6, 1\.0, 2\.0\)\]"),  # ragged
+        ([(0.6, "left")], r"expected \(radius, angle\) pairs, got \[\(0\.6, 'left'\)\]"),
         ([(0.6, 0.0), (-0.5, 1.0)], r"got follower 1 at radius -0\.5, angle 1\.0 rad"),
         ([(0.6, 0.0), (0.6, 2.0), (math.inf, 0.0)], r"got follower 2 at radius inf, angle 0\.0 rad"),
         ([(0.6, math.nan)], r"got follower 0 at radius 0\.6, angle nan rad"),

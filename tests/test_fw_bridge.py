@@ -1020,24 +1020,29 @@ def test_which_param_resp_answers_a_request_is_protocol_mds_rule() -> None:
     assert answers(param("PID_KD"), 0.1, resp(ok, float(np.float32(0.1)))), "the float32 of the value sent"
 
 
-def test_a_parameter_the_node_does_not_know_is_refused_not_returned() -> None:
-    """PARAM_RESP UNKNOWN_PARAM (firmware without that parameter) is a refusal at once, for a read or a write."""
+def param_answer(result: str, value: float):
+    """A scripted node's reply: every PARAM_REQ answered with this Result and Value, whatever it asked."""
 
-    def unknown(frame: Frame) -> list[Frame]:
+    def reply(frame: Frame) -> list[Frame]:
         d = decode(frame)
         if d.name != "PARAM_REQ":
             return []
-        result = choice("PARAM_RESP", "Result", "UNKNOWN_PARAM")
-        return [encode("PARAM_RESP", 1, Result=result, ParamId=d.signals["ParamId"], Value=0.0)]
+        code = choice("PARAM_RESP", "Result", result)
+        return [encode("PARAM_RESP", 1, Result=code, ParamId=d.signals["ParamId"], Value=value)]
 
-    link = scripted_link(ScriptedTransport(unknown))
+    return reply
+
+
+def test_a_parameter_the_node_does_not_know_is_refused_not_returned() -> None:
+    """PARAM_RESP UNKNOWN_PARAM (firmware without that parameter) is a refusal at once, for a read or a write."""
+    link = scripted_link(ScriptedTransport(param_answer("UNKNOWN_PARAM", 0.0)))
     try:
         no_such = r": UNKNOWN_PARAM \(its firmware has no parameter \d+; expected firmware of this protocol"
-        with pytest.raises(ValueError, match="node 1 refused the write of PID_KD" + no_such) as write:
+        with pytest.raises(ValueError, match="node 1 refused the write of PID_KD=0.5" + no_such) as write:
             link.write_param(1, "PID_KD", 0.5, timeout=1.0)
         with pytest.raises(ValueError, match="node 1 refused the read of PID_KD" + no_such) as read:
             link.read_param(1, "PID_KD", timeout=1.0)
-        assert "None" not in str(read.value) and ".." not in str(write.value)  # no value read, no range to keep to
+        assert "None" not in str(read.value) and ".." not in str(write.value)  # no value read, no range to keep
     finally:
         link.close()
 
@@ -1706,17 +1711,10 @@ def test_a_write_no_float32_carries_is_refused_naming_the_range_and_not_sent(bad
 
 def test_a_refused_write_names_the_range_the_node_takes() -> None:
     """PARAM_RESP OUT_OF_RANGE to a write outside the parameter's range: the error gives the range it takes."""
-
-    def refuse(frame: Frame) -> list[Frame]:
-        d = decode(frame)
-        if d.name != "PARAM_REQ":
-            return []
-        out = choice("PARAM_RESP", "Result", "OUT_OF_RANGE")
-        return [encode("PARAM_RESP", 1, Result=out, ParamId=d.signals["ParamId"], Value=30.0)]
-
-    link = scripted_link(ScriptedTransport(refuse))
+    link = scripted_link(ScriptedTransport(param_answer("OUT_OF_RANGE", 30.0)))
     try:
-        with pytest.raises(ValueError, match=r"node 1 refused RAMP_MS=5000.0: OUT_OF_RANGE \(expected 1\.\.1000 ms\)"):
+        refused = r"node 1 refused the write of RAMP_MS=5000.0: OUT_OF_RANGE \(expected 1\.\.1000 ms\)"
+        with pytest.raises(ValueError, match=refused):
             link.write_param(1, "RAMP_MS", 5000.0, timeout=1.0)
     finally:
         link.close()

@@ -135,8 +135,11 @@ def test_drive_ends_with_the_fault_when_the_node_falls_silent(capsys: pytest.Cap
             fw._feedback = lambda t: []
             silenced.append(time.monotonic())
 
-        threading.Thread(target=fall_silent_once_driving).start()
+        silencer = threading.Thread(target=fall_silent_once_driving)
+        silencer.start()
         code = main(["drive", "-t", url, "-n", "1", "--pattern", "wheels", "--speed", "0.2"])
+        silencer.join()
+        assert silenced, "the node never armed, so it was never silenced"
         took = time.monotonic() - silenced[0]
         armed = fw.state == choice("STATUS", "State", "ARMED")
         commands = [d.signals for d in spy.drain() if d.name == "WHEEL_CMD"]

@@ -463,9 +463,8 @@ def test_robots_past_the_sixth_start_the_palette_again_alike_in_render_circles_a
         np.column_stack((np.zeros(n), np.linspace(-1.4, 1.4, n))),
     )
     palette = [tuple(c) for c in insp.ROBOT_COLOURS]
-    assert len(set(palette)) == 6
-    want = [palette[i % 6] for i in range(n)]
-    assert want[6] == palette[0] and want[7] == palette[1]
+    assert len(set(palette)) == 6 and palette[0][2] == 1.0 > palette[0][0]  # six colours, robot 1 blue
+    want = [*palette, palette[0], palette[1]]
     drawn = dict(insp.geometries(sc))
     for i in range(n):
         cloud = np.asarray(drawn[f"robot{i + 1}"].colors)

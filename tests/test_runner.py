@@ -610,15 +610,51 @@ def test_a_run_killed_outright_leaves_its_rows_so_far_and_no_earlier_runs_files(
     assert json.loads(captured.out)["rmse_dist"] > 0
 
 
-def test_run_files_that_cannot_be_written_leave_the_journal_and_the_error_says_where(tmp_path, monkeypatch):
-    """A full disk at the end of a run: the rows are still in the journal, and the error's note names it."""
+def test_run_files_that_cannot_be_written_leave_the_journal_and_its_scenario_and_the_error_says_where(
+    tmp_path, monkeypatch
+):
+    """A full disk as trajectory.csv is written at the end: the journal still holds every tick, beside the run's
+    scenario.json (so `csmc metrics` has the map, and `csmc run --out` knows the directory), and the note names it."""
     import csmc.runner as runner
 
-    def full(*_a, **_kw):
-        raise OSError(28, "No space left on device")
+    real = runner.replaced
 
-    monkeypatch.setattr(runner, "write_run", full)
+    def full(path):
+        if path.name == "trajectory.csv":
+            raise OSError(28, "No space left on device")
+        return real(path)
+
+    monkeypatch.setattr(runner, "replaced", full)
+    scenario = make_scenario(duration=1)
     with pytest.raises(OSError, match="No space") as failed:
-        run(make_scenario(duration=1), "kinematic", tmp_path)
-    assert failed.value.__notes__ == [f"the run files could not be written; they are in {tmp_path / runner.JOURNAL}"]
+        run(scenario, "kinematic", tmp_path)
+    assert failed.value.__notes__ == [
+        f"the run files could not be written; the rows are in {tmp_path / runner.JOURNAL}"
+    ]
+    assert {p.name for p in tmp_path.iterdir()} == {"scenario.json", runner.JOURNAL}
+    assert load_scenario(tmp_path / "scenario.json") == scenario
     assert read_trajectory(tmp_path / runner.JOURNAL)["poses"].shape == (50, 3, 3)
+
+
+def test_a_disk_that_fails_the_journal_ends_the_journal_not_the_run(tmp_path):
+    """The journal is a safety net: writes to it failing (here it is /dev/full) leave the run to finish and write its
+    run files whole, and no journal behind."""
+    from csmc.runner import JOURNAL
+
+    (tmp_path / JOURNAL).symlink_to("/dev/full")
+    result = run(make_scenario(duration=1), "kinematic", tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {"scenario.json", "trajectory.csv", "metrics.json"}
+    assert read_trajectory(tmp_path / "trajectory.csv")["poses"].shape == (len(result.log.t), 3, 3) == (50, 3, 3)
+
+
+def test_an_error_computing_the_metrics_is_not_called_a_write_error(monkeypatch):
+    """Only a failure writing the run files gets the note that they could not be written."""
+    import csmc.runner as runner
+
+    def broken(*_a, **_kw):
+        raise ZeroDivisionError("injected")
+
+    monkeypatch.setattr(runner, "_metrics", broken)
+    with pytest.raises(ZeroDivisionError) as failed:
+        run(make_scenario(duration=1), "kinematic")
+    assert not getattr(failed.value, "__notes__", None)

@@ -183,7 +183,7 @@ def test_refusals_follow_the_contract(robot: BridgeRobot) -> None:
     err = _refusal(robot, lambda: link.send("ENTER_BOOTLOADER", node, Magic=BOOTLOADER_MAGIC))
     assert err["Code"] == _code("NOT_IDLE"), err
     assert label("STATUS", "State", view.status["State"]) == "ARMED", "still the application, still armed"
-    with pytest.raises(ValueError, match="refused WATCHDOG_MS=5.0: OUT_OF_RANGE"):
+    with pytest.raises(ValueError, match="refused the write of WATCHDOG_MS=5.0: OUT_OF_RANGE"):
         link.write_param(node, "WATCHDOG_MS", 5.0)
     assert link.read_param(node, "WATCHDOG_MS") == pytest.approx(200.0)
     link.send("CONTROL", node, Action=choice("CONTROL", "Action", "DISARM"))
