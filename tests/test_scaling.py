@@ -299,6 +299,8 @@ def test_from_scenario_takes_the_smoothing_and_every_other_scaling_key():
         ({"sector_margin": math.nan}, r"sector_margin: expected a finite number >= 0, got nan"),
         ({"time_constant": -0.1}, r"time_constant: expected a finite number >= 0, got -0.1"),
         ({"mode": "both"}, "expected 'all' or 'sector'"),
+        ({"max_rate": math.inf}, r"max_rate: expected a positive rate limit in 1/s, got inf"),  # as scenarios refuse
+        ({"max_rate": math.nan}, r"max_rate: expected a positive rate limit in 1/s, got nan"),
     ],
 )
 def test_a_bad_scaling_parameter_is_refused_with_what_was_expected(kwargs, message):

@@ -40,7 +40,7 @@ class ScalingConfig:
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"ScalingConfig.{key}: expected a finite number >= 0, got {v!r}")
-        if not (self.max_rate > 0):
+        if not (math.isfinite(self.max_rate) and self.max_rate > 0):  # as the scenario's scaling.max_rate
             raise ValueError(f"ScalingConfig.max_rate: expected a positive rate limit in 1/s, got {self.max_rate!r}")
         if self.mode not in ("all", "sector"):
             raise ValueError(f"ScalingConfig.mode: expected 'all' or 'sector', got {self.mode!r}")
