@@ -48,13 +48,14 @@ class PathLeader:
         pts = np.asarray(path, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
             raise ValueError(f"leader path: expected at least two (x, y) points, got {path!r}")
-        seg = np.diff(pts, axis=0)
-        keep = np.concatenate(([True], np.hypot(seg[:, 0], seg[:, 1]) > MIN_PATH_STEP))
-        if keep.sum() < 2:
-            raise ValueError(f"leader path: expected a point away from the start, got {path!r}")
         # plain floats: the follower below does scalar work at 50 Hz, where numpy scalars cost 10x
-        self.path: list[tuple[float, float]] = [(float(x), float(y)) for x, y in pts[keep]]
-        self._cum: list[float] = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts[keep], axis=0).T)))).tolist()
+        self.path: list[tuple[float, float]] = [(float(pts[0, 0]), float(pts[0, 1]))]
+        for x, y in pts[1:].tolist():  # steps from the last point kept: tiny steps in a row add up to no segment
+            if math.dist((x, y), self.path[-1]) > MIN_PATH_STEP:
+                self.path.append((x, y))
+        if len(self.path) < 2:
+            raise ValueError(f"leader path: expected a point away from the start, got {path!r}")
+        self._cum: list[float] = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(self.path, axis=0).T)))).tolist()
         self.max_speed, self.max_turn_rate = max_speed, max_turn_rate
         self.lookahead, self.goal_tolerance = lookahead, goal_tolerance
         self.pose = start

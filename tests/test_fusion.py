@@ -208,8 +208,10 @@ def test_wrong_inputs_name_the_problem():
     scan = LaserScan(0.0, "lidar", 0.0, 0.1, 0.05, 8.0, np.array([1.0]))
     with pytest.raises(ValueError, match="one pose per scan"):
         fuse_scans([scan, scan], [Pose2D()], Pose2D(), 0.0)
-    with pytest.raises(ValueError, match="n_bins"):
-        FusionConfig(n_bins=0)
+    for bins in (0, 360.0, True, "360"):  # a float failed later, in numpy's bincount of the synthesized scan
+        with pytest.raises(ValueError, match=f"n_bins: expected a whole number >= 1 of angular bins, got {bins!r}"):
+            FusionConfig(n_bins=bins)
+    assert FusionConfig(n_bins=np.int64(90)).n_bins == 90
 
 
 def test_a_robot_that_lost_its_pose_contributes_no_returns_and_removes_no_points():

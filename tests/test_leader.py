@@ -16,6 +16,20 @@ def test_a_path_that_collapses_to_its_start_is_refused(path):
         PathLeader(path, Pose2D(1.0, 2.0, 0.0), 0.3, 1.0, 0.4, 0.1)
 
 
+def test_tiny_steps_in_a_row_leave_no_segment_shorter_than_the_least_step():
+    """Each step under MIN_PATH_STEP, from the last point kept: two such steps out and back made a zero-length
+    segment, which the projection divides by."""
+    from csmc.scenario import MIN_PATH_STEP
+
+    path = [(0.0, 0.0), (0.9e-9, 0.0), (1.8e-9, 0.0), (0.0, 0.0), (1.0, 0.0)]
+    nav = PathLeader(path, Pose2D(0.0, 0.0, 0.0), 0.3, 1.0, 0.4, 0.1)
+    assert all(math.dist(a, b) > MIN_PATH_STEP for a, b in zip(nav.path, nav.path[1:], strict=False))
+    assert nav.path[0] == (0.0, 0.0) and nav.path[-1] == (1.0, 0.0) and nav.length == pytest.approx(1.0, abs=1e-8)
+    for _ in range(10):
+        nav.advance(0.02)
+    assert math.isfinite(nav.progress) and nav.progress > 0
+
+
 DEG = math.pi / 180
 
 

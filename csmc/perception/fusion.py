@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -38,8 +39,8 @@ class FusionConfig:
     sensor_offset: Pose2D = IDENTITY
 
     def __post_init__(self) -> None:
-        if self.n_bins < 1:
-            raise ValueError(f"FusionConfig.n_bins: expected at least 1 angular bin, got {self.n_bins}")
+        if isinstance(self.n_bins, bool) or not isinstance(self.n_bins, numbers.Integral) or self.n_bins < 1:
+            raise ValueError(f"FusionConfig.n_bins: expected a whole number >= 1 of angular bins, got {self.n_bins!r}")
         for key in ("max_range", "footprint_radius", "self_margin", "outlier_std_ratio"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
