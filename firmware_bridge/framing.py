@@ -13,7 +13,9 @@ DELIMITER = b"\x00"
 CRC_INIT = 0xFFFF
 MAX_PAYLOAD = 8
 MAX_RAW = 2 + MAX_PAYLOAD + 2
-MAX_ENCODED = MAX_RAW + 1  # COBS adds one byte per 254, so one for a frame this short
+# COBS adds one byte per 254, so one for a frame this short; the decoder drops a longer run before decoding it, so
+# no frame it decodes is longer than MAX_RAW
+MAX_ENCODED = MAX_RAW + 1
 
 
 def crc16(data: bytes) -> int:
@@ -90,9 +92,6 @@ class FrameDecoder:
             return None
         if len(raw) < 4:
             self.stats.too_short += 1
-            return None
-        if len(raw) > MAX_RAW:
-            self.stats.too_long += 1
             return None
         body, crc = raw[:-2], int.from_bytes(raw[-2:], "big")
         if crc16(body) != crc:
