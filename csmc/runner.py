@@ -441,14 +441,14 @@ class Journal:
     def __init__(self, out: Path, scenario: Scenario) -> None:
         self.out, self.scenario = out, scenario
         self.path = out / JOURNAL
-        self.error: OSError | None = None  # what ended the journal early, if anything did
+        self.ended = False  # a disk failed it: the run goes on, its run files at the end hold every tick
         self._file: TextIO | None = None
         self._csv: Any = None
 
     def add(self, log: RunLog, k: int) -> None:
         """Tick k's rows; the first tick also clears an earlier run and writes scenario.json, so a run that fails
         before it leaves an earlier run in `out` as it was."""
-        if self.error is not None:
+        if self.ended:
             return
         try:
             if self._file is None:
@@ -459,8 +459,8 @@ class Journal:
                 self._csv.writerow(COLUMNS)
             self._csv.writerows(_tick_rows(log, k))
             self._file.flush()
-        except OSError as exc:
-            self.error = exc
+        except OSError:
+            self.ended = True
             self.close()
 
     def close(self) -> None:
@@ -468,8 +468,8 @@ class Journal:
         if file is not None:
             try:
                 file.close()
-            except OSError as exc:  # the buffer a failed write left flushes again, and fails again
-                self.error = self.error or exc
+            except OSError:  # the buffer a failed write left flushes again, and fails again
+                self.ended = True
 
 
 def _trajectory_rows(path: Path) -> tuple[tuple[str, ...], dict[tuple[float, int], tuple[int, list[float]]]]:
